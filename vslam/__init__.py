@@ -1,0 +1,5 @@
+"""vslam: visual graph-SLAM for camera sequences."""
+
+from __future__ import annotations
+
+__version__ = "0.1.0"

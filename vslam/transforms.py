@@ -1,0 +1,133 @@
+"""Rigid and similarity transforms as plain numpy arrays.
+
+Conventions used across the project:
+
+* A pose is a 4x4 homogeneous matrix named ``a_from_b``: it maps points in frame ``b`` to frame ``a``
+  (``p_a = a_from_b @ p_b``). ``cam_from_world`` is the usual camera pose; ``world_from_cam`` its inverse.
+* Quaternions are unit quaternions; the order is spelled out in every function name (``xyzw`` is TUM's and
+  scipy's order, ``wxyz`` is EuRoC's and gtsam's).
+* Batched functions accept ``(..., 3, 3)`` / ``(..., 4)`` arrays.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+FloatArray = np.ndarray
+
+
+def quat_xyzw_to_matrix(q: FloatArray) -> FloatArray:
+    """Rotation matrices from quaternions ``(..., 4)`` in x y z w order; normalizes. Returns ``(..., 3, 3)``."""
+    q = np.asarray(q, dtype=float)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    r = np.empty(q.shape[:-1] + (3, 3))
+    r[..., 0, 0] = 1 - 2 * (y * y + z * z)
+    r[..., 0, 1] = 2 * (x * y - z * w)
+    r[..., 0, 2] = 2 * (x * z + y * w)
+    r[..., 1, 0] = 2 * (x * y + z * w)
+    r[..., 1, 1] = 1 - 2 * (x * x + z * z)
+    r[..., 1, 2] = 2 * (y * z - x * w)
+    r[..., 2, 0] = 2 * (x * z - y * w)
+    r[..., 2, 1] = 2 * (y * z + x * w)
+    r[..., 2, 2] = 1 - 2 * (x * x + y * y)
+    return r
+
+
+def matrix_to_quat_xyzw(r: FloatArray) -> FloatArray:
+    """Unit quaternions ``(..., 4)`` in x y z w order (w >= 0) from rotation matrices ``(..., 3, 3)``.
+
+    Uses the numerically stable branch selection (largest diagonal term) for every element.
+    """
+    r = np.asarray(r, dtype=float)
+    batch = r.shape[:-2]
+    m = r.reshape(-1, 3, 3)
+    out = np.empty((m.shape[0], 4))
+    tr = m[:, 0, 0] + m[:, 1, 1] + m[:, 2, 2]
+    diag = np.stack([m[:, 0, 0], m[:, 1, 1], m[:, 2, 2]], axis=1)
+    choice = np.where(tr > diag.max(axis=1), 3, diag.argmax(axis=1))
+    for i in range(m.shape[0]):
+        a = m[i]
+        c = choice[i]
+        if c == 3:
+            s = 2.0 * np.sqrt(max(1.0 + tr[i], 1e-300))
+            q = [(a[2, 1] - a[1, 2]) / s, (a[0, 2] - a[2, 0]) / s, (a[1, 0] - a[0, 1]) / s, 0.25 * s]
+        elif c == 0:
+            s = 2.0 * np.sqrt(max(1.0 + a[0, 0] - a[1, 1] - a[2, 2], 1e-300))
+            q = [0.25 * s, (a[0, 1] + a[1, 0]) / s, (a[0, 2] + a[2, 0]) / s, (a[2, 1] - a[1, 2]) / s]
+        elif c == 1:
+            s = 2.0 * np.sqrt(max(1.0 + a[1, 1] - a[0, 0] - a[2, 2], 1e-300))
+            q = [(a[0, 1] + a[1, 0]) / s, 0.25 * s, (a[1, 2] + a[2, 1]) / s, (a[0, 2] - a[2, 0]) / s]
+        else:
+            s = 2.0 * np.sqrt(max(1.0 + a[2, 2] - a[0, 0] - a[1, 1], 1e-300))
+            q = [(a[0, 2] + a[2, 0]) / s, (a[1, 2] + a[2, 1]) / s, 0.25 * s, (a[1, 0] - a[0, 1]) / s]
+        out[i] = q
+    out /= np.linalg.norm(out, axis=1, keepdims=True)
+    out[out[:, 3] < 0] *= -1.0
+    return out.reshape(batch + (4,))
+
+
+def xyzw_to_wxyz(q: FloatArray) -> FloatArray:
+    """Reorder quaternions ``(..., 4)`` from x y z w to w x y z."""
+    q = np.asarray(q, dtype=float)
+    return np.concatenate([q[..., 3:4], q[..., 0:3]], axis=-1)
+
+
+def wxyz_to_xyzw(q: FloatArray) -> FloatArray:
+    """Reorder quaternions ``(..., 4)`` from w x y z to x y z w."""
+    q = np.asarray(q, dtype=float)
+    return np.concatenate([q[..., 1:4], q[..., 0:1]], axis=-1)
+
+
+def make_pose(rotation: FloatArray, translation: FloatArray) -> FloatArray:
+    """Homogeneous poses ``(..., 4, 4)`` from rotations ``(..., 3, 3)`` and translations ``(..., 3)``."""
+    rotation = np.asarray(rotation, dtype=float)
+    translation = np.asarray(translation, dtype=float)
+    out = np.zeros(rotation.shape[:-2] + (4, 4))
+    out[..., :3, :3] = rotation
+    out[..., :3, 3] = translation
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def invert_pose(pose: FloatArray) -> FloatArray:
+    """Inverse of rigid poses ``(..., 4, 4)`` (``b_from_a`` from ``a_from_b``) without a general inverse."""
+    pose = np.asarray(pose, dtype=float)
+    r_t = np.swapaxes(pose[..., :3, :3], -1, -2)
+    t = pose[..., :3, 3]
+    return make_pose(r_t, -np.einsum("...ij,...j->...i", r_t, t))
+
+
+def skew(v: FloatArray) -> FloatArray:
+    """Cross-product matrix ``(3, 3)`` of a 3-vector."""
+    x, y, z = np.asarray(v, dtype=float)
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+
+
+def so3_exp(w: FloatArray) -> FloatArray:
+    """Rotation matrix of an axis-angle vector ``(3,)`` (Rodrigues)."""
+    w = np.asarray(w, dtype=float)
+    theta = float(np.linalg.norm(w))
+    k = skew(w)
+    if theta < 1e-8:
+        return np.eye(3) + k + 0.5 * k @ k
+    return np.eye(3) + np.sin(theta) / theta * k + (1 - np.cos(theta)) / theta**2 * k @ k
+
+
+def rotation_angle(r: FloatArray) -> FloatArray:
+    """Rotation angle in radians of rotation matrices ``(..., 3, 3)``; accurate near 0 and pi."""
+    r = np.asarray(r, dtype=float)
+    tr = np.trace(r, axis1=-2, axis2=-1)
+    # sin(theta) from the skew part, cos(theta) from the trace: atan2 is accurate over the whole range
+    s = 0.5 * np.linalg.norm(
+        np.stack([r[..., 2, 1] - r[..., 1, 2], r[..., 0, 2] - r[..., 2, 0], r[..., 1, 0] - r[..., 0, 1]], -1),
+        axis=-1,
+    )
+    c = np.clip(0.5 * (tr - 1.0), -1.0, 1.0)
+    return np.arctan2(s, c)
+
+
+def transform_points(a_from_b: FloatArray, points_b: FloatArray) -> FloatArray:
+    """Apply a ``(4, 4)`` pose (rigid or similarity) to points ``(N, 3)`` in frame b; returns ``(N, 3)`` in a."""
+    a_from_b = np.asarray(a_from_b, dtype=float)
+    return np.asarray(points_b, dtype=float) @ a_from_b[:3, :3].T + a_from_b[:3, 3]
