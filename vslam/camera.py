@@ -1,0 +1,269 @@
+"""Camera models and the project's camera YAML file.
+
+Two models:
+
+* ``pinhole``: pinhole with OpenCV radial-tangential distortion, coefficients ``(k1, k2, p1, p2[, k3])``.
+* ``fisheye``: Kannala-Brandt / OpenCV fisheye (equidistant) with ``(k1, k2, k3, k4)``.
+
+Points in the camera frame follow OpenCV's convention: x right, y down, z forward. Pixel coordinates have the
+centre of the top-left pixel at (0, 0).
+
+The YAML file (what ``vslam run --camera`` reads)::
+
+    model: pinhole          # or fisheye
+    width: 640
+    height: 480
+    fx: 535.4
+    fy: 539.2
+    cx: 320.1
+    cy: 247.6
+    distortion: [0, 0, 0, 0, 0]   # OpenCV order; optional, default no distortion
+    fps: 30                       # optional
+    depth_scale: 5000             # optional, depth image value per metre (RGB-D)
+    cam1_from_cam0: [16 numbers]  # optional, row-major 4x4 (stereo)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import yaml
+
+from vslam.errors import InputError
+
+MODELS = ("pinhole", "fisheye")
+_REQUIRED = ("width", "height", "fx", "fy", "cx", "cy")
+
+
+@dataclass(frozen=True)
+class Camera:
+    """An intrinsic camera model (immutable)."""
+
+    width: int
+    """Image width in pixels."""
+    height: int
+    """Image height in pixels."""
+    fx: float
+    """Focal length along x, pixels."""
+    fy: float
+    """Focal length along y, pixels."""
+    cx: float
+    """Principal point x, pixels."""
+    cy: float
+    """Principal point y, pixels."""
+    distortion: tuple[float, ...] = ()
+    """Distortion coefficients in OpenCV order: pinhole ``(k1, k2, p1, p2[, k3])``, fisheye ``(k1..k4)``."""
+    model: str = "pinhole"
+    """``"pinhole"`` (radial-tangential) or ``"fisheye"`` (Kannala-Brandt)."""
+    fps: float | None = None
+    """Frame rate, frames per second, when known."""
+    depth_scale: float | None = None
+    """Depth image value per metre for RGB-D input (TUM: 5000)."""
+    cam1_from_cam0: tuple[float, ...] | None = None
+    """Stereo extrinsics: the 4x4 pose of camera 0 in camera 1, row-major (16 numbers)."""
+    extra: dict[str, Any] = field(default_factory=dict, compare=False, hash=False)
+    """Unrecognised keys of the YAML file, kept so that a round trip loses nothing."""
+
+    def __post_init__(self) -> None:
+        if self.model not in MODELS:
+            raise ValueError(f"unknown camera model '{self.model}' (choose from {', '.join(MODELS)})")
+        if self.width <= 0 or self.height <= 0 or self.fx <= 0 or self.fy <= 0:
+            raise ValueError("width, height, fx and fy must be positive")
+        n = len(self.distortion)
+        if self.model == "pinhole" and n not in (0, 4, 5, 8, 12, 14):
+            raise ValueError(f"pinhole distortion needs 4, 5, 8, 12 or 14 coefficients, got {n}")
+        if self.model == "fisheye" and n not in (0, 4):
+            raise ValueError(f"fisheye distortion needs 4 coefficients, got {n}")
+
+    # ----------------------------------------------------------------- matrices
+    @property
+    def K(self) -> np.ndarray:  # noqa: N802 - the standard name
+        """The 3x3 intrinsic matrix."""
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    @property
+    def dist_coeffs(self) -> np.ndarray:
+        """Distortion coefficients as a float array for OpenCV (zeros when there is none)."""
+        if self.distortion:
+            return np.asarray(self.distortion, dtype=float)
+        return np.zeros(4 if self.model == "fisheye" else 5)
+
+    @property
+    def is_distorted(self) -> bool:
+        """Whether any distortion coefficient is non-zero."""
+        return any(abs(c) > 0 for c in self.distortion)
+
+    @property
+    def size(self) -> tuple[int, int]:
+        """``(width, height)`` in pixels."""
+        return (self.width, self.height)
+
+    # ------------------------------------------------------------- projection
+    def project(self, points_cam: np.ndarray) -> np.ndarray:
+        """Pixels ``(N, 2)`` of points ``(N, 3)`` in the camera frame (z > 0 expected; not checked)."""
+        p = np.asarray(points_cam, dtype=float).reshape(-1, 3)
+        if self.model == "fisheye":
+            xy = self._distort_fisheye(p)
+        else:
+            xy = self.distort_normalized(p[:, :2] / p[:, 2:3])
+        return np.stack([self.fx * xy[:, 0] + self.cx, self.fy * xy[:, 1] + self.cy], axis=1)
+
+    def distort_normalized(self, xy: np.ndarray) -> np.ndarray:
+        """Distorted normalized coordinates ``(N, 2)`` of ideal ones ``(N, 2)`` (pinhole model)."""
+        xy = np.asarray(xy, dtype=float).reshape(-1, 2)
+        if self.model != "pinhole":
+            pts = np.concatenate([xy, np.ones((len(xy), 1))], axis=1)
+            return self._distort_fisheye(pts)
+        if not self.is_distorted:
+            return xy.copy()
+        if len(self.distortion) > 5:
+            pix, _ = cv2.projectPoints(
+                np.concatenate([xy, np.ones((len(xy), 1))], 1), np.zeros(3), np.zeros(3), np.eye(3),
+                self.dist_coeffs,
+            )
+            return pix.reshape(-1, 2)
+        d = list(self.distortion) + [0.0] * (5 - len(self.distortion))
+        k1, k2, p1, p2, k3 = d
+        x, y = xy[:, 0], xy[:, 1]
+        r2 = x * x + y * y
+        radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+        yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+        return np.stack([xd, yd], axis=1)
+
+    def _distort_fisheye(self, p: np.ndarray) -> np.ndarray:
+        """Distorted normalized coordinates ``(N, 2)`` of camera-frame points ``(N, 3)`` (Kannala-Brandt)."""
+        k = list(self.distortion) if self.distortion else [0.0] * 4
+        r = np.linalg.norm(p[:, :2], axis=1)
+        theta = np.arctan2(r, p[:, 2])
+        t2 = theta * theta
+        theta_d = theta * (1 + t2 * (k[0] + t2 * (k[1] + t2 * (k[2] + t2 * k[3]))))
+        scale = np.where(r > 1e-12, theta_d / np.maximum(r, 1e-12), 1.0 / np.maximum(p[:, 2], 1e-12))
+        return p[:, :2] * scale[:, None]
+
+    def undistort_points(self, pixels: np.ndarray) -> np.ndarray:
+        """Ideal normalized coordinates ``(N, 2)`` (x/z, y/z) of distorted pixels ``(N, 2)``."""
+        uv = np.asarray(pixels, dtype=np.float64).reshape(-1, 1, 2)
+        if len(uv) == 0:
+            return np.zeros((0, 2))
+        if self.model == "fisheye":
+            crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 1e-12)
+            out = cv2.fisheye.undistortPoints(uv, self.K, self.dist_coeffs, criteria=crit)
+            return out.reshape(-1, 2)
+        if not self.is_distorted:
+            u = uv.reshape(-1, 2)
+            return np.stack([(u[:, 0] - self.cx) / self.fx, (u[:, 1] - self.cy) / self.fy], axis=1)
+        crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-14)
+        out = cv2.undistortPoints(uv, self.K, self.dist_coeffs, R=None, P=None, criteria=crit)
+        return out.reshape(-1, 2)
+
+    def undistort_pixels(self, pixels: np.ndarray) -> np.ndarray:
+        """Pixels ``(N, 2)`` of the ideal pinhole camera with the same K, for distorted pixels ``(N, 2)``."""
+        xy = self.undistort_points(pixels)
+        return np.stack([self.fx * xy[:, 0] + self.cx, self.fy * xy[:, 1] + self.cy], axis=1)
+
+    def unproject(self, pixels: np.ndarray) -> np.ndarray:
+        """Unit bearing vectors ``(N, 3)`` in the camera frame for pixels ``(N, 2)``."""
+        xy = self.undistort_points(pixels)
+        rays = np.concatenate([xy, np.ones((len(xy), 1))], axis=1)
+        return rays / np.linalg.norm(rays, axis=1, keepdims=True)
+
+    def in_image(self, pixels: np.ndarray, margin: float = 0.0) -> np.ndarray:
+        """Boolean mask ``(N,)``: pixels inside the image with a margin in pixels."""
+        uv = np.asarray(pixels, dtype=float).reshape(-1, 2)
+        return (
+            (uv[:, 0] >= margin)
+            & (uv[:, 1] >= margin)
+            & (uv[:, 0] <= self.width - 1 - margin)
+            & (uv[:, 1] <= self.height - 1 - margin)
+        )
+
+    def scaled(self, factor: float) -> Camera:
+        """The same camera for images resized by ``factor`` (pixel-centre convention)."""
+        return replace(
+            self,
+            width=int(round(self.width * factor)),
+            height=int(round(self.height * factor)),
+            fx=self.fx * factor,
+            fy=self.fy * factor,
+            cx=(self.cx + 0.5) * factor - 0.5,
+            cy=(self.cy + 0.5) * factor - 0.5,
+        )
+
+    # ------------------------------------------------------------------- files
+    def to_dict(self) -> dict[str, Any]:
+        """The YAML mapping of this camera."""
+        d: dict[str, Any] = {
+            "model": self.model,
+            "width": self.width,
+            "height": self.height,
+            "fx": float(self.fx),
+            "fy": float(self.fy),
+            "cx": float(self.cx),
+            "cy": float(self.cy),
+            "distortion": [float(c) for c in self.distortion],
+        }
+        if self.fps is not None:
+            d["fps"] = float(self.fps)
+        if self.depth_scale is not None:
+            d["depth_scale"] = float(self.depth_scale)
+        if self.cam1_from_cam0 is not None:
+            d["cam1_from_cam0"] = [float(v) for v in self.cam1_from_cam0]
+        d.update(self.extra)
+        return d
+
+    def save(self, path: str | Path) -> None:
+        """Write the camera YAML file."""
+        Path(path).write_text(yaml.safe_dump(self.to_dict(), sort_keys=False))
+
+    @staticmethod
+    def from_dict(data: dict[str, Any], source: str | Path = "<camera>") -> Camera:
+        """A camera from a YAML mapping; a missing or bad key raises :class:`InputError` naming ``source``."""
+        if not isinstance(data, dict):
+            raise InputError("camera file is not a YAML mapping", path=source)
+        missing = [k for k in _REQUIRED if k not in data]
+        if missing:
+            raise InputError(f"camera file is missing key(s): {', '.join(missing)}", path=source)
+        known = {"model", "distortion", "fps", "depth_scale", "cam1_from_cam0", *_REQUIRED}
+        try:
+            dist = data.get("distortion") or []
+            if not isinstance(dist, list | tuple):
+                raise TypeError("distortion must be a list")
+            c1c0 = data.get("cam1_from_cam0")
+            if c1c0 is not None:
+                c1c0 = tuple(float(v) for v in np.asarray(c1c0, dtype=float).reshape(-1))
+                if len(c1c0) != 16:
+                    raise ValueError("cam1_from_cam0 must have 16 numbers (row-major 4x4)")
+            cam = Camera(
+                width=int(data["width"]),
+                height=int(data["height"]),
+                fx=float(data["fx"]),
+                fy=float(data["fy"]),
+                cx=float(data["cx"]),
+                cy=float(data["cy"]),
+                distortion=tuple(float(c) for c in dist),
+                model=str(data.get("model", "pinhole")),
+                fps=None if data.get("fps") is None else float(data["fps"]),
+                depth_scale=None if data.get("depth_scale") is None else float(data["depth_scale"]),
+                cam1_from_cam0=c1c0,
+                extra={k: v for k, v in data.items() if k not in known},
+            )
+        except (TypeError, ValueError) as exc:
+            raise InputError(f"bad camera file: {exc}", path=source) from None
+        return cam
+
+    @staticmethod
+    def load(path: str | Path) -> Camera:
+        """Read a camera YAML file; errors name the file and the problem."""
+        p = Path(path)
+        if not p.is_file():
+            raise InputError("camera file not found", path=p)
+        try:
+            data = yaml.safe_load(p.read_text())
+        except yaml.YAMLError as exc:
+            raise InputError(f"not valid YAML ({str(exc).splitlines()[0]})", path=p) from None
+        return Camera.from_dict(data, source=p)
