@@ -131,3 +131,36 @@ def transform_points(a_from_b: FloatArray, points_b: FloatArray) -> FloatArray:
     """Apply a ``(4, 4)`` pose (rigid or similarity) to points ``(N, 3)`` in frame b; returns ``(N, 3)`` in a."""
     a_from_b = np.asarray(a_from_b, dtype=float)
     return np.asarray(points_b, dtype=float) @ a_from_b[:3, :3].T + a_from_b[:3, 3]
+
+def quat_slerp_xyzw(q0: FloatArray, q1: FloatArray, alpha: FloatArray) -> FloatArray:
+    """Spherical linear interpolation of unit quaternions ``(..., 4)`` (x y z w) at fractions ``alpha (...)``.
+
+    ``alpha = 0`` gives ``q0``, ``alpha = 1`` gives ``q1`` (up to sign); the shorter arc is taken. Returns
+    normalized ``(..., 4)`` quaternions in x y z w order.
+    """
+    q0 = np.asarray(q0, dtype=float)
+    q1 = np.asarray(q1, dtype=float)
+    q0 = q0 / np.linalg.norm(q0, axis=-1, keepdims=True)
+    q1 = q1 / np.linalg.norm(q1, axis=-1, keepdims=True)
+    alpha = np.asarray(alpha, dtype=float)[..., None]
+    dot = np.sum(q0 * q1, axis=-1, keepdims=True)
+    q1 = np.where(dot < 0.0, -q1, q1)
+    dot = np.abs(dot)
+    theta = np.arccos(np.clip(dot, -1.0, 1.0))
+    sin_theta = np.sin(theta)
+    small = sin_theta < 1e-9
+    safe = np.where(small, 1.0, sin_theta)
+    w0 = np.where(small, 1.0 - alpha, np.sin((1.0 - alpha) * theta) / safe)
+    w1 = np.where(small, alpha, np.sin(alpha * theta) / safe)
+    out = w0 * q0 + w1 * q1
+    return out / np.linalg.norm(out, axis=-1, keepdims=True)
+
+
+def interpolate_poses(pose0: FloatArray, pose1: FloatArray, alpha: FloatArray) -> FloatArray:
+    """Interpolate rigid poses ``(..., 4, 4)`` at fractions ``alpha (...)``: linear translation, slerp rotation."""
+    pose0 = np.asarray(pose0, dtype=float)
+    pose1 = np.asarray(pose1, dtype=float)
+    a = np.asarray(alpha, dtype=float)
+    q = quat_slerp_xyzw(matrix_to_quat_xyzw(pose0[..., :3, :3]), matrix_to_quat_xyzw(pose1[..., :3, :3]), a)
+    t = (1.0 - a)[..., None] * pose0[..., :3, 3] + a[..., None] * pose1[..., :3, 3]
+    return make_pose(quat_xyzw_to_matrix(q), t)

@@ -66,7 +66,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--kitti",
         action=argparse.BooleanOptionalAction,
         default=None,
-        help="KITTI odometry metric over 100..800 m segments (default: when the ground truth is a KITTI file)",
+        help="KITTI odometry metric over 100..800 m segments (default: when the ground truth is KITTI)",
     )
     parser.add_argument(
         "--frames", type=int, metavar="N", help="frames of the sequence, for the tracked fraction"

@@ -32,7 +32,8 @@ class EvalOptions:
     Attributes:
         align: ``sim3`` (monocular: scale unknown), ``se3`` or ``none``.
         max_dt: largest timestamp difference of an associated pair, seconds.
-        interpolate: interpolate the ground truth at the estimated timestamps instead of taking the nearest pose.
+        interpolate: interpolate the ground truth at the estimated timestamps instead of taking the nearest
+            pose.
         one_to_one: a ground-truth pose serves at most one estimated pose.
         align_first: estimate the alignment from the first N associated poses only (``None``: all).
         rpe_delta: distance of RPE pose pairs, in ``rpe_unit``.
@@ -133,16 +134,17 @@ class Evaluation:
         lines = [
             f"matched {asc.matched} of {asc.estimate_poses} estimated poses "
             f"({asc.unmatched_estimate} without ground truth; ground truth has {asc.reference_poses})",
-            f"alignment {self.alignment.method} from {self.alignment.pairs} pairs, scale {self.alignment.scale:.6f}",
+            f"alignment {self.alignment.method} from {self.alignment.pairs} pairs, "
+            f"scale {self.alignment.scale:.6f}",
             f"ATE  rmse {a.rmse:.6f} m  mean {a.mean:.6f}  median {a.median:.6f}  std {a.std:.6f}  "
             f"max {a.max:.6f}",
-            f"RPE  ({r.delta:g} {r.unit}, {r.translation.count} pairs)  trans rmse {r.translation.rmse:.6f} m  "
-            f"rot rmse {r.rotation.rmse:.6f} deg",
+            f"RPE  ({r.delta:g} {r.unit}, {r.translation.count} pairs)  "
+            f"trans rmse {r.translation.rmse:.6f} m  rot rmse {r.rotation.rmse:.6f} deg",
         ]
         if self.kitti is not None:
             lines.append(
-                f"KITTI  t_err {self.kitti.translation_pct:.4f} %  r_err {self.kitti.rotation_deg_per_100m:.4f} "
-                f"deg/100m  ({self.kitti.segments} segments)"
+                f"KITTI  t_err {self.kitti.translation_pct:.4f} %  "
+                f"r_err {self.kitti.rotation_deg_per_100m:.4f} deg/100m  ({self.kitti.segments} segments)"
             )
         if self.tracked_fraction is not None:
             lines.append(f"tracked {100.0 * self.tracked_fraction:.1f} % of {self.options.frames} frames")

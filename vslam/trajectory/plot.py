@@ -1,7 +1,7 @@
-"""A PNG of an evaluation: the aligned estimate over the ground truth seen from above, and the error over time.
+"""A PNG of an evaluation: the aligned estimate over the ground truth seen from above, and the error in time.
 
-matplotlib is imported only here, inside :func:`plot_evaluation`, and only its object-oriented API with the Agg
-canvas is used (no pyplot, so no global backend state is touched).
+matplotlib is imported only here, inside :func:`plot_evaluation`, and only its object-oriented API with the
+Agg canvas is used (no pyplot, so no global backend state is touched).
 """
 
 from __future__ import annotations
