@@ -1,0 +1,138 @@
+"""KITTI odometry sequences: ``sequences/XX/{image_0/, times.txt, calib.txt}``, ground truth ``poses/XX.txt``.
+
+Only the left gray camera (``image_0``, cam0) is read. ``calib.txt`` lines are ``P0: 12 numbers`` (3x4
+row-major projection matrices of the rectified cameras): ``P0`` gives fx, fy, cx, cy (no distortion), ``P1``
+the stereo extrinsics ``cam1_from_cam0`` (translation ``inverse(K1) @ P1[:, 3]``, no rotation). The image size
+is that of the first image. The ground truth ``../../poses/XX.txt`` (relative to ``sequences/XX``) holds
+``world_from_cam0`` poses, one per line of ``times.txt``.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+
+from vslam.camera import Camera
+from vslam.errors import InputError
+from vslam.sources.base import (
+    FileSequence,
+    FrameRef,
+    SequenceInfo,
+    check_increasing,
+    check_size,
+    data_lines,
+    first_readable,
+    natural_key,
+)
+
+log = logging.getLogger(__name__)
+
+#: nominal KITTI frame rate (the real one is about 9.65 Hz; ``times.txt`` gives the actual times)
+KITTI_FPS = 10.0
+
+
+def is_kitti(path: Path) -> bool:
+    """Whether ``path`` looks like a KITTI odometry sequence folder (``image_0/``)."""
+    return (path / "image_0").is_dir()
+
+
+def read_calib(path: Path) -> dict[str, np.ndarray]:
+    """``calib.txt``: each ``NAME: 12 numbers`` line as a ``(3, 4)`` matrix."""
+    out: dict[str, np.ndarray] = {}
+    for number, line in data_lines(path, "calibration"):
+        name, sep, rest = line.partition(":")
+        if not sep:
+            raise InputError("expected 'P0: 12 numbers'", path=path, line=number)
+        try:
+            values = np.array([float(v) for v in rest.split()])
+        except ValueError:
+            raise InputError(f"not numbers after '{name}:'", path=path, line=number) from None
+        if values.size != 12:
+            raise InputError(
+                f"'{name}' has {values.size} numbers, expected 12 (3x4 row-major)", path=path, line=number
+            )
+        out[name.strip()] = values.reshape(3, 4)
+    return out
+
+
+def kitti_camera(calib: Path, width: int, height: int) -> Camera:
+    """The cam0 camera of a ``calib.txt`` for images of ``width x height``."""
+    mats = read_calib(calib)
+    if "P0" not in mats:
+        raise InputError("no 'P0:' line (the left gray camera's projection matrix)", path=calib)
+    p0 = mats["P0"]
+    k0 = p0[:, :3]
+    if k0[0, 0] <= 0 or k0[1, 1] <= 0:
+        raise InputError("P0 has a non-positive focal length", path=calib)
+    cam1_from_cam0 = None
+    if "P1" in mats:
+        p1 = mats["P1"]
+        pose = np.eye(4)
+        pose[:3, 3] = np.linalg.solve(p1[:, :3], p1[:, 3]) - np.linalg.solve(k0, p0[:, 3])
+        cam1_from_cam0 = tuple(float(v) for v in pose.ravel())
+    return Camera(
+        width=width,
+        height=height,
+        fx=float(k0[0, 0]),
+        fy=float(k0[1, 1]),
+        cx=float(k0[0, 2]),
+        cy=float(k0[1, 2]),
+        fps=KITTI_FPS,
+        cam1_from_cam0=cam1_from_cam0,
+    )
+
+
+def read_times(path: Path) -> tuple[np.ndarray, list[int]]:
+    """``times.txt``: ``(N,)`` seconds and the line numbers; must increase."""
+    stamps: list[float] = []
+    numbers: list[int] = []
+    for number, line in data_lines(path, "timestamps"):
+        try:
+            stamps.append(float(line.split()[0]))
+        except ValueError:
+            raise InputError(f"not a time in seconds: '{line}'", path=path, line=number) from None
+        numbers.append(number)
+    check_increasing(stamps, path, numbers)
+    return np.asarray(stamps), numbers
+
+
+def open_kitti(
+    path: Path, camera: Camera | None, fps: float | None, max_frames: int | None, with_depth: bool = False
+) -> FileSequence:
+    """A KITTI odometry sequence folder ``sequences/XX``: cam0 images, calib.txt camera, ground truth."""
+    for required in ("times.txt", "calib.txt"):
+        if not (path / required).is_file():
+            raise InputError(f"KITTI sequence folder without {required} (image_0/ is there)", path=path)
+    if fps is not None:
+        log.warning("%s: ignoring fps=%g, KITTI has its own timestamps (times.txt)", path, fps)
+    images = sorted(
+        (p for p in (path / "image_0").iterdir() if p.suffix.lower() == ".png"),
+        key=lambda p: natural_key(p.name),
+    )
+    if not images:
+        raise InputError("no PNG images in image_0/", path=path / "image_0")
+    stamps, _ = read_times(path / "times.txt")
+    if len(stamps) != len(images):
+        raise InputError(
+            f"has {len(stamps)} times but image_0/ has {len(images)} images", path=path / "times.txt"
+        )
+    if max_frames is not None:
+        stamps, images = stamps[:max_frames], images[:max_frames]
+    refs = [FrameRef(k, float(t), f) for k, (t, f) in enumerate(zip(stamps, images, strict=True))]
+    first = first_readable(refs, path / "image_0")
+    if camera is None:
+        camera = kitti_camera(path / "calib.txt", first.shape[1], first.shape[0])
+    check_size(camera, first.shape[1], first.shape[0], refs[0].path)
+    groundtruth = None
+    poses = path.parent.parent / "poses" / f"{path.name}.txt"
+    if poses.is_file():
+        from vslam.trajectory.io import read_trajectory
+
+        groundtruth = read_trajectory(poses, fmt="kitti", times=path / "times.txt")
+    else:
+        log.info("%s: no ground truth (%s not found)", path, poses)
+    name = f"kitti_{path.name}" if path.parent.name == "sequences" else path.name
+    info = SequenceInfo(name, "kitti", path, camera, len(refs), False, groundtruth)
+    return FileSequence(info, refs, with_depth)
