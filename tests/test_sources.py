@@ -198,6 +198,8 @@ def test_kitti_sequence() -> None:
     np.testing.assert_allclose(gt.timestamps, seq.timestamps)
     np.testing.assert_allclose(gt.poses[0], np.eye(4), atol=1e-9)
     assert gt.poses[1][2, 3] == pytest.approx(9.154274e-02)  # the car drives along +z of cam0
+    with pytest.raises(InputError, match="KITTI odometry root: pass one sequence folder"):
+        open_sequence(KITTI.parent.parent)
     frames = list(open_sequence(KITTI, max_frames=3))
     assert [f.index for f in frames] == [0, 1, 2]
     assert frames[2].image.shape == (370, 1226) and Path(frames[2].path).name == "000002.png"

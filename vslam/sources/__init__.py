@@ -74,6 +74,9 @@ def detect_layout(path: str | Path) -> Layout:
         return "euroc"
     if is_kitti(p):
         return "kitti"
+    sequences = p / "sequences"
+    if sequences.is_dir() and any(is_kitti(q) for q in sequences.iterdir() if q.is_dir()):
+        raise InputError("is a KITTI odometry root: pass one sequence folder, e.g. sequences/00", path=p)
     return "images"
 
 
