@@ -75,7 +75,8 @@ def detect_chessboard(gray: np.ndarray, spec: BoardSpec, subpix_window: int = 0)
         win = subpix_window or _subpix_window(corners.reshape(-1, 2), grid)
         corners = cv2.cornerSubPix(gray, corners.astype(np.float32), (win, win), (-1, -1), _SUBPIX_CRITERIA)
         return corners.reshape(-1, 2).astype(np.float64)
-    ok, corners = cv2.findChessboardCornersSB(gray, grid, flags=cv2.CALIB_CB_NORMALIZE_IMAGE)
+    sb_flags = cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY
+    ok, corners = cv2.findChessboardCornersSB(gray, grid, flags=sb_flags)
     if ok:
         return corners.reshape(-1, 2).astype(np.float64)
     return None
