@@ -7,6 +7,7 @@ cannot be decoded (corrupt, truncated, missing) is skipped with a ``logging.warn
 
 from __future__ import annotations
 
+import abc
 import logging
 import re
 from collections.abc import Iterator
@@ -192,19 +193,19 @@ def check_size(camera: Camera, width: int, height: int, source: str | Path) -> N
         )
 
 
-def first_readable(refs: SequenceABC[FrameRef], source: Path) -> np.ndarray:
-    """The first image of ``refs`` that decodes (for size checks at open time); InputError if none does."""
+def first_readable(refs: SequenceABC[FrameRef], source: Path) -> tuple[FrameRef, np.ndarray]:
+    """The first frame of ``refs`` that decodes, and its image (size checks at open); InputError if none."""
     for ref in refs:
         image, _ = decode_gray(ref.path)
         if image is not None:
-            return image
+            return ref, image
     raise InputError(f"none of the {len(refs)} images can be read (all corrupt or missing)", path=source)
 
 
 # ------------------------------------------------------------------------------------------------ sequences
 
 
-class Sequence:
+class Sequence(abc.ABC):
     """A sequence of gray frames with timestamps, its camera and (when known) its ground truth.
 
     Iterating yields :class:`Frame` objects in time order; images are read lazily. ``skipped`` counts the
@@ -246,9 +247,9 @@ class Sequence:
     def __iter__(self) -> Iterator[Frame]:
         return self.frames(self.with_depth)
 
+    @abc.abstractmethod
     def frames(self, with_depth: bool = False) -> Iterator[Frame]:
         """Yield the frames; ``with_depth`` also loads the associated depth images (TUM)."""
-        raise NotImplementedError
 
     def __repr__(self) -> str:
         i = self.info

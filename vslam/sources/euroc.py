@@ -170,8 +170,8 @@ def open_euroc(
     own, body_from_cam = euroc_camera(mav0)
     camera = camera or own
     refs = [FrameRef(k, float(t), f) for k, (t, f) in enumerate(zip(stamps, files, strict=True))]
-    first = first_readable(refs, mav0)
-    check_size(camera, first.shape[1], first.shape[0], refs[0].path)
+    first_ref, first = first_readable(refs, mav0)
+    check_size(camera, first.shape[1], first.shape[0], first_ref.path)
     name = mav0.parent.name or "mav0"
     info = SequenceInfo(name, "euroc", mav0, camera, len(refs), False, euroc_groundtruth(mav0, body_from_cam))
     return FileSequence(info, refs, with_depth)

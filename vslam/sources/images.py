@@ -69,8 +69,8 @@ def open_image_folder(
     if max_frames is not None:
         files = files[:max_frames]
     refs = [FrameRef(k, k / rate, f) for k, f in enumerate(files)]
-    first = first_readable(refs, path)
-    check_size(camera, first.shape[1], first.shape[0], next(r.path for r in refs))
+    first_ref, first = first_readable(refs, path)
+    check_size(camera, first.shape[1], first.shape[0], first_ref.path)
     info = SequenceInfo(path.name, "images", path, camera, len(refs), False, None)
     log.info("image folder %s: %d images at %g fps", path, len(refs), rate)
     return FileSequence(info, refs, with_depth)

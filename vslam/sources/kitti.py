@@ -121,10 +121,10 @@ def open_kitti(
     if max_frames is not None:
         stamps, images = stamps[:max_frames], images[:max_frames]
     refs = [FrameRef(k, float(t), f) for k, (t, f) in enumerate(zip(stamps, images, strict=True))]
-    first = first_readable(refs, path / "image_0")
+    first_ref, first = first_readable(refs, path / "image_0")
     if camera is None:
         camera = kitti_camera(path / "calib.txt", first.shape[1], first.shape[0])
-    check_size(camera, first.shape[1], first.shape[0], refs[0].path)
+    check_size(camera, first.shape[1], first.shape[0], first_ref.path)
     groundtruth = None
     poses = path.parent.parent / "poses" / f"{path.name}.txt"
     if poses.is_file():

@@ -146,8 +146,8 @@ def open_tum(
         FrameRef(k, float(t), f, d)
         for k, (t, f, d) in enumerate(zip(stamps, files, depth_files, strict=True))
     ]
-    first = first_readable(refs, path)
-    check_size(camera, first.shape[1], first.shape[0], refs[0].path)
+    first_ref, first = first_readable(refs, path)
+    check_size(camera, first.shape[1], first.shape[0], first_ref.path)
     groundtruth = None
     gt_file = path / "groundtruth.txt"
     if gt_file.is_file():
