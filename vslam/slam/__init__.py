@@ -1,0 +1,1 @@
+"""The monocular SLAM pipeline: features, initialization, tracking, local mapping, bundle adjustment."""

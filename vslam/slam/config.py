@@ -1,0 +1,68 @@
+"""Settings of the SLAM pipeline as one frozen dataclass; nothing is read from the environment."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class SlamConfig:
+    """All tunable settings of a run. Defaults suit 640x480 at 30 Hz; :func:`for_image` scales the feature count."""
+
+    n_features: int = 1000
+    """ORB features kept per frame, spread over the image."""
+    scale_factor: float = 1.2
+    """Scale between pyramid levels."""
+    n_levels: int = 8
+    """Pyramid levels."""
+    fast_threshold: int = 20
+    """FAST threshold of the first detection pass."""
+    fast_threshold_min: int = 7
+    """Lower FAST threshold used to fill cells where the first pass found too little texture."""
+    grid_cell_px: int = 40
+    """Cell size of the grid that spreads features over the image, pixels."""
+    init_min_matches: int = 100
+    """Fewest matches between the two initialization frames."""
+    init_min_triangulated: int = 80
+    """Fewest well-triangulated points for an accepted initialization."""
+    init_min_parallax_deg: float = 1.0
+    """Smallest median parallax of the initial triangulation, degrees."""
+    init_max_frames_apart: int = 30
+    """A new reference frame is taken when initialization has failed this many frames against the old one."""
+    search_radius_px: float = 15.0
+    """Search radius of the constant-velocity projection search at level 0, pixels."""
+    local_map_radius_px: float = 4.0
+    """Search radius of the local-map projection search at level 0, pixels (scaled by the level)."""
+    match_threshold_high: int = 100
+    """Largest Hamming distance of an accepted match."""
+    match_threshold_low: int = 50
+    """Hamming distance for strict searches (triangulation, initialization)."""
+    ratio: float = 0.9
+    """Best-to-second-best Hamming ratio for projection searches."""
+    min_tracked: int = 30
+    """Fewest pose inliers for the frame to count as tracked."""
+    covisible_keyframes: int = 10
+    """Neighbour keyframes used for local mapping triangulation and fusion."""
+    local_keyframes: int = 20
+    """Keyframes of the local map used by tracking."""
+    keyframe_max_interval: int = 30
+    """A keyframe is inserted at the latest after this many frames (about one second at 30 Hz)."""
+    keyframe_min_interval: int = 0
+    """Frames after a keyframe before the next one may be inserted while mapping is idle (0: a tenth of a
+    second of frames)."""
+    keyframe_tracked_ratio: float = 0.9
+    """A keyframe is due when the frame tracks fewer than this fraction of the reference keyframe's points."""
+    ba_iterations: int = 10
+    """Levenberg-Marquardt iterations of local bundle adjustment (after the outlier pass)."""
+    final_ba_iterations: int = 20
+    """Iterations of the global bundle adjustment at the end of a run (0 disables it)."""
+    seed: int = 0
+    """Seed of every random choice (RANSAC); the same seed and input give the same result in synchronous mode."""
+
+    @staticmethod
+    def for_image(width: int, height: int, **overrides: object) -> SlamConfig:
+        """Defaults for an image size: 1000 features up to about 0.4 MP, 2000 above (KITTI)."""
+        n = 2000 if width * height > 400_000 else 1000
+        values: dict[str, object] = {"n_features": n}
+        values.update(overrides)
+        return SlamConfig(**values)  # type: ignore[arg-type]

@@ -1,0 +1,149 @@
+"""Multi-view geometry on numpy arrays: projection, triangulation and pose-only optimization.
+
+Poses are 4x4 ``cam_from_world``; pixels are ideal (undistorted) pinhole pixels of the intrinsic matrix ``K``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from vslam.transforms import so3_exp
+
+CHI2_2DOF = 5.991
+"""95 % quantile of the chi-square distribution with 2 degrees of freedom (reprojection outlier test)."""
+
+
+def project(K: np.ndarray, cam_from_world: np.ndarray, points_w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # noqa: N803
+    """Pixels ``(N, 2)`` and depths ``(N,)`` of world points ``(N, 3)`` seen by a camera."""
+    pc = points_w @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
+    z = pc[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = K[0, 0] * pc[:, 0] / z + K[0, 2]
+        v = K[1, 1] * pc[:, 1] / z + K[1, 2]
+    return np.stack([u, v], axis=1), z
+
+
+def triangulate(
+    K: np.ndarray,  # noqa: N803
+    cam1_from_world: np.ndarray,
+    cam2_from_world: np.ndarray,
+    uv1: np.ndarray,
+    uv2: np.ndarray,
+) -> np.ndarray:
+    """Linear (DLT) triangulation of pixel pairs ``(N, 2)``; returns world points ``(N, 3)``."""
+    kinv = np.linalg.inv(K)
+    x1 = np.c_[uv1, np.ones(len(uv1))] @ kinv.T
+    x2 = np.c_[uv2, np.ones(len(uv2))] @ kinv.T
+    p1 = cam1_from_world[:3]
+    p2 = cam2_from_world[:3]
+    a = np.stack(
+        [
+            x1[:, 0:1] * p1[2] - p1[0],
+            x1[:, 1:2] * p1[2] - p1[1],
+            x2[:, 0:1] * p2[2] - p2[0],
+            x2[:, 1:2] * p2[2] - p2[1],
+        ],
+        axis=1,
+    )
+    _, _, vt = np.linalg.svd(a)
+    h = vt[:, -1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return h[:, :3] / h[:, 3:4]
+
+
+def parallax_cos(center1: np.ndarray, center2: np.ndarray, points_w: np.ndarray) -> np.ndarray:
+    """Cosine ``(N,)`` of the angle at each point between the rays to two camera centres ``(3,)``."""
+    r1 = points_w - center1
+    r2 = points_w - center2
+    n = np.linalg.norm(r1, axis=1) * np.linalg.norm(r2, axis=1)
+    return (r1 * r2).sum(1) / np.maximum(n, 1e-12)
+
+
+def camera_center(cam_from_world: np.ndarray) -> np.ndarray:
+    """Camera centre ``(3,)`` in the world frame."""
+    return -cam_from_world[:3, :3].T @ cam_from_world[:3, 3]
+
+
+@dataclass(frozen=True)
+class PoseEstimate:
+    """Result of pose-only optimization."""
+
+    cam_from_world: np.ndarray
+    """``(4, 4)`` the optimized pose."""
+    inliers: np.ndarray
+    """``(N,)`` bool, observations that passed the chi-square test in the last round."""
+
+    @property
+    def n_inliers(self) -> int:
+        """Number of inlier observations."""
+        return int(self.inliers.sum())
+
+
+def optimize_pose(
+    K: np.ndarray,  # noqa: N803
+    cam_from_world: np.ndarray,
+    points_w: np.ndarray,
+    uv: np.ndarray,
+    sigma2: np.ndarray,
+    rounds: int = 4,
+    iterations: int = 10,
+) -> PoseEstimate:
+    """Pose-only Gauss-Newton with a Huber kernel and chi-square outlier rejection.
+
+    Observations ``uv`` ``(N, 2)`` of fixed world points ``(N, 3)`` with variances ``sigma2`` ``(N,)`` pixels^2.
+    Each round optimizes on the current inliers, then reclassifies every observation by its chi-square value
+    (2 DOF, 95 %); outliers can come back in a later round. The update is ``T <- exp(delta) T`` with ``delta =
+    (omega, v)`` in the camera frame.
+    """
+    pose = cam_from_world.copy()
+    n = len(points_w)
+    inliers = np.ones(n, dtype=bool)
+    if n < 3:
+        return PoseEstimate(pose, np.zeros(n, dtype=bool))
+    info = 1.0 / sigma2
+    fx, fy = K[0, 0], K[1, 1]
+    delta_huber = np.sqrt(CHI2_2DOF)
+    for rnd in range(rounds):
+        for _ in range(iterations):
+            pc = points_w @ pose[:3, :3].T + pose[:3, 3]
+            x, y, z = pc[:, 0], pc[:, 1], np.maximum(pc[:, 2], 1e-6)
+            iz = 1.0 / z
+            res = uv - np.stack([fx * x * iz + K[0, 2], fy * y * iz + K[1, 2]], axis=1)
+            chi2 = (res**2).sum(1) * info
+            e = np.sqrt(chi2)
+            w = info * np.where(e <= delta_huber, 1.0, delta_huber / np.maximum(e, 1e-12))
+            w = np.where(inliers & (pc[:, 2] > 0), w, 0.0)
+            # d(uv)/d(pc)
+            ju = np.zeros((n, 2, 3))
+            ju[:, 0, 0] = fx * iz
+            ju[:, 0, 2] = -fx * x * iz * iz
+            ju[:, 1, 1] = fy * iz
+            ju[:, 1, 2] = -fy * y * iz * iz
+            # d(pc)/d(delta) = [-[pc]x | I]
+            jp = np.zeros((n, 3, 6))
+            jp[:, 0, 1], jp[:, 0, 2] = pc[:, 2], -pc[:, 1]
+            jp[:, 1, 0], jp[:, 1, 2] = -pc[:, 2], pc[:, 0]
+            jp[:, 2, 0], jp[:, 2, 1] = pc[:, 1], -pc[:, 0]
+            jp[:, 0, 3] = jp[:, 1, 4] = jp[:, 2, 5] = 1.0
+            j = ju @ jp  # (n, 2, 6)
+            h = np.einsum("nki,n,nkj->ij", j, w, j)
+            g = np.einsum("nki,n,nk->i", j, w, res)
+            try:
+                d = np.linalg.solve(h + 1e-9 * np.eye(6), g)
+            except np.linalg.LinAlgError:
+                break
+            step = np.eye(4)
+            step[:3, :3] = so3_exp(d[:3])
+            step[:3, 3] = d[3:]
+            pose = step @ pose
+            if np.linalg.norm(d) < 1e-8:
+                break
+        pc = points_w @ pose[:3, :3].T + pose[:3, 3]
+        proj = np.stack([fx * pc[:, 0] / pc[:, 2] + K[0, 2], fy * pc[:, 1] / pc[:, 2] + K[1, 2]], axis=1)
+        chi2 = ((uv - proj) ** 2).sum(1) * info
+        inliers = (chi2 < CHI2_2DOF) & (pc[:, 2] > 0)
+        if inliers.sum() < 10 and rnd < rounds - 1:
+            break
+    return PoseEstimate(pose, inliers)

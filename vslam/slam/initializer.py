@@ -1,0 +1,119 @@
+"""Monocular initialization from two frames.
+
+Matches between a reference frame and the current frame feed COLMAP's two-view geometry estimator (through
+pycolmap), which scores essential / fundamental against homography models and picks the planar or general case.
+The relative pose is decomposed, inlier matches are triangulated with cheirality, parallax and reprojection checks,
+and the pair is accepted only when enough points with enough parallax result. The map scale is then set so that the
+median scene depth in the first frame is 1.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+import pycolmap
+
+from vslam.camera import Camera
+from vslam.slam.config import SlamConfig
+from vslam.slam.features import Features, scale_sigma2
+from vslam.slam.geometry import CHI2_2DOF, parallax_cos, project, triangulate
+from vslam.slam.matching import PixelGrid, match_by_radius
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class TwoViewInit:
+    """An accepted initialization."""
+
+    cam2_from_cam1: np.ndarray
+    """``(4, 4)`` pose of the second frame with the first at the origin; median depth 1."""
+    idx1: np.ndarray
+    """``(P,)`` keypoint indices in the first frame of the triangulated points."""
+    idx2: np.ndarray
+    """``(P,)`` keypoint indices in the second frame."""
+    points: np.ndarray
+    """``(P, 3)`` triangulated points in the first camera's frame."""
+    model: str
+    """Name of the two-view model COLMAP chose (e.g. ``CALIBRATED``, ``PLANAR``)."""
+
+
+def _pycolmap_camera(camera: Camera) -> pycolmap.Camera:
+    return pycolmap.Camera(model="PINHOLE", width=camera.width, height=camera.height,
+                           params=[camera.fx, camera.fy, camera.cx, camera.cy])
+
+
+class Initializer:
+    """Tries to initialize the map between a fixed reference frame and later frames."""
+
+    def __init__(self, camera: Camera, config: SlamConfig) -> None:
+        self.camera = camera
+        self.config = config
+        self._cam = _pycolmap_camera(camera)
+        self._options = pycolmap.TwoViewGeometryOptions()
+        self._options.ransac.max_error = 2.0
+        self._options.ransac.random_seed = config.seed
+        self._options.ransac.min_num_trials = 200
+        self._options.ransac.num_threads = 1
+
+    def match(self, f1: Features, f2: Features) -> tuple[np.ndarray, np.ndarray]:
+        """Keypoint matches ``(i1, i2)`` for initialization: a 100-pixel window, same pyramid level +-1."""
+        grid = PixelGrid(f2.undistorted, 100.0)
+        qi, pi, _ = match_by_radius(f1.undistorted, f1.descriptors, 100.0, grid, f2.descriptors,
+                                    self.config.match_threshold_low, 0.9, query_level=f1.octaves,
+                                    point_level=f2.octaves, level_window=1)
+        return qi, pi
+
+    def try_initialize(self, f1: Features, f2: Features) -> TwoViewInit | None:
+        """An initialization from the two frames, or None when they do not support a good one."""
+        cfg = self.config
+        i1, i2 = self.match(f1, f2)
+        if len(i1) < cfg.init_min_matches:
+            log.debug("init: %d matches, too few", len(i1))
+            return None
+        uv1 = f1.undistorted[i1]
+        uv2 = f2.undistorted[i2]
+        matches = np.stack([np.arange(len(i1))] * 2, axis=1).astype(np.uint32)
+        geom = pycolmap.estimate_calibrated_two_view_geometry(self._cam, uv1, self._cam, uv2, matches,
+                                                              self._options)
+        cfg_name = pycolmap.TwoViewGeometryConfiguration(geom.config).name
+        if cfg_name not in ("CALIBRATED", "PLANAR", "PLANAR_OR_PANORAMIC"):
+            log.debug("init: two-view model %s rejected", cfg_name)
+            return None
+        if not pycolmap.estimate_two_view_geometry_pose(self._cam, uv1, self._cam, uv2, geom):
+            return None
+        inl = np.asarray(geom.inlier_matches)[:, 0].astype(int)
+        rel = np.eye(4)
+        rel[:3] = geom.cam2_from_cam1.matrix()
+        if np.linalg.norm(rel[:3, 3]) < 1e-9:
+            return None
+        K = self.camera.K  # noqa: N806
+        pts = triangulate(K, np.eye(4), rel, uv1[inl], uv2[inl])
+        ok = np.isfinite(pts).all(1)
+        pts = np.where(ok[:, None], pts, 0.0)
+        p1, z1 = project(K, np.eye(4), pts)
+        p2, z2 = project(K, rel, pts)
+        s1 = scale_sigma2(cfg, f1.octaves[i1[inl]])
+        s2 = scale_sigma2(cfg, f2.octaves[i2[inl]])
+        e1 = ((p1 - uv1[inl]) ** 2).sum(1) / s1
+        e2 = ((p2 - uv2[inl]) ** 2).sum(1) / s2
+        cos_par = parallax_cos(np.zeros(3), -rel[:3, :3].T @ rel[:3, 3], pts)
+        ok &= (z1 > 0) & (z2 > 0) & (e1 < CHI2_2DOF) & (e2 < CHI2_2DOF) & (cos_par < 0.99998)
+        n_ok = int(ok.sum())
+        if n_ok < cfg.init_min_triangulated:
+            log.debug("init: %d good points of %d inliers, too few", n_ok, len(inl))
+            return None
+        parallax = np.degrees(np.arccos(np.clip(np.sort(cos_par[ok])[::-1], -1, 1)))
+        median_parallax = float(np.median(parallax))
+        if median_parallax < cfg.init_min_parallax_deg:
+            log.debug("init: median parallax %.2f deg, too small", median_parallax)
+            return None
+        pts = pts[ok]
+        scale = 1.0 / float(np.median(pts[:, 2]))
+        rel = rel.copy()
+        rel[:3, 3] *= scale
+        log.info("initialized with %s model: %d points, median parallax %.1f deg", cfg_name, n_ok,
+                 median_parallax)
+        return TwoViewInit(rel, i1[inl][ok], i2[inl][ok], pts * scale, cfg_name)

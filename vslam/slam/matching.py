@@ -1,0 +1,160 @@
+"""Descriptor matching: Hamming distances, radius searches in the image, and one-to-one assignment.
+
+Everything is vectorized over candidate pairs: a grid hash finds, for each query position, the keypoints within a
+radius; Hamming distances are computed for those pairs only; the best pair per query passes a distance threshold
+and a ratio test, and a keypoint claimed by several queries goes to the closest descriptor.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+_POPCOUNT = np.array([bin(i).count("1") for i in range(256)], dtype=np.uint8)
+
+
+def hamming(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise Hamming distances ``(N,)`` between uint8 descriptor arrays ``(N, 32)`` and ``(N, 32)``."""
+    return _POPCOUNT[np.bitwise_xor(a, b)].sum(axis=1, dtype=np.int32)
+
+
+def hamming_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """All Hamming distances ``(N, M)`` between descriptors ``(N, 32)`` and ``(M, 32)``."""
+    if len(a) == 0 or len(b) == 0:
+        return np.zeros((len(a), len(b)), dtype=np.int32)
+    bits_a = np.unpackbits(a, axis=1).astype(np.float32)
+    bits_b = np.unpackbits(b, axis=1).astype(np.float32)
+    # |a xor b| = |a| + |b| - 2 a.b for bit vectors
+    d = bits_a.sum(1)[:, None] + bits_b.sum(1)[None, :] - 2.0 * bits_a @ bits_b.T
+    return np.rint(d).astype(np.int32)
+
+
+class PixelGrid:
+    """A grid hash of 2-D points for fixed-radius neighbour queries."""
+
+    def __init__(self, points: np.ndarray, cell: float) -> None:
+        """Index ``points`` ``(M, 2)`` with square cells of side ``cell`` pixels."""
+        self.points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+        self.cell = float(cell)
+        ij = np.floor(self.points / self.cell).astype(np.int64)
+        self._key = self._hash(ij[:, 0], ij[:, 1])
+        self._order = np.argsort(self._key, kind="stable")
+        self._sorted = self._key[self._order]
+
+    @staticmethod
+    def _hash(i: np.ndarray, j: np.ndarray) -> np.ndarray:
+        return (i + 100_000) * 200_003 + (j + 100_000)
+
+    def pairs_within(self, queries: np.ndarray, radius: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
+        """All ``(query index, point index)`` pairs with distance <= radius (per query ``(N,)`` or scalar).
+
+        The radius must not exceed the cell size times 1 (the search covers the 3x3 neighbouring cells).
+        """
+        q = np.asarray(queries, dtype=np.float64).reshape(-1, 2)
+        r = np.broadcast_to(np.asarray(radius, dtype=np.float64), (len(q),))
+        if len(q) == 0 or len(self.points) == 0:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64)
+        qij = np.floor(q / self.cell).astype(np.int64)
+        qs, ps = [], []
+        for di in (-1, 0, 1):
+            for dj in (-1, 0, 1):
+                key = self._hash(qij[:, 0] + di, qij[:, 1] + dj)
+                lo = np.searchsorted(self._sorted, key, side="left")
+                hi = np.searchsorted(self._sorted, key, side="right")
+                n = hi - lo
+                if not n.any():
+                    continue
+                qi = np.repeat(np.arange(len(q)), n)
+                offs = np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)
+                qs.append(qi)
+                ps.append(self._order[np.repeat(lo, n) + offs])
+        if not qs:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64)
+        qi = np.concatenate(qs)
+        pi = np.concatenate(ps)
+        d2 = ((q[qi] - self.points[pi]) ** 2).sum(1)
+        keep = d2 <= r[qi] ** 2
+        return qi[keep], pi[keep]
+
+
+def best_matches(
+    qi: np.ndarray,
+    pi: np.ndarray,
+    dist: np.ndarray,
+    max_dist: int,
+    ratio: float | None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One-to-one matches from candidate pairs with descriptor distances.
+
+    For each query the best candidate is kept when its distance is <= ``max_dist`` and, with a ratio, when it is
+    below ``ratio`` times the second best distance to a *different* point. A point claimed by several queries goes
+    to the query with the smallest distance. Returns ``(query indices, point indices, distances)``.
+    """
+    if len(qi) == 0:
+        e = np.zeros(0, np.int64)
+        return e, e, np.zeros(0, np.int32)
+    order = np.lexsort((dist, qi))
+    qi, pi, dist = qi[order], pi[order], dist[order]
+    first = np.ones(len(qi), dtype=bool)
+    first[1:] = qi[1:] != qi[:-1]
+    idx_first = np.flatnonzero(first)
+    best_q, best_p, best_d = qi[idx_first], pi[idx_first], dist[idx_first]
+    ok = best_d <= max_dist
+    if ratio is not None:
+        second = np.full(len(idx_first), np.iinfo(np.int32).max, dtype=np.int64)
+        nxt = idx_first + 1
+        has_next = (nxt < len(qi)) & (nxt < np.append(idx_first[1:], len(qi)))
+        second[has_next] = dist[nxt[has_next]]
+        ok &= best_d < ratio * second
+    best_q, best_p, best_d = best_q[ok], best_p[ok], best_d[ok]
+    # resolve conflicts: each point to its closest query
+    order = np.lexsort((best_d, best_p))
+    best_q, best_p, best_d = best_q[order], best_p[order], best_d[order]
+    keep = np.ones(len(best_p), dtype=bool)
+    keep[1:] = best_p[1:] != best_p[:-1]
+    return best_q[keep], best_p[keep], best_d[keep]
+
+
+def match_by_radius(
+    query_uv: np.ndarray,
+    query_desc: np.ndarray,
+    radius: np.ndarray | float,
+    grid: PixelGrid,
+    point_desc: np.ndarray,
+    max_dist: int,
+    ratio: float | None,
+    point_allowed: np.ndarray | None = None,
+    query_level: np.ndarray | None = None,
+    point_level: np.ndarray | None = None,
+    level_window: int | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Match queries (projected landmarks) to image keypoints within a pixel radius.
+
+    ``point_allowed`` ``(M,)`` masks keypoints that may be matched; with levels and a window, a keypoint's pyramid
+    level must be within ``level_window`` of the query's predicted level. Returns ``(query idx, point idx, dist)``.
+    """
+    qi, pi = grid.pairs_within(query_uv, radius)
+    if point_allowed is not None and len(pi):
+        keep = point_allowed[pi]
+        qi, pi = qi[keep], pi[keep]
+    if level_window is not None and query_level is not None and point_level is not None and len(pi):
+        keep = np.abs(point_level[pi] - query_level[qi]) <= level_window
+        qi, pi = qi[keep], pi[keep]
+    dist = hamming(query_desc[qi], point_desc[pi])
+    return best_matches(qi, pi, dist, max_dist, ratio)
+
+
+def match_brute_force(
+    desc_a: np.ndarray, desc_b: np.ndarray, max_dist: int, ratio: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mutual one-to-one matches of all descriptors ``a`` against ``b`` with a ratio test."""
+    d = hamming_matrix(desc_a, desc_b)
+    if d.size == 0 or d.shape[1] < 2:
+        e = np.zeros(0, np.int64)
+        return e, e, np.zeros(0, np.int32)
+    part = np.partition(d, 1, axis=1)
+    best_b = d.argmin(axis=1)
+    best = part[:, 0]
+    ok = (best <= max_dist) & (best < ratio * part[:, 1])
+    best_a_for_b = d.argmin(axis=0)
+    ia = np.flatnonzero(ok & (best_a_for_b[best_b] == np.arange(len(desc_a))))
+    return ia, best_b[ia], best[ia]

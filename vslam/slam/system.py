@@ -1,0 +1,365 @@
+"""The SLAM system: owns the map, tracks frames, inserts keyframes and runs local mapping.
+
+Local bundle adjustment is a pure function of a frozen :class:`~vslam.slam.bundle.BundleProblem`; in asynchronous
+mode it runs in a worker process (gtsam holds the GIL, so a thread would stall tracking) and its result is applied
+at the start of a later frame. In synchronous mode it runs in line, which makes a run deterministic for a seed.
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+import multiprocessing
+import time
+from concurrent.futures import Future, ProcessPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+
+from vslam.camera import Camera
+from vslam.slam import bundle
+from vslam.slam.config import SlamConfig
+from vslam.slam.features import Features, OrbExtractor
+from vslam.slam.initializer import Initializer
+from vslam.slam.local_mapping import LocalMapper, apply_bundle_result
+from vslam.slam.map import Map
+from vslam.slam.matching import PixelGrid
+from vslam.slam.tracking import FrameTracker, TrackResult
+from vslam.transforms import invert_pose
+
+log = logging.getLogger(__name__)
+
+
+class TrackingState(enum.Enum):
+    """State of the tracker after a frame."""
+
+    NOT_INITIALIZED = "NOT_INITIALIZED"
+    OK = "OK"
+    LOST = "LOST"
+
+
+@dataclass(frozen=True)
+class FrameResult:
+    """What :meth:`Slam.track` returns for one frame."""
+
+    index: int
+    """Index of the frame in the order it was given."""
+    timestamp: float
+    """Time of the frame, seconds."""
+    state: TrackingState
+    """Tracking state after this frame."""
+    cam_from_world: np.ndarray | None
+    """``(4, 4)`` pose estimated online (None unless tracked); the final trajectory is refined later."""
+    n_inliers: int
+    """Landmark matches that passed pose optimization."""
+    keyframe: bool
+    """Whether a keyframe was made from this frame."""
+    track_ms: float
+    """Time of feature extraction and tracking, milliseconds."""
+    mapping_ms: float
+    """Time of local-mapping work done in line for this frame (keyframe insertion, triangulation, fusion)."""
+
+
+@dataclass
+class _Record:
+    index: int
+    timestamp: float
+    ref_kf: int
+    cam_from_ref: np.ndarray
+
+
+@dataclass
+class _LastFrame:
+    features: Features
+    cam_from_world: np.ndarray
+    point_ids: np.ndarray
+    ref_kf: int
+
+
+class Slam:
+    """Monocular visual SLAM. Feed frames in time order with :meth:`track`; call :meth:`finish` at the end."""
+
+    def __init__(self, camera: Camera, config: SlamConfig | None = None, asynchronous: bool = False) -> None:
+        self.camera = camera
+        self.config = config or SlamConfig.for_image(camera.width, camera.height)
+        self.map = Map(self.config.scale_factor, self.config.n_levels)
+        self.extractor = OrbExtractor(camera, self.config)
+        self.initializer = Initializer(camera, self.config)
+        self.tracker = FrameTracker(camera, self.config)
+        self.mapper = LocalMapper(camera, self.config)
+        self.state = TrackingState.NOT_INITIALIZED
+        self.initialized_at_frame: int | None = None
+        self.lost_events = 0
+        self._records: list[_Record] = []
+        self._n_frames = 0
+        self._init_ref: tuple[int, float, Features] | None = None
+        self._last: _LastFrame | None = None
+        self._velocity: np.ndarray | None = None
+        self._last_kf_frame = 0
+        self._executor: ProcessPoolExecutor | None = None
+        if asynchronous:
+            self._executor = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"))
+        self._pending: tuple[bundle.BundleProblem, Future[bundle.BundleResult]] | None = None
+        self._ba_due = False
+        self._finished = False
+
+    # ------------------------------------------------------------------ API
+    @property
+    def n_frames(self) -> int:
+        """Frames given so far."""
+        return self._n_frames
+
+    def track(self, image: np.ndarray, timestamp: float) -> FrameResult:
+        """Track one ``(H, W)`` uint8 gray image taken at ``timestamp`` seconds."""
+        index = self._n_frames
+        self._n_frames += 1
+        self._collect_bundle(wait=False)
+        t0 = time.perf_counter()
+        features = self.extractor(image)
+        keyframe = False
+        inliers = 0
+        pose: np.ndarray | None = None
+        mapping_ms = 0.0
+        if self.state == TrackingState.NOT_INITIALIZED:
+            ok = self._initialize(index, timestamp, features)
+            track_ms = (time.perf_counter() - t0) * 1000
+            if ok:
+                keyframe = True
+                assert self._last is not None
+                pose = self._last.cam_from_world
+                inliers = int((self._last.point_ids >= 0).sum())
+        else:
+            result = self._track_frame(features)
+            track_ms = (time.perf_counter() - t0) * 1000
+            if result is not None:
+                pose, inliers = result.cam_from_world, result.n_inliers
+                t1 = time.perf_counter()
+                keyframe = self._after_tracking(index, timestamp, features, result)
+                mapping_ms = (time.perf_counter() - t1) * 1000
+        return FrameResult(index, timestamp, self.state, None if pose is None else pose.copy(), inliers, keyframe,
+                           track_ms, mapping_ms)
+
+    def finish(self, final_ba: bool = True) -> None:
+        """Wait for background work, then refine all keyframes and landmarks with a global bundle adjustment."""
+        if self._finished:
+            return
+        self._collect_bundle(wait=True)
+        if self._executor is not None:
+            self._executor.shutdown(wait=True)
+            self._executor = None
+        if final_ba and self.config.final_ba_iterations > 0 and len(self.map.keyframes) >= 2:
+            kf_ids = sorted(self.map.keyframes)
+            problem = self.mapper.build_problem(self.map, kf_ids[1:], kf_ids[:1], self.map.live_ids(),
+                                                self.config.final_ba_iterations)
+            apply_bundle_result(self.map, problem, bundle.solve(problem))
+        self._finished = True
+
+    def close(self) -> None:
+        """Stop the worker process without a final bundle adjustment."""
+        if self._executor is not None:
+            self._executor.shutdown(wait=False, cancel_futures=True)
+            self._executor = None
+
+    def trajectory(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Every tracked frame: ``(frame indices (T,), timestamps (T,), cam_from_world (T, 4, 4))``.
+
+        Each frame's pose is stored relative to its reference keyframe, so the returned poses include all
+        keyframe refinements made since the frame was tracked.
+        """
+        idx, ts, poses = [], [], []
+        for r in self._records:
+            kf = self.map.keyframes.get(r.ref_kf)
+            if kf is None:
+                continue
+            idx.append(r.index)
+            ts.append(r.timestamp)
+            poses.append(r.cam_from_ref @ kf.cam_from_world)
+        if not poses:
+            return np.zeros(0, int), np.zeros(0), np.zeros((0, 4, 4))
+        return np.array(idx), np.array(ts), np.stack(poses)
+
+    def keyframe_poses(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(timestamps (K,), cam_from_world (K, 4, 4))`` of the keyframes in time order."""
+        kfs = [self.map.keyframes[k] for k in sorted(self.map.keyframes)]
+        if not kfs:
+            return np.zeros(0), np.zeros((0, 4, 4))
+        return np.array([k.timestamp for k in kfs]), np.stack([k.cam_from_world for k in kfs])
+
+    # -------------------------------------------------------- initialization
+    def _initialize(self, index: int, timestamp: float, features: Features) -> bool:
+        cfg = self.config
+        if self._init_ref is None or len(self._init_ref[2]) < cfg.init_min_matches:
+            self._init_ref = (index, timestamp, features)
+            return False
+        ref_index, ref_ts, ref_features = self._init_ref
+        init = self.initializer.try_initialize(ref_features, features)
+        if init is None:
+            n_matches = len(self.initializer.match(ref_features, features)[0])
+            if n_matches < cfg.init_min_matches or index - ref_index > cfg.init_max_frames_apart:
+                self._init_ref = (index, timestamp, features)
+            return False
+        m = self.map
+        ids = m.add_landmarks(init.points, ref_features.descriptors[init.idx1], 0)
+        kf0 = m.add_keyframe(ref_index, ref_ts, ref_features, np.eye(4), np.full(len(ref_features), -1))
+        kf1 = m.add_keyframe(index, timestamp, features, init.cam2_from_cam1, np.full(len(features), -1))
+        for pid, a, b in zip(ids, init.idx1, init.idx2, strict=True):
+            m.add_observation(int(pid), kf0.id, int(a))
+            m.add_observation(int(pid), kf1.id, int(b))
+        m.update_covisibility(kf0.id)
+        m.update_landmarks(ids)
+        problem = self.mapper.build_problem(m, [kf1.id], [kf0.id], ids, 20)
+        apply_bundle_result(m, problem, bundle.solve(problem))
+        live = m.live_ids()
+        depth = (m.positions[live] @ kf0.cam_from_world[:3, :3].T + kf0.cam_from_world[:3, 3])[:, 2]
+        median = float(np.median(depth)) if len(depth) else 0.0
+        if median <= 0 or len(live) < cfg.init_min_triangulated // 2:
+            log.info("initialization rejected after bundle adjustment (%d points)", len(live))
+            self.map = Map(cfg.scale_factor, cfg.n_levels)
+            self.mapper = LocalMapper(self.camera, cfg)
+            self._init_ref = (index, timestamp, features)
+            return False
+        m.positions[live] /= median
+        kf1.cam_from_world[:3, 3] /= median
+        m.update_landmarks(live)
+        self.state = TrackingState.OK
+        self.initialized_at_frame = index
+        self._records.append(_Record(ref_index, ref_ts, kf0.id, np.eye(4)))
+        self._records.append(_Record(index, timestamp, kf1.id, np.eye(4)))
+        self._last = _LastFrame(features, kf1.cam_from_world.copy(), kf1.point_ids.copy(), kf1.id)
+        self._velocity = None
+        self._last_kf_frame = index
+        return True
+
+    # ------------------------------------------------------------- tracking
+    def _track_frame(self, features: Features) -> TrackResult | None:
+        m = self.map
+        last = self._last
+        assert last is not None
+        coarse = PixelGrid(features.undistorted, 48.0)
+        result: TrackResult | None = None
+        if self.state == TrackingState.OK:
+            predicted = last.cam_from_world if self._velocity is None else self._velocity @ last.cam_from_world
+            result = self.tracker.track_motion_model(m, features, coarse, predicted, last.point_ids)
+            if result is None and last.ref_kf in m.keyframes:
+                result = self.tracker.track_keyframe(m, features, m.keyframes[last.ref_kf])
+        else:
+            for kf_id in sorted(m.keyframes, reverse=True)[:5]:
+                result = self.tracker.track_keyframe(m, features, m.keyframes[kf_id])
+                if result is not None:
+                    log.info("relocalized against keyframe %d", kf_id)
+                    break
+        if result is None:
+            self._set_lost()
+            return None
+        local = self.tracker.local_keyframes(m, result.point_ids, last.ref_kf)
+        fine = PixelGrid(features.undistorted, 16.0)
+        result, visible = self.tracker.track_local_map(m, features, fine, result, local)
+        if result.n_inliers < self.config.min_tracked:
+            self._set_lost()
+            return None
+        m.visible[visible] += 1
+        matched = result.point_ids[result.point_ids >= 0]
+        m.found[matched] += 1
+        self.state = TrackingState.OK
+        return result
+
+    def _set_lost(self) -> None:
+        if self.state == TrackingState.OK:
+            self.lost_events += 1
+            log.info("tracking lost at frame %d", self._n_frames - 1)
+        self.state = TrackingState.LOST
+        self._velocity = None
+
+    def _after_tracking(self, index: int, timestamp: float, features: Features, result: TrackResult) -> bool:
+        m = self.map
+        last = self._last
+        assert last is not None
+        counts: dict[int, int] = {}
+        for pid in result.point_ids[result.point_ids >= 0]:
+            for kf_id in m.observations[int(pid)]:
+                counts[kf_id] = counts.get(kf_id, 0) + 1
+        ref = max(counts, key=lambda k: counts[k]) if counts else last.ref_kf
+        self._velocity = result.cam_from_world @ invert_pose(last.cam_from_world)
+        keyframe = self._need_keyframe(index, result, ref)
+        if keyframe:
+            kf = m.add_keyframe(index, timestamp, features, result.cam_from_world, result.point_ids)
+            self._last_kf_frame = index
+            self._local_mapping(kf.id)
+            ref = kf.id
+        ref_pose = m.keyframes[ref].cam_from_world
+        self._records.append(_Record(index, timestamp, ref, result.cam_from_world @ invert_pose(ref_pose)))
+        ids = m.keyframes[ref].point_ids if keyframe else result.point_ids
+        self._last = _LastFrame(features, result.cam_from_world, ids.copy(), ref)
+        return keyframe
+
+    def _need_keyframe(self, index: int, result: TrackResult, ref: int) -> bool:
+        cfg = self.config
+        m = self.map
+        kf = m.keyframes[ref]
+        min_obs = 3 if len(m.keyframes) > 2 else 2
+        ids = kf.point_ids[kf.point_ids >= 0]
+        ref_tracked = sum(1 for p in ids if m.alive[p] and len(m.observations[int(p)]) >= min_obs)
+        since = index - self._last_kf_frame
+        idle = self._pending is None
+        c1 = since >= self._max_interval() or (since >= self._min_interval() and idle)
+        c2 = result.n_inliers < cfg.keyframe_tracked_ratio * ref_tracked and result.n_inliers > 15
+        return bool(c1 and c2)
+
+    def _min_interval(self) -> int:
+        if self.config.keyframe_min_interval > 0:
+            return self.config.keyframe_min_interval
+        fps = self.camera.fps or 30.0
+        return max(1, int(round(fps / 10.0)))
+
+    def _max_interval(self) -> int:
+        fps = self.camera.fps or 30.0
+        return max(1, min(self.config.keyframe_max_interval, int(round(fps))))
+
+    # -------------------------------------------------------- local mapping
+    def _local_mapping(self, kf_id: int) -> None:
+        m = self.map
+        kf = m.keyframes[kf_id]
+        self.mapper.cull_landmarks(m, kf_id)
+        self.mapper.triangulate(m, kf)
+        self.mapper.fuse(m, kf)
+        m.update_covisibility(kf_id)
+        for n in kf.best_covisible(self.config.covisible_keyframes):
+            m.update_covisibility(n)
+        if self._executor is None:
+            problem = self.mapper.local_problem(m, kf)
+            if problem is not None:
+                apply_bundle_result(m, problem, bundle.solve(problem))
+                self._refresh_last()
+        elif self._pending is None:
+            problem = self.mapper.local_problem(m, kf)
+            if problem is not None:
+                self._pending = (problem, self._executor.submit(bundle.solve, problem))
+        else:
+            self._ba_due = True
+
+    def _collect_bundle(self, wait: bool) -> None:
+        while self._pending is not None:
+            problem, future = self._pending
+            if not wait and not future.done():
+                return
+            apply_bundle_result(self.map, problem, future.result())
+            self._pending = None
+            self._refresh_last()
+            if self._ba_due and self._executor is not None and self.map.keyframes:
+                self._ba_due = False
+                latest = self.map.keyframes[max(self.map.keyframes)]
+                nxt = self.mapper.local_problem(self.map, latest)
+                if nxt is not None:
+                    self._pending = (nxt, self._executor.submit(bundle.solve, nxt))
+            if not wait:
+                return
+
+    def _refresh_last(self) -> None:
+        """Re-anchor the last frame on its reference keyframe after the keyframes moved."""
+        last = self._last
+        if last is None or not self._records:
+            return
+        rec = self._records[-1]
+        kf = self.map.keyframes.get(rec.ref_kf)
+        if kf is not None:
+            last.cam_from_world = rec.cam_from_ref @ kf.cam_from_world

@@ -1,0 +1,192 @@
+"""Frame-to-map tracking: motion-model search, reference-keyframe fallback, local-map search, pose optimization.
+
+The functions here read the map and return matches and poses; they never modify the map (the system applies
+visibility counters and keyframe decisions).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+import pycolmap
+
+from vslam.camera import Camera
+from vslam.slam.config import SlamConfig
+from vslam.slam.features import Features, scale_sigma2
+from vslam.slam.geometry import PoseEstimate, camera_center, optimize_pose, project
+from vslam.slam.map import KeyFrame, Map
+from vslam.slam.matching import PixelGrid, match_brute_force, match_by_radius
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class TrackResult:
+    """Pose and landmark matches of one frame."""
+
+    cam_from_world: np.ndarray
+    """``(4, 4)`` estimated pose."""
+    point_ids: np.ndarray
+    """``(N,)`` landmark id per keypoint after outlier rejection, -1 where none."""
+    n_inliers: int
+    """Number of inlier landmark matches."""
+
+
+class FrameTracker:
+    """Matching and pose estimation of a frame against the map (stateless apart from its settings)."""
+
+    def __init__(self, camera: Camera, config: SlamConfig) -> None:
+        self.camera = camera
+        self.config = config
+        self.K = camera.K
+        self._pc_cam = pycolmap.Camera(model="PINHOLE", width=camera.width, height=camera.height,
+                                       params=[camera.fx, camera.fy, camera.cx, camera.cy])
+        self._pnp = pycolmap.AbsolutePoseEstimationOptions()
+        self._pnp.ransac.max_error = 4.0
+        self._pnp.ransac.random_seed = config.seed
+
+    # ----------------------------------------------------------------- search
+    def search_projection(
+        self,
+        the_map: Map,
+        features: Features,
+        grid: PixelGrid,
+        cam_from_world: np.ndarray,
+        point_ids: np.ndarray,
+        taken: np.ndarray,
+        radius_px: float,
+        max_dist: int,
+        ratio: float | None,
+        use_view_angle: bool,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Match landmarks ``point_ids`` projected with a pose to free keypoints (``taken`` marks used ones).
+
+        Landmarks must project inside the image in front of the camera, within their scale-invariance distance
+        range and (with ``use_view_angle``) less than 60 degrees from their mean viewing direction. The radius
+        grows with the predicted pyramid level. Returns ``(matched landmark ids, keypoint indices, ids of all
+        landmarks predicted visible)``.
+        """
+        empty = np.zeros(0, np.int64)
+        if len(point_ids) == 0:
+            return empty, empty, empty
+        pos = the_map.positions[point_ids]
+        uv, z = project(self.K, cam_from_world, pos)
+        center = camera_center(cam_from_world)
+        ray = pos - center
+        dist = np.linalg.norm(ray, axis=1)
+        ok = (z > 0) & self.camera.in_image(np.nan_to_num(uv, nan=-1.0))
+        ok &= (dist >= 0.8 * the_map.min_distance[point_ids]) & (dist <= 1.2 * the_map.max_distance[point_ids])
+        view_cos = (ray * the_map.normals[point_ids]).sum(1) / np.maximum(dist, 1e-12)
+        if use_view_angle:
+            ok &= view_cos > 0.5
+        ids = point_ids[ok]
+        if len(ids) == 0:
+            return empty, empty, empty
+        level = the_map.predict_levels(ids, dist[ok])
+        radius = radius_px * self.config.scale_factor**level
+        if use_view_angle:
+            radius = np.where(view_cos[ok] > 0.998, radius * 0.625, radius)
+        radius = np.minimum(radius, grid.cell)
+        qi, pi, _ = match_by_radius(uv[ok], the_map.descriptors[ids], radius, grid, features.descriptors,
+                                    max_dist, ratio, point_allowed=~taken, query_level=level,
+                                    point_level=features.octaves, level_window=1)
+        return ids[qi], pi, ids
+
+    def optimize(self, features: Features, cam_from_world: np.ndarray, the_map: Map,
+                 point_ids: np.ndarray) -> tuple[PoseEstimate, np.ndarray]:
+        """Pose-only optimization on the matched keypoints; returns the estimate and inlier-only point ids."""
+        kp = np.flatnonzero(point_ids >= 0)
+        est = optimize_pose(self.K, cam_from_world, the_map.positions[point_ids[kp]], features.undistorted[kp],
+                            scale_sigma2(self.config, features.octaves[kp]))
+        out = point_ids.copy()
+        out[kp[~est.inliers]] = -1
+        return est, out
+
+    # ---------------------------------------------------------------- stages
+    def track_motion_model(self, the_map: Map, features: Features, grid: PixelGrid, predicted: np.ndarray,
+                           last_ids: np.ndarray) -> TrackResult | None:
+        """Search the last frame's landmarks around the predicted pose, then optimize."""
+        cfg = self.config
+        ids = np.unique(last_ids[last_ids >= 0])
+        ids = ids[the_map.alive[ids]]
+        for radius in (cfg.search_radius_px, 2 * cfg.search_radius_px):
+            point_ids = np.full(len(features), -1, dtype=np.int64)
+            pid, kp, _ = self.search_projection(the_map, features, grid, predicted, ids,
+                                             np.zeros(len(features), bool), radius, cfg.match_threshold_high,
+                                             cfg.ratio, use_view_angle=False)
+            point_ids[kp] = pid
+            if len(kp) >= 20:
+                break
+        if (point_ids >= 0).sum() < 20:
+            return None
+        est, point_ids = self.optimize(features, predicted, the_map, point_ids)
+        if est.n_inliers < 10:
+            return None
+        return TrackResult(est.cam_from_world, point_ids, est.n_inliers)
+
+    def track_keyframe(self, the_map: Map, features: Features, kf: KeyFrame) -> TrackResult | None:
+        """Match descriptors against a keyframe's landmarks and estimate the pose by RANSAC PnP."""
+        has = np.flatnonzero(kf.point_ids >= 0)
+        pids = kf.point_ids[has]
+        alive = the_map.alive[pids]
+        has, pids = has[alive], pids[alive]
+        if len(pids) < 15:
+            return None
+        ia, ib, _ = match_brute_force(the_map.descriptors[pids], features.descriptors,
+                                      self.config.match_threshold_high, 0.75)
+        if len(ia) < 15:
+            return None
+        ans = pycolmap.estimate_and_refine_absolute_pose(features.undistorted[ib], the_map.positions[pids[ia]],
+                                                         self._pc_cam, self._pnp)
+        if ans is None or ans["num_inliers"] < 15:
+            return None
+        pose = np.eye(4)
+        pose[:3] = ans["cam_from_world"].matrix()
+        point_ids = np.full(len(features), -1, dtype=np.int64)
+        inl = np.asarray(ans["inlier_mask"], dtype=bool)
+        point_ids[ib[inl]] = pids[ia[inl]]
+        est, point_ids = self.optimize(features, pose, the_map, point_ids)
+        if est.n_inliers < 10:
+            return None
+        return TrackResult(est.cam_from_world, point_ids, est.n_inliers)
+
+    def local_keyframes(self, the_map: Map, point_ids: np.ndarray, reference: int) -> list[int]:
+        """Keyframes sharing landmarks with the frame, best first, plus their best neighbours."""
+        counts: dict[int, int] = {}
+        for pid in point_ids[point_ids >= 0]:
+            for kf_id in the_map.observations.get(int(pid), {}):
+                counts[kf_id] = counts.get(kf_id, 0) + 1
+        if not counts and reference in the_map.keyframes:
+            counts[reference] = 1
+        ranked = sorted(counts, key=lambda k: -counts[k])[: self.config.local_keyframes]
+        chosen = list(ranked)
+        seen = set(chosen)
+        for kf_id in ranked:
+            if len(chosen) >= 2 * self.config.local_keyframes:
+                break
+            for n in the_map.keyframes[kf_id].best_covisible(5):
+                if n not in seen:
+                    seen.add(n)
+                    chosen.append(n)
+                    break
+        return chosen
+
+    def track_local_map(self, the_map: Map, features: Features, grid: PixelGrid, result: TrackResult,
+                        local_kfs: list[int]) -> tuple[TrackResult, np.ndarray]:
+        """Search the local map's landmarks not yet matched, then optimize; returns the result and the ids
+        predicted visible (for the landmarks' visibility counters)."""
+        cfg = self.config
+        local_ids = the_map.landmarks_of(local_kfs)
+        matched = result.point_ids
+        free = np.setdiff1d(local_ids, matched[matched >= 0], assume_unique=False)
+        pid, kp, in_view = self.search_projection(the_map, features, grid, result.cam_from_world, free,
+                                                  matched >= 0,
+                                                  cfg.local_map_radius_px, cfg.match_threshold_high, 0.8,
+                                                  use_view_angle=True)
+        point_ids = matched.copy()
+        point_ids[kp] = pid
+        est, point_ids = self.optimize(features, result.cam_from_world, the_map, point_ids)
+        visible = np.concatenate([matched[matched >= 0], in_view])
+        return TrackResult(est.cam_from_world, point_ids, est.n_inliers), visible
