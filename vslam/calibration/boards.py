@@ -157,6 +157,19 @@ def board_texture(spec: BoardSpec, px_per_square: int = 80) -> BoardTexture:
     return BoardTexture(img, ppm, (origin, origin))
 
 
+def _ray_map(cam: Camera, step: int) -> np.ndarray:
+    """Unit rays ``(H*W, 3)`` of every pixel: exact on a grid every ``step`` pixels, bilinear in between."""
+    gu = np.arange(0, cam.width + step, step, dtype=np.float64)
+    gv = np.arange(0, cam.height + step, step, dtype=np.float64)
+    u, v = np.meshgrid(gu, gv)
+    coarse = cam.unproject(np.column_stack([u.ravel(), v.ravel()])).reshape(len(gv), len(gu), 3)
+    mu, mv = np.meshgrid(np.arange(cam.width, dtype=np.float32) / step,
+                         np.arange(cam.height, dtype=np.float32) / step)
+    fine = cv2.remap(coarse.astype(np.float32), mu, mv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    fine = fine.reshape(-1, 3).astype(np.float64)
+    return fine / np.linalg.norm(fine, axis=1, keepdims=True)
+
+
 def render_view(texture: BoardTexture, camera: Camera, cam_from_board: np.ndarray, supersample: int = 2,
                 background: int = 128) -> np.ndarray:
     """A synthetic grey image of the board seen by ``camera`` at pose ``cam_from_board`` (4x4).
@@ -166,8 +179,7 @@ def render_view(texture: BoardTexture, camera: Camera, cam_from_board: np.ndarra
     samples per pixel are averaged to anti-alias the edges.
     """
     cam = camera.scaled(supersample) if supersample > 1 else camera
-    u, v = np.meshgrid(np.arange(cam.width, dtype=np.float64), np.arange(cam.height, dtype=np.float64))
-    rays = cam.unproject(np.column_stack([u.ravel(), v.ravel()]))
+    rays = _ray_map(cam, step=4)
     rot, t = cam_from_board[:3, :3], cam_from_board[:3, 3]
     origin = -rot.T @ t
     dirs = rays @ rot  # R^T d for every ray

@@ -209,8 +209,8 @@ def _fisheye_std(views: Sequence[Detection], k: np.ndarray, d: np.ndarray, poses
 def _run_opencv(views: Sequence[Detection], size: tuple[int, int], options: CalibrationOptions
                 ) -> tuple[Camera, list[np.ndarray], dict[str, float]]:
     """One OpenCV calibration: camera, board poses, standard deviations by name."""
-    obj = [v.object_points.astype(np.float32) for v in views]
-    img = [v.image_points.astype(np.float32) for v in views]
+    obj = [v.object_points.astype(np.float64) for v in views]
+    img = [v.image_points.astype(np.float64) for v in views]
     names = ("fx", "fy", "cx", "cy") + options.coefficient_names
     if options.model == "fisheye":
         obj64 = [o.reshape(-1, 1, 3).astype(np.float64) for o in obj]

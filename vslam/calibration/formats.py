@@ -76,6 +76,10 @@ def _fs_mat(fs: cv2.FileStorage, key: str) -> np.ndarray | None:
         return None
     if node.isSeq():
         return np.array([node.at(i).real() for i in range(node.size())], dtype=float)
+    if node.isInt() or node.isReal():
+        return np.array([node.real()])
+    if not node.isMap():
+        return None
     m = node.mat()
     return None if m is None else np.asarray(m, dtype=float)
 
