@@ -98,7 +98,7 @@ def _detect(paths: list[str], args: argparse.Namespace, what: str) -> DetectionS
     log.info("%s: board found in %d of %d images", what, len(found.detections), len(paths))
     if not found.detections:
         reasons = sorted(set(found.rejected.values()))
-        raise InputError(f"0 of {len(paths)} {what} images usable ({board.describe()}): "
+        raise InputError(f"0 of {len(paths)} {what + ' ' if what else ''}images usable ({board.describe()}): "
                          f"{'; '.join(reasons[:4])}; check --board")
     return found
 

@@ -63,8 +63,56 @@ def _subpix_window(corners: np.ndarray, grid: tuple[int, int]) -> int:
     return int(np.clip(0.4 * min(dx, dy), 2, 11))
 
 
-def detect_chessboard(gray: np.ndarray, spec: BoardSpec, subpix_window: int = 0) -> np.ndarray | None:
-    """Sub-pixel inner corners ``(N, 2)`` of a chessboard in a grey image, or ``None`` when not found.
+def _x_corner_score(gray: np.ndarray, pt: np.ndarray, radius: float) -> float | None:
+    """How much ``pt`` looks like a chessboard X-corner, from samples on a circle around it.
+
+    ``None`` when the circle leaves the image.
+
+    An X-corner is point-symmetric (opposite sectors alike: correlation with the half-turned samples near +1)
+    and flips under a quarter turn (correlation near -1); the score is the first minus the second, up to 2.
+    """
+    h, w = gray.shape
+    ang = np.linspace(0, 2 * np.pi, 48, endpoint=False)
+    xs, ys = pt[0] + radius * np.cos(ang), pt[1] + radius * np.sin(ang)
+    if xs.min() < 0 or ys.min() < 0 or xs.max() > w - 1 or ys.max() > h - 1:
+        return None
+    vals = gray[np.round(ys).astype(int), np.round(xs).astype(int)].astype(float)
+    if vals.max() - vals.min() < 20:
+        return 0.0
+    half = float(np.corrcoef(vals, np.roll(vals, len(vals) // 2))[0, 1])
+    quarter = float(np.corrcoef(vals, np.roll(vals, len(vals) // 4))[0, 1])
+    return half - quarter
+
+
+def _grid_continues(gray: np.ndarray, corners: np.ndarray, grid: tuple[int, int]) -> str | None:
+    """The edge (left/right/top/bottom) beyond which the found grid continues with more X-corners, if any.
+
+    Both OpenCV detectors accept a part of a bigger board, so a wrong ``--board`` size would pass silently.
+    One step past a real board's outermost inner corners lies the board's outer edge, past a partial board
+    another row of X-corners. The threshold (median score 1.3) was set on the real sets in ../shared/data:
+    no correct board is refused, most (not all) wrong sizes are.
+    """
+    c, r = grid
+    pts = corners.reshape(r, c, 2)
+    edges = {"left": pts[:, :3][:, ::-1], "right": pts[:, -3:], "top": pts[:3][::-1].transpose(1, 0, 2),
+             "bottom": pts[-3:].transpose(1, 0, 2)}
+    for name, seq in edges.items():  # seq: (n, k, 2), the last k points along the row/column, outermost last
+        if seq.shape[1] < 2:
+            continue
+        if seq.shape[1] >= 3:
+            nxt = 3 * seq[:, -1] - 3 * seq[:, -2] + seq[:, -3]
+        else:
+            nxt = 2 * seq[:, -1] - seq[:, -2]
+        spacing = np.linalg.norm(seq[:, -1] - seq[:, -2], axis=1)
+        scores = [_x_corner_score(gray, p, 0.3 * d) for p, d in zip(nxt, spacing, strict=True)]
+        seen = [v for v in scores if v is not None]
+        if len(seen) >= 2 and float(np.median(seen)) > 1.3:
+            return name
+    return None
+
+
+def detect_chessboard(gray: np.ndarray, spec: BoardSpec, subpix_window: int = 0) -> np.ndarray | str:
+    """Sub-pixel inner corners ``(N, 2)`` of a chessboard in a grey image, or why none was accepted.
 
     ``subpix_window`` is the cornerSubPix half-window in pixels; 0 sizes it from the corner spacing (OpenCV's
     calibration sample uses a fixed 11, which biases corners when squares are smaller than ~25 px).
@@ -76,8 +124,12 @@ def detect_chessboard(gray: np.ndarray, spec: BoardSpec, subpix_window: int = 0)
         sb_flags = cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY
         ok, corners = cv2.findChessboardCornersSB(gray, grid, flags=sb_flags)
         if not ok:
-            return None
+            return f"no {grid[0]}x{grid[1]} chessboard found"
         log.debug("chessboard found by the sector-based detector")
+    bigger = _grid_continues(gray, corners.reshape(-1, 2), grid)
+    if bigger:
+        return (f"the board has more than {grid[0]}x{grid[1]} inner corners (the grid continues at the "
+                f"{bigger} edge); check --board")
     win = subpix_window or _subpix_window(corners.reshape(-1, 2), grid)
     corners = cv2.cornerSubPix(gray, corners.astype(np.float32), (win, win), (-1, -1), _SUBPIX_CRITERIA)
     return corners.reshape(-1, 2).astype(np.float64)
@@ -128,12 +180,11 @@ def detect_views(paths: Sequence[str | Path], spec: BoardSpec, subpix_window: in
             rejected[name] = f"image is {this[0]}x{this[1]}, the first image is {size[0]}x{size[1]}"
             continue
         if finder is None:
-            corners = detect_chessboard(gray, spec, subpix_window)
-            if corners is None:
-                c, r = spec.corner_grid
-                rejected[name] = f"no {c}x{r} chessboard found"
+            found_cb = detect_chessboard(gray, spec, subpix_window)
+            if isinstance(found_cb, str):
+                rejected[name] = found_cb
                 continue
-            ids = np.arange(len(corners))
+            corners, ids = found_cb, np.arange(len(found_cb))
         else:
             found = finder.detect(gray)
             if isinstance(found, str):
