@@ -164,3 +164,70 @@ def interpolate_poses(pose0: FloatArray, pose1: FloatArray, alpha: FloatArray) -
     q = quat_slerp_xyzw(matrix_to_quat_xyzw(pose0[..., :3, :3]), matrix_to_quat_xyzw(pose1[..., :3, :3]), a)
     t = (1.0 - a)[..., None] * pose0[..., :3, 3] + a[..., None] * pose1[..., :3, 3]
     return make_pose(quat_xyzw_to_matrix(q), t)
+
+
+def wrap_angle(theta: FloatArray | float) -> FloatArray:
+    """Angles wrapped to ``[-pi, pi)``; any shape."""
+    return (np.asarray(theta, dtype=float) + np.pi) % (2.0 * np.pi) - np.pi
+
+
+def se2_to_matrix(xytheta: FloatArray) -> FloatArray:
+    """Planar poses ``(..., 3)`` as ``(x, y, theta)`` to homogeneous ``(..., 3, 3)`` matrices ``a_from_b``."""
+    p = np.asarray(xytheta, dtype=float)
+    c, s = np.cos(p[..., 2]), np.sin(p[..., 2])
+    out = np.zeros(p.shape[:-1] + (3, 3))
+    out[..., 0, 0], out[..., 0, 1], out[..., 0, 2] = c, -s, p[..., 0]
+    out[..., 1, 0], out[..., 1, 1], out[..., 1, 2] = s, c, p[..., 1]
+    out[..., 2, 2] = 1.0
+    return out
+
+
+def matrix_to_se2(m: FloatArray) -> FloatArray:
+    """Homogeneous planar poses ``(..., 3, 3)`` to ``(..., 3)`` ``(x, y, theta)``, theta in ``[-pi, pi]``."""
+    m = np.asarray(m, dtype=float)
+    return np.stack([m[..., 0, 2], m[..., 1, 2], np.arctan2(m[..., 1, 0], m[..., 0, 0])], axis=-1)
+
+
+def se2_compose(a_from_b: FloatArray, b_from_c: FloatArray) -> FloatArray:
+    """Compose planar poses given as ``(..., 3)`` ``(x, y, theta)``; returns ``a_from_c`` as ``(..., 3)``."""
+    a = np.asarray(a_from_b, dtype=float)
+    b = np.asarray(b_from_c, dtype=float)
+    c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
+    x = a[..., 0] + c * b[..., 0] - s * b[..., 1]
+    y = a[..., 1] + s * b[..., 0] + c * b[..., 1]
+    return np.stack([x, y, wrap_angle(a[..., 2] + b[..., 2])], axis=-1)
+
+
+def se2_between(a_from_b: FloatArray, a_from_c: FloatArray) -> FloatArray:
+    """Relative planar pose ``b_from_c = inv(a_from_b) a_from_c`` of ``(..., 3)`` ``(x, y, theta)`` poses."""
+    a = np.asarray(a_from_b, dtype=float)
+    b = np.asarray(a_from_c, dtype=float)
+    c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
+    dx, dy = b[..., 0] - a[..., 0], b[..., 1] - a[..., 1]
+    return np.stack([c * dx + s * dy, -s * dx + c * dy, wrap_angle(b[..., 2] - a[..., 2])], axis=-1)
+
+
+def make_similarity(scale: float, rotation: FloatArray, translation: FloatArray) -> FloatArray:
+    """Similarity ``(4, 4)`` ``[[s R, t], [0, 1]]`` mapping ``p_b`` to ``s R p_b + t`` in frame a."""
+    return make_pose(scale * np.asarray(rotation, dtype=float), translation)
+
+
+def decompose_similarity(a_from_b: FloatArray, tol: float = 1e-6) -> tuple[float, FloatArray, FloatArray]:
+    """Split a ``(4, 4)`` similarity ``[[s R, t], [0, 1]]`` into ``(s, R (3, 3), t (3,))``.
+
+    The scale is ``det(s R) ** (1/3)``; raises ``ValueError`` when the scale is not positive or ``R`` is not a
+    rotation within ``tol`` (max abs entry of ``R^T R - I``), or the last row is not ``(0, 0, 0, 1)``.
+    """
+    m = np.asarray(a_from_b, dtype=float)
+    if m.shape != (4, 4) or not np.all(np.isfinite(m)):
+        raise ValueError(f"a similarity must be a finite 4x4 matrix, got shape {m.shape}")
+    if np.max(np.abs(m[3] - [0.0, 0.0, 0.0, 1.0])) > tol:
+        raise ValueError("the last row of a similarity must be (0, 0, 0, 1)")
+    det = float(np.linalg.det(m[:3, :3]))
+    if det <= 0.0:
+        raise ValueError("the linear block of a similarity must have a positive determinant")
+    s = det ** (1.0 / 3.0)
+    r = m[:3, :3] / s
+    if np.max(np.abs(r.T @ r - np.eye(3))) > tol:
+        raise ValueError("the linear block of a similarity must be a scaled rotation")
+    return s, r, m[:3, 3].copy()
