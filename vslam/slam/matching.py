@@ -143,6 +143,19 @@ def match_by_radius(
     return best_matches(qi, pi, dist, max_dist, ratio)
 
 
+def rotation_consistent(angle_a: np.ndarray, angle_b: np.ndarray, bins: int = 30, keep: int = 3) -> np.ndarray:
+    """Mask ``(N,)`` of matches whose keypoint rotation change (degrees) falls in the ``keep`` fullest of
+    ``bins`` histogram bins; a bin less than a tenth as full as the fullest is dropped too."""
+    if len(angle_a) == 0:
+        return np.zeros(0, dtype=bool)
+    diff = np.mod(np.asarray(angle_b, float) - np.asarray(angle_a, float), 360.0)
+    b = np.minimum((diff * bins / 360.0).astype(int), bins - 1)
+    counts = np.bincount(b, minlength=bins)
+    order = np.argsort(-counts, kind="stable")[:keep]
+    good = order[counts[order] >= 0.1 * counts[order[0]]]
+    return np.isin(b, good)
+
+
 def match_brute_force(
     desc_a: np.ndarray, desc_b: np.ndarray, max_dist: int, ratio: float
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -239,7 +239,8 @@ class Slam:
         result: TrackResult | None = None
         if self.state == TrackingState.OK:
             predicted = last.cam_from_world if self._velocity is None else self._velocity @ last.cam_from_world
-            result = self.tracker.track_motion_model(m, features, coarse, predicted, last.point_ids)
+            result = self.tracker.track_motion_model(m, features, coarse, predicted, last.point_ids,
+                                                     last.features.angles)
             if result is None and last.ref_kf in m.keyframes:
                 result = self.tracker.track_keyframe(m, features, m.keyframes[last.ref_kf])
         else:
@@ -284,12 +285,14 @@ class Slam:
         if keyframe:
             kf = m.add_keyframe(index, timestamp, features, result.cam_from_world, result.point_ids)
             self._last_kf_frame = index
-            self._local_mapping(kf.id)
-            ref = kf.id
-        ref_pose = m.keyframes[ref].cam_from_world
-        self._records.append(_Record(index, timestamp, ref, result.cam_from_world @ invert_pose(ref_pose)))
-        ids = m.keyframes[ref].point_ids if keyframe else result.point_ids
-        self._last = _LastFrame(features, result.cam_from_world, ids.copy(), ref)
+            self._records.append(_Record(index, timestamp, kf.id, np.eye(4)))
+            self._last = _LastFrame(features, kf.cam_from_world.copy(), kf.point_ids.copy(), kf.id)
+            self._local_mapping(kf.id)  # may move the keyframe: the last frame follows it
+            self._last.point_ids = kf.point_ids.copy()
+        else:
+            ref_pose = m.keyframes[ref].cam_from_world
+            self._records.append(_Record(index, timestamp, ref, result.cam_from_world @ invert_pose(ref_pose)))
+            self._last = _LastFrame(features, result.cam_from_world, result.point_ids.copy(), ref)
         return keyframe
 
     def _need_keyframe(self, index: int, result: TrackResult, ref: int) -> bool:

@@ -17,7 +17,7 @@ from vslam.slam.config import SlamConfig
 from vslam.slam.features import Features, scale_sigma2
 from vslam.slam.geometry import PoseEstimate, camera_center, optimize_pose, project
 from vslam.slam.map import KeyFrame, Map
-from vslam.slam.matching import PixelGrid, match_brute_force, match_by_radius
+from vslam.slam.matching import PixelGrid, match_brute_force, match_by_radius, rotation_consistent
 
 log = logging.getLogger(__name__)
 
@@ -106,18 +106,22 @@ class FrameTracker:
 
     # ---------------------------------------------------------------- stages
     def track_motion_model(self, the_map: Map, features: Features, grid: PixelGrid, predicted: np.ndarray,
-                           last_ids: np.ndarray) -> TrackResult | None:
-        """Search the last frame's landmarks around the predicted pose, then optimize."""
+                           last_ids: np.ndarray, last_angles: np.ndarray) -> TrackResult | None:
+        """Search the last frame's landmarks (``last_ids`` per keypoint, keypoint angles ``last_angles``) around
+        the predicted pose, keeping matches with a consistent keypoint rotation, then optimize."""
         cfg = self.config
-        ids = np.unique(last_ids[last_ids >= 0])
-        ids = ids[the_map.alive[ids]]
+        kp_last = np.flatnonzero(last_ids >= 0)
+        kp_last = kp_last[the_map.alive[last_ids[kp_last]]]
+        ids = last_ids[kp_last]
+        angle_of = dict(zip(ids.tolist(), last_angles[kp_last].tolist(), strict=True))
         for radius in (cfg.search_radius_px, 2 * cfg.search_radius_px):
             point_ids = np.full(len(features), -1, dtype=np.int64)
             pid, kp, _ = self.search_projection(the_map, features, grid, predicted, ids,
-                                             np.zeros(len(features), bool), radius, cfg.match_threshold_high,
-                                             cfg.ratio, use_view_angle=False)
-            point_ids[kp] = pid
-            if len(kp) >= 20:
+                                                np.zeros(len(features), bool), radius, cfg.match_threshold_high,
+                                                None, use_view_angle=False)
+            keep = rotation_consistent(np.array([angle_of[int(p)] for p in pid]), features.angles[kp])
+            point_ids[kp[keep]] = pid[keep]
+            if keep.sum() >= 20:
                 break
         if (point_ids >= 0).sum() < 20:
             return None

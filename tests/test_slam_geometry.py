@@ -1,0 +1,68 @@
+"""Synthetic scenes with exact answers: triangulation, pose-only optimization, matching helpers."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from vslam.slam.geometry import optimize_pose, project, triangulate
+from vslam.slam.matching import PixelGrid, hamming, hamming_matrix, rotation_consistent
+from vslam.transforms import make_pose, so3_exp
+
+K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+
+
+def _scene(seed: int = 0, n: int = 300) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    pts = rng.uniform([-2, -1.5, 3], [2, 1.5, 8], (n, 3))
+    pose = make_pose(so3_exp(rng.normal(0, 0.1, 3)), rng.normal(0, 0.3, 3))
+    return pts, pose
+
+
+def test_triangulate_exact() -> None:
+    pts, pose2 = _scene()
+    uv1, _ = project(K, np.eye(4), pts)
+    uv2, _ = project(K, pose2, pts)
+    np.testing.assert_allclose(triangulate(K, np.eye(4), pose2, uv1, uv2), pts, atol=1e-8)
+
+
+def test_optimize_pose_recovers_truth_and_rejects_outliers() -> None:
+    pts, truth = _scene(1)
+    uv, _ = project(K, truth, pts)
+    rng = np.random.default_rng(2)
+    bad = rng.choice(len(pts), 30, replace=False)
+    uv[bad] += rng.uniform(20, 60, (30, 2))
+    start = make_pose(so3_exp([0.02, -0.03, 0.01]), [0.05, -0.04, 0.08]) @ truth
+    est = optimize_pose(K, start, pts, uv, np.ones(len(pts)))
+    np.testing.assert_allclose(est.cam_from_world, truth, atol=1e-7)
+    assert not est.inliers[bad].any()
+    assert est.inliers.sum() == len(pts) - 30
+
+
+def test_hamming_agrees_with_bit_count() -> None:
+    rng = np.random.default_rng(3)
+    a = rng.integers(0, 256, (20, 32), dtype=np.uint8)
+    b = rng.integers(0, 256, (25, 32), dtype=np.uint8)
+    expected = np.array([[sum(bin(x ^ y).count("1") for x, y in zip(r, s, strict=True)) for s in b] for r in a])
+    np.testing.assert_array_equal(hamming_matrix(a, b), expected)
+    np.testing.assert_array_equal(hamming(a, b[:20]), np.diag(expected[:, :20]))
+
+
+def test_pixel_grid_pairs_match_brute_force() -> None:
+    rng = np.random.default_rng(4)
+    pts = rng.uniform(0, 640, (500, 2))
+    q = rng.uniform(0, 640, (200, 2))
+    radius = rng.uniform(2, 20, 200)
+    qi, pi = PixelGrid(pts, 20.0).pairs_within(q, radius)
+    got = set(zip(qi.tolist(), pi.tolist(), strict=True))
+    d = np.linalg.norm(q[:, None] - pts[None], axis=2)
+    want = set(zip(*np.nonzero(d <= radius[:, None]), strict=True))
+    assert got == {(int(a), int(b)) for a, b in want}
+
+
+def test_rotation_consistency_keeps_the_dominant_rotation() -> None:
+    rng = np.random.default_rng(5)
+    a = rng.uniform(0, 360, 100)
+    b = a + 30.0 + rng.normal(0, 1, 100)
+    b[:10] = rng.uniform(0, 360, 10) + 180
+    keep = rotation_consistent(a, b)
+    assert keep[10:].all()
