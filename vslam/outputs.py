@@ -1,0 +1,151 @@
+"""The files of a ``vslam run`` output folder.
+
+* ``trajectory.tum``: every tracked frame, final (refined) ``world_from_cam`` poses, TUM format.
+* ``keyframes.tum``: the keyframes' final poses, TUM format.
+* ``points.ply``: the live landmarks, binary little-endian PLY (``x y z`` float32, optional ``red green
+  blue`` uchar).
+* ``summary.json``: the run's numbers (see :mod:`vslam.pipeline`).
+* ``groundtruth.tum``: the sequence's ground truth over the time span of the frames fed (±1 s), when the
+  dataset has one.
+
+Every write problem (a folder that cannot be created, a full disk) raises :class:`vslam.errors.InputError`
+naming the file.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from vslam.errors import InputError
+from vslam.trajectory.io import Trajectory, write_trajectory
+
+log = logging.getLogger(__name__)
+
+TRAJECTORY_FILE = "trajectory.tum"
+KEYFRAMES_FILE = "keyframes.tum"
+POINTS_FILE = "points.ply"
+SUMMARY_FILE = "summary.json"
+GROUNDTRUTH_FILE = "groundtruth.tum"
+#: ground truth is kept this far (seconds) before the first and after the last frame fed
+GROUNDTRUTH_MARGIN_S = 1.0
+
+
+def make_out_dir(path: str | Path) -> Path:
+    """Create the output folder (and its parents); InputError if it cannot be made or is a file."""
+    out = Path(path)
+    if out.exists() and not out.is_dir():
+        raise InputError("--out exists and is not a folder", path=out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"cannot create the output folder: {exc.strerror}", path=out) from None
+    return out
+
+
+def write_tum(path: Path, trajectory: Trajectory) -> None:
+    """A trajectory as a TUM file (full float64 precision)."""
+    try:
+        write_trajectory(path, trajectory, fmt="tum")
+    except OSError as exc:
+        raise InputError(f"cannot write: {exc.strerror}", path=path) from None
+
+
+def write_ply(path: Path, points: np.ndarray, colors: np.ndarray | None = None) -> None:
+    """Points ``(P, 3)`` (and colours ``(P, 3)`` uint8, RGB) as a binary little-endian PLY file."""
+    xyz = np.asarray(points, dtype=float).reshape(-1, 3)
+    fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
+    props = ["property float x", "property float y", "property float z"]
+    if colors is not None:
+        rgb = np.asarray(colors).reshape(-1, 3)
+        if rgb.shape[0] != xyz.shape[0]:
+            raise ValueError(f"{xyz.shape[0]} points but {rgb.shape[0]} colours")
+        fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
+        props += ["property uchar red", "property uchar green", "property uchar blue"]
+    vertices = np.zeros(xyz.shape[0], dtype=np.dtype(fields))
+    vertices["x"], vertices["y"], vertices["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+    if colors is not None:
+        rgb = np.clip(np.asarray(colors).reshape(-1, 3), 0, 255).astype(np.uint8)
+        vertices["red"], vertices["green"], vertices["blue"] = rgb[:, 0], rgb[:, 1], rgb[:, 2]
+    header = "\n".join(
+        ["ply", "format binary_little_endian 1.0", "comment vslam landmarks (world frame)",
+         f"element vertex {xyz.shape[0]}", *props, "end_header"]
+    ) + "\n"
+    try:
+        with path.open("wb") as f:
+            f.write(header.encode("ascii"))
+            f.write(vertices.tobytes())
+    except OSError as exc:
+        raise InputError(f"cannot write: {exc.strerror}", path=path) from None
+
+
+def read_ply_points(path: str | Path) -> np.ndarray:
+    """The ``(P, 3)`` float64 positions of a PLY file written by :func:`write_ply` (for tests and tools)."""
+    data = Path(path).read_bytes()
+    end = data.index(b"end_header\n") + len(b"end_header\n")
+    header = data[:end].decode("ascii").splitlines()
+    n = next(int(line.split()[2]) for line in header if line.startswith("element vertex"))
+    names = [line.split()[2] for line in header if line.startswith("property")]
+    types = {"float": "<f4", "uchar": "u1", "double": "<f8"}
+    kinds = [types[line.split()[1]] for line in header if line.startswith("property")]
+    vertices = np.frombuffer(data, dtype=np.dtype(list(zip(names, kinds, strict=True))), count=n, offset=end)
+    return np.stack([vertices["x"], vertices["y"], vertices["z"]], axis=1).astype(float)
+
+
+def _json_safe(value: Any) -> Any:
+    """``value`` with numpy scalars as Python numbers and non-finite floats as ``None`` (valid JSON)."""
+    if isinstance(value, dict):
+        return {str(k): _json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_json_safe(v) for v in value]
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def write_summary(path: Path, summary: dict[str, Any]) -> None:
+    """``summary`` as indented JSON (non-finite numbers become ``null``)."""
+    try:
+        path.write_text(json.dumps(_json_safe(summary), indent=2) + "\n", encoding="utf-8")
+    except OSError as exc:
+        raise InputError(f"cannot write: {exc.strerror}", path=path) from None
+
+
+def groundtruth_span(groundtruth: Trajectory, start: float, end: float,
+                     margin: float = GROUNDTRUTH_MARGIN_S) -> Trajectory:
+    """The ground-truth poses with timestamps in ``[start - margin, end + margin]``."""
+    ts = groundtruth.timestamps
+    keep = np.flatnonzero((ts >= start - margin) & (ts <= end + margin))
+    return groundtruth.subset(keep)
+
+
+def write_outputs(
+    out: Path,
+    trajectory: Trajectory,
+    keyframes: Trajectory,
+    points: np.ndarray,
+    summary: dict[str, Any],
+    groundtruth: Trajectory | None = None,
+) -> list[Path]:
+    """Write every file of the output folder ``out`` (created if needed); returns the paths written."""
+    out = make_out_dir(out)
+    written = [out / TRAJECTORY_FILE, out / KEYFRAMES_FILE, out / POINTS_FILE]
+    write_tum(written[0], trajectory)
+    write_tum(written[1], keyframes)
+    write_ply(written[2], points)
+    if groundtruth is not None and len(groundtruth):
+        written.append(out / GROUNDTRUTH_FILE)
+        write_tum(written[-1], groundtruth)
+    elif (out / GROUNDTRUTH_FILE).is_file():
+        (out / GROUNDTRUTH_FILE).unlink()  # a previous run's: it would be taken for this sequence's
+    written.append(out / SUMMARY_FILE)
+    write_summary(written[-1], summary)
+    log.info("wrote %s", ", ".join(str(p) for p in written))
+    return written

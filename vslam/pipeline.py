@@ -1,0 +1,378 @@
+"""One SLAM run over a sequence: open it, track every frame, refine, evaluate, write the output folder.
+
+:func:`run` is the Python API behind ``vslam run``::
+
+    import vslam
+
+    result = vslam.run("datasets/tum_fr3_teddy_sample", out="out/demo", asynchronous=False, seed=3)
+    print(result.summary["frames_tracked"], result.ate_rmse_m)
+
+The camera is ``camera`` (a :class:`~vslam.camera.Camera` or a camera YAML file) when given, else the
+sequence's own. The SLAM settings are ``SlamConfig.for_image(width, height, seed=seed)``. In synchronous mode
+(``asynchronous=False``) the same input and seed give identical trajectory files.
+
+A first Ctrl-C (SIGINT) stops feeding frames after the current one; the run then finishes (final bundle
+adjustment), evaluates and writes its outputs for the frames done so far, and :attr:`RunResult.interrupted`
+is true. A second Ctrl-C aborts at once (``KeyboardInterrupt``). The SIGINT handler is only installed while
+frames are fed, and only when :func:`run` is called from the main thread with Python's default handler.
+
+``summary.json`` (:attr:`RunResult.summary`) holds at least ``frames`` (frames fed to the tracker),
+``frames_tracked`` (poses in ``trajectory.tum``), ``initialized_at_frame`` (0-based, counted in frames fed;
+``null`` when never initialized), ``keyframes``, ``landmarks``, ``lost_events``, ``wall_s``,
+``track_ms_median``, ``track_ms_p95``, ``mapping_ms_median``, ``peak_rss_mb``, ``skipped_frames``, ``states``
+(frames per tracking state) and, against ground truth, ``ate_rmse_m``, ``ate_matched`` and ``scale``
+(``null`` without ground truth).
+"""
+
+from __future__ import annotations
+
+import logging
+import resource
+import signal
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import FrameType
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from vslam.camera import Camera
+from vslam.errors import InputError
+from vslam.trajectory.io import Trajectory
+from vslam.transforms import invert_pose
+
+if TYPE_CHECKING:
+    from vslam.slam.system import FrameResult
+    from vslam.trajectory.evaluate import Evaluation
+
+log = logging.getLogger(__name__)
+
+MODES: tuple[str, ...] = ("mono",)
+#: alignment and association window of the evaluation against ground truth
+EVAL_ALIGN = "sim3"
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """What to run: the arguments of :func:`run` (and of ``vslam run``)."""
+
+    path: Path
+    """The sequence: an image folder, a video file or a dataset folder (TUM, EuRoC, KITTI)."""
+    camera: Camera | Path | None = None
+    """The camera, or a camera YAML file to load; ``None``: the sequence's own camera."""
+    fps: float | None = None
+    """Frame rate for image folders and videos (datasets with timestamps ignore it)."""
+    out: Path | None = None
+    """Output folder for the files of :mod:`vslam.outputs`; ``None``: write nothing."""
+    max_frames: int | None = None
+    """Read only the first ``max_frames`` frames of the sequence."""
+    seed: int = 0
+    """Seed of every random choice of the SLAM (``SlamConfig.seed``)."""
+    asynchronous: bool = True
+    """Local bundle adjustment in a worker process (``False``: in line, deterministic for a seed)."""
+    progress: bool = False
+    """Show a tqdm progress bar on stderr (it turns itself off when stderr is not a terminal)."""
+    mode: str = "mono"
+    """Sensor mode; only ``"mono"`` (monocular) so far."""
+
+
+@dataclass(frozen=True, eq=False)
+class RunResult:
+    """What :func:`run` returns."""
+
+    config: RunConfig
+    """The run's arguments."""
+    summary: dict[str, Any]
+    """The contents of ``summary.json`` (see the module docstring)."""
+    trajectory: Trajectory
+    """Final ``world_from_cam`` poses of every tracked frame (``trajectory.tum``)."""
+    frame_indices: np.ndarray
+    """``(T,)`` int: the sequence's frame index (:attr:`vslam.sources.Frame.index`) of each pose."""
+    keyframes: Trajectory
+    """Final ``world_from_cam`` poses of the keyframes (``keyframes.tum``)."""
+    landmarks: np.ndarray
+    """``(P, 3)`` world positions of the live landmarks (``points.ply``)."""
+    evaluation: Evaluation | None
+    """The :class:`vslam.trajectory.evaluate.Evaluation` against the ground truth (Sim3 alignment), or
+    ``None`` without ground truth or when too few poses match it."""
+    groundtruth: Trajectory | None
+    """The ground truth over the time span of the frames fed, ±1 s (``groundtruth.tum``), or ``None``."""
+    frames: tuple[FrameResult, ...]
+    """The :class:`vslam.slam.system.FrameResult` of every frame fed, in order."""
+    interrupted: bool
+    """Whether Ctrl-C stopped the run before the end of the sequence."""
+    written: tuple[Path, ...] = field(default=())
+    """The files written (empty when ``config.out`` is ``None``)."""
+
+    @property
+    def ate_rmse_m(self) -> float | None:
+        """ATE RMSE after Sim3 alignment, metres (``None`` without an evaluation)."""
+        return None if self.evaluation is None else float(self.evaluation.ate.stats.rmse)
+
+
+def run(
+    path: str | Path,
+    camera: Camera | str | Path | None = None,
+    fps: float | None = None,
+    out: str | Path | None = None,
+    max_frames: int | None = None,
+    seed: int = 0,
+    asynchronous: bool = True,
+    progress: bool = False,
+    mode: str = "mono",
+) -> RunResult:
+    """Run SLAM on a sequence; see the module docstring and :class:`RunConfig` for the arguments.
+
+    Raises:
+        InputError: a missing path, an empty folder, a bad camera file, an image size that differs from the
+            camera's, timestamps that do not increase, an output folder that cannot be written.
+    """
+    cam = camera if camera is None or isinstance(camera, Camera) else Path(camera)
+    config = RunConfig(
+        path=Path(path),
+        camera=cam,
+        fps=fps,
+        out=None if out is None else Path(out),
+        max_frames=max_frames,
+        seed=seed,
+        asynchronous=asynchronous,
+        progress=progress,
+        mode=mode,
+    )
+    return run_config(config)
+
+
+# --------------------------------------------------------------------------------------------- helpers
+
+
+class _StopRequest:
+    """Set by the first SIGINT while frames are fed; a second SIGINT raises KeyboardInterrupt."""
+
+    def __init__(self) -> None:
+        self.requested = False
+
+    def handle(self, signum: int, frame: FrameType | None) -> None:
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+        log.warning("interrupted: stopping after this frame and writing the outputs (Ctrl-C again to abort)")
+
+
+@contextmanager
+def _sigint_stops(stop: _StopRequest) -> Iterator[None]:
+    """Route SIGINT to ``stop`` for the duration (main thread with the default handler only)."""
+    installed = False
+    if threading.current_thread() is threading.main_thread():
+        installed = signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    if installed:
+        signal.signal(signal.SIGINT, stop.handle)
+    try:
+        yield
+    finally:
+        if installed:
+            signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
+def _peak_rss_mb() -> float:
+    """Peak resident memory of this process plus the largest finished child (the BA worker), MB."""
+    unit = 1.0 if sys.platform == "darwin" else 1024.0  # ru_maxrss: bytes on macOS, KiB on Linux
+    own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    children = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    return (own + children) * unit / (1024.0 * 1024.0)
+
+
+def _percentile(values: list[float], q: float) -> float | None:
+    return float(np.percentile(values, q)) if values else None
+
+
+def _load_camera(camera: Camera | Path | None) -> Camera | None:
+    if camera is None or isinstance(camera, Camera):
+        return camera
+    return Camera.load(camera)
+
+
+def _world_from_cam(timestamps: np.ndarray, cam_from_world: np.ndarray) -> Trajectory:
+    if len(timestamps) == 0:
+        return Trajectory(np.zeros(0), np.zeros((0, 4, 4)))
+    return Trajectory(np.asarray(timestamps, dtype=float), invert_pose(cam_from_world))
+
+
+def _evaluate(groundtruth: Trajectory, estimate: Trajectory, frames: int) -> Evaluation | None:
+    """Sim3 evaluation with the project's evaluator; ``None`` (logged) when too few poses match."""
+    from vslam.trajectory.evaluate import EvalOptions, evaluate
+
+    try:
+        return evaluate(groundtruth, estimate, EvalOptions(align=EVAL_ALIGN, frames=frames or None),
+                        names=("ground truth", "trajectory"))
+    except InputError as exc:
+        log.warning("no ATE: %s", exc)
+        return None
+
+
+class _Progress:
+    """A tqdm bar on stderr with the state, keyframes and landmarks; a no-op when disabled."""
+
+    def __init__(self, enabled: bool, total: int, name: str) -> None:
+        self._bar = None
+        if enabled:
+            from tqdm import tqdm
+
+            self._bar = tqdm(total=total, desc=name, unit="frame", file=sys.stderr, disable=None,
+                             dynamic_ncols=True, leave=True)
+
+    def update(self, state: str, keyframes: int, landmarks: int) -> None:
+        if self._bar is not None:
+            self._bar.set_postfix(state=state, KFs=keyframes, landmarks=landmarks, refresh=False)
+            self._bar.update(1)
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._bar.close()
+
+
+# ------------------------------------------------------------------------------------------------- run
+
+
+def run_config(config: RunConfig) -> RunResult:
+    """Run SLAM as ``config`` says; see :func:`run`."""
+    from vslam.slam.config import SlamConfig
+    from vslam.slam.system import Slam, TrackingState
+    from vslam.sources import open_sequence
+
+    if config.mode not in MODES:
+        raise InputError(f"mode '{config.mode}' is not supported (choose from {', '.join(MODES)})")
+    start = time.perf_counter()
+    sequence = open_sequence(config.path, _load_camera(config.camera), config.fps, config.max_frames)
+    camera = sequence.camera
+    if config.out is not None:
+        from vslam.outputs import make_out_dir
+
+        make_out_dir(config.out)  # fail before the run, not after it
+    slam_config = SlamConfig.for_image(camera.width, camera.height, seed=config.seed)
+    log.info("running %r (%s, seed %d)", sequence, "asynchronous" if config.asynchronous else "synchronous",
+             config.seed)
+    results: list[FrameResult] = []
+    dataset_index: list[int] = []
+    stop = _StopRequest()
+    interrupted = False
+    slam = Slam(camera, slam_config, asynchronous=config.asynchronous)
+    try:
+        bar = _Progress(config.progress, len(sequence), sequence.name)
+        previous: float | None = None
+        try:
+            with _sigint_stops(stop):
+                for frame in sequence:
+                    if previous is not None and not frame.timestamp > previous:
+                        raise InputError(
+                            f"timestamp {frame.timestamp!r} of frame {frame.index} does not increase "
+                            f"(previous {previous!r})",
+                            path=frame.path,
+                        )
+                    previous = frame.timestamp
+                    result = slam.track(frame.image, frame.timestamp)
+                    results.append(result)
+                    dataset_index.append(frame.index)
+                    bar.update(result.state.value, len(slam.map.keyframes), slam.map.n_landmarks)
+                    if stop.requested:
+                        break
+        except KeyboardInterrupt:
+            stop.requested = True
+        except InputError:
+            raise
+        except Exception as exc:  # e.g. a broken BA worker: a terminal's Ctrl-C reaches it too
+            if not stop.requested:
+                raise
+            log.warning("stopped after Ctrl-C: %s", exc or type(exc).__name__)
+        finally:
+            bar.close()
+        interrupted = stop.requested
+        if interrupted:
+            log.warning("interrupted after %d frames: finishing the map, writing the outputs", len(results))
+        try:
+            slam.finish()
+        except (Exception, KeyboardInterrupt) as exc:  # Ctrl-C reached the BA worker: keep the poses
+            if not interrupted:
+                raise
+            log.warning("final bundle adjustment skipped: %s", exc or type(exc).__name__)
+    finally:
+        slam.close()
+    wall = time.perf_counter() - start
+
+    feed_idx, stamps, cam_from_world = slam.trajectory()
+    trajectory = _world_from_cam(stamps, cam_from_world)
+    kf_stamps, kf_cam_from_world = slam.keyframe_poses()
+    keyframes = _world_from_cam(kf_stamps, kf_cam_from_world)
+    live = slam.map.live_ids()
+    landmarks = np.array(slam.map.positions[live], dtype=float).reshape(-1, 3)
+    frame_indices = np.array([dataset_index[i] for i in feed_idx], dtype=int)
+
+    groundtruth = None
+    evaluation = None
+    if sequence.groundtruth is not None and results:
+        from vslam.outputs import groundtruth_span
+
+        groundtruth = groundtruth_span(sequence.groundtruth, results[0].timestamp, results[-1].timestamp)
+        evaluation = _evaluate(groundtruth, trajectory, len(results))
+
+    track_ms = [r.track_ms for r in results]
+    mapping_ms = [r.mapping_ms for r in results]
+    states = {s.value: sum(1 for r in results if r.state == s) for s in TrackingState}
+    ev = evaluation
+    summary: dict[str, Any] = {
+        "sequence": sequence.name,
+        "layout": sequence.layout,
+        "path": str(sequence.info.path),
+        "mode": config.mode,
+        "seed": config.seed,
+        "asynchronous": config.asynchronous,
+        "frames": len(results),
+        "frames_listed": len(sequence),
+        "skipped_frames": sequence.skipped,
+        "frames_tracked": len(trajectory),
+        "tracked_fraction": len(trajectory) / len(results) if results else None,
+        "initialized_at_frame": slam.initialized_at_frame,
+        "keyframes": len(keyframes),
+        "landmarks": int(len(landmarks)),
+        "lost_events": slam.lost_events,
+        "states": states,
+        "interrupted": interrupted,
+        "wall_s": wall,
+        "fps": len(results) / wall if wall > 0 else None,
+        "track_ms_median": _percentile(track_ms, 50),
+        "track_ms_p95": _percentile(track_ms, 95),
+        "track_ms_max": max(track_ms, default=None),
+        "mapping_ms_median": _percentile(mapping_ms, 50),
+        "mapping_ms_p95": _percentile(mapping_ms, 95),
+        "peak_rss_mb": _peak_rss_mb(),
+        "groundtruth": groundtruth is not None,
+        "align": EVAL_ALIGN,
+        "ate_rmse_m": None if ev is None else float(ev.ate.stats.rmse),
+        "ate_matched": None if ev is None else int(ev.association.matched),
+        "scale": None if ev is None else float(ev.alignment.scale),
+    }
+    if ev is not None:
+        log.info("ATE %.4f m (%s, %d poses)", ev.ate.stats.rmse, EVAL_ALIGN, ev.association.matched)
+
+    written: list[Path] = []
+    if config.out is not None:
+        from vslam.outputs import write_outputs
+
+        written = write_outputs(config.out, trajectory, keyframes, landmarks, summary, groundtruth)
+    return RunResult(
+        config=config,
+        summary=summary,
+        trajectory=trajectory,
+        frame_indices=frame_indices,
+        keyframes=keyframes,
+        landmarks=landmarks,
+        evaluation=evaluation,
+        groundtruth=groundtruth,
+        frames=tuple(results),
+        interrupted=interrupted,
+        written=tuple(written),
+    )

@@ -1,0 +1,96 @@
+"""``vslam run PATH``: monocular SLAM on an image folder, a video or a dataset sequence.
+
+Writes ``trajectory.tum``, ``keyframes.tum``, ``points.ply``, ``summary.json`` and (with ground truth)
+``groundtruth.tum`` into ``--out`` (default ``out/<sequence folder name>``), prints a summary and, when the
+sequence has ground truth, ends with its ATE. Exit codes: 0 done, 2 bad input (one line on stderr), 130
+interrupted by Ctrl-C (the outputs of the frames done so far are written).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+from pathlib import Path
+from typing import Any
+
+from vslam.pipeline import MODES, RunConfig, RunResult, run_config
+
+log = logging.getLogger(__name__)
+
+#: exit code of a run stopped by Ctrl-C (128 + SIGINT)
+EXIT_INTERRUPTED = 130
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``vslam run``."""
+    parser.add_argument(
+        "path", metavar="PATH", help="image folder, video file, or TUM / EuRoC / KITTI sequence"
+    )
+    parser.add_argument("--camera", metavar="FILE", help="camera YAML file (default: the dataset's own)")
+    parser.add_argument("--fps", type=float, metavar="F", help="frame rate of an image folder or a video")
+    parser.add_argument("--out", metavar="DIR", help="output folder (default: out/<sequence folder name>)")
+    parser.add_argument("--max-frames", type=int, metavar="N", help="use only the first N frames")
+    parser.add_argument("--seed", type=int, default=0, metavar="S", help="random seed (default 0)")
+    parser.add_argument("--mode", choices=MODES, default="mono", help="sensor mode (default mono)")
+    parser.add_argument(
+        "--sync",
+        action="store_true",
+        help="local bundle adjustment in line instead of in a worker process (slower, deterministic)",
+    )
+    parser.add_argument("--no-viewer", action="store_true", help="do not open the browser viewer")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar; print only the last line")
+
+
+def config_from_args(args: argparse.Namespace) -> RunConfig:
+    """The :class:`RunConfig` of parsed ``vslam run`` arguments."""
+    path = Path(args.path)
+    out = Path(args.out) if args.out else Path("out") / (path.resolve().name or "run")
+    return RunConfig(
+        path=path,
+        camera=None if args.camera is None else Path(args.camera),
+        fps=args.fps,
+        out=out,
+        max_frames=args.max_frames,
+        seed=args.seed,
+        asynchronous=not args.sync,
+        progress=not args.quiet,
+        mode=args.mode,
+    )
+
+
+def _num(value: Any, fmt: str) -> str:
+    return "-" if value is None else format(value, fmt)
+
+
+def summary_lines(result: RunResult) -> list[str]:
+    """The lines printed after a run; the last is the ATE when the sequence has ground truth."""
+    s = result.summary
+    init = s["initialized_at_frame"]
+    skipped = f", {s['skipped_frames']} skipped" if s["skipped_frames"] else ""
+    lines = [
+        f"{s['sequence']}: tracked {s['frames_tracked']} of {s['frames']} frames{skipped}, "
+        + ("never initialized" if init is None else f"initialized at frame {init}")
+        + f", {s['lost_events']} lost event{'s' if s['lost_events'] != 1 else ''}",
+        f"{s['keyframes']} keyframes, {s['landmarks']} landmarks",
+        f"wall {s['wall_s']:.1f} s ({_num(s['fps'], '.1f')} frames/s), track ms median "
+        f"{_num(s['track_ms_median'], '.1f')} p95 {_num(s['track_ms_p95'], '.1f')}, mapping ms median "
+        f"{_num(s['mapping_ms_median'], '.1f')}, peak RSS {s['peak_rss_mb']:.0f} MB",
+    ]
+    if result.interrupted:
+        lines.append("interrupted: outputs cover the frames done so far")
+    if result.written:
+        lines.append(f"wrote {result.written[0].parent}: {' '.join(p.name for p in result.written)}")
+    if result.evaluation is not None:
+        lines.append(f"ATE {s['ate_rmse_m']:.4f} m (Sim3, {s['ate_matched']} poses)")
+    elif s["groundtruth"]:
+        lines.append("ATE: not available (too few tracked poses match the ground truth)")
+    return lines
+
+
+def main(args: argparse.Namespace) -> int:
+    """Run ``vslam run``; returns 0, or 130 when interrupted."""
+    result = run_config(config_from_args(args))
+    lines = summary_lines(result)
+    for line in lines[-1:] if args.quiet else lines:
+        print(line, flush=True)
+    return EXIT_INTERRUPTED if result.interrupted else 0
