@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import logging
 import re
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -39,8 +40,12 @@ def is_tum(path: Path) -> bool:
 
 
 def calib_dir() -> Path:
-    """The project's ``calib/`` folder of camera files (beside the ``vslam`` package in a checkout)."""
-    return Path(__file__).resolve().parents[2] / "calib"
+    """The project's ``calib/`` folder of camera files: beside the ``vslam`` package in a checkout or an
+    editable install, else ``<prefix>/share/vslam/calib`` where a wheel installs it."""
+    checkout = Path(__file__).resolve().parents[2] / "calib"
+    if checkout.is_dir():
+        return checkout
+    return Path(sys.prefix) / "share" / "vslam" / "calib"
 
 
 def read_list(path: Path) -> tuple[np.ndarray, list[Path], list[int]]:
