@@ -4,6 +4,7 @@
    generated Manhattan 2-D and sphere 3-D graphs, and ATE of the optimized poses against the odometry chain.
 2. GNC with 10 % of the loop edges replaced by wrong ones: ATE against the outlier-free optimum.
 3. Speed: a 10 000-pose Manhattan graph with 1 000 loop edges, Levenberg-Marquardt.
+4. iSAM2 fed one pose at a time against batch LM on the sphere graph.
 
 Usage::
 
@@ -101,6 +102,23 @@ def outlier_rows(name: str, gen: GeneratedGraph, seed: int) -> list[dict[str, ob
     return rows
 
 
+def isam2_row(name: str, gen: GeneratedGraph) -> dict[str, object]:
+    """iSAM2 (poses fed one at a time) against batch LM on the same graph."""
+    batch = gen.pose_graph()
+    ref = batch.optimize()
+    inc = gen.pose_graph()
+    res = inc.optimize("isam2")
+    est, best = inc.estimates(), batch.estimates()
+    diff = max(float(np.abs(_position(est[k]) - _position(best[k])).max()) for k in est)
+    return {"graph": name, "batch_chi2": ref.chi2_final, "isam2_chi2": res.chi2_final,
+            "rel": abs(res.chi2_final - ref.chi2_final) / ref.chi2_final, "max_diff": diff,
+            "updates": res.iterations, "time": res.time_s, "batch_time": ref.time_s}
+
+
+def _position(p: np.ndarray) -> np.ndarray:
+    return p[:2] if p.shape == (3,) else p[:3, 3]
+
+
 def timing(num_poses: int, num_loops: int, repeats: int, tmp: Path) -> dict[str, object]:
     gen = manhattan_2d(num_poses, num_loops, seed=0)
     path = tmp / "big.g2o"
@@ -146,7 +164,7 @@ def _commit() -> str:
 
 
 def markdown(chi2_rows: list[dict[str, object]], gnc: list[dict[str, object]], speed: dict[str, object],
-             command: str) -> str:
+             isam: dict[str, object], command: str) -> str:
     lines = [
         "# Pose-graph back end benchmarks (`vslam.graph`)",
         "",
@@ -195,6 +213,14 @@ def markdown(chi2_rows: list[dict[str, object]], gnc: list[dict[str, object]], s
         "",
         f"Median of {speed['repeats']} runs. Acceptance: optimize <= 5 s.",
         "",
+        "## Incremental (iSAM2, one pose per update, relinearize threshold 0.01) against batch LM",
+        "",
+        "| graph | chi2 batch | chi2 iSAM2 | rel. diff | max position diff | updates | time s iSAM2 | "
+        "time s batch |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|",
+        f"| {isam['graph']} | {isam['batch_chi2']:.10g} | {isam['isam2_chi2']:.10g} | {isam['rel']:.2e} | "
+        f"{isam['max_diff']:.2e} | {isam['updates']} | {isam['time']:.2f} | {isam['batch_time']:.2f} |",
+        "",
     ]
     return "\n".join(lines)
 
@@ -216,8 +242,9 @@ def main(argv: list[str] | None = None) -> int:
         gnc = outlier_rows(f"manhattan-{n2d}", manhattan, seed=1) + outlier_rows(
             f"sphere-{rings}x{per_ring}", sphere, seed=1)
         speed = timing(*big, repeats=1 if args.quick else 3, tmp=tmp)
+        isam = isam2_row(f"sphere-{rings}x{per_ring}", sphere)
     command = "python tools/bench_pose_graph.py" + (" --quick" if args.quick else "")
-    text = markdown(chi2_rows, gnc, speed, command)
+    text = markdown(chi2_rows, gnc, speed, isam, command)
     print(text)
     if not args.no_write:
         args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -11,7 +11,7 @@
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Any, Literal
 
 import gtsam
 import numpy as np
@@ -19,6 +19,8 @@ import numpy as np
 from vslam.transforms import decompose_similarity, make_similarity, matrix_to_se2
 
 PoseKind = Literal["se2", "se3", "sim3"]
+#: gtsam.Pose2, gtsam.Pose3 or gtsam.Similarity3 (kept internal to vslam.graph)
+GtsamPose = Any
 
 
 class PoseKindAdapter:
@@ -59,7 +61,7 @@ class PoseKindAdapter:
             return make_similarity(1.0, r, t)
         return make_similarity(s, r, t)
 
-    def to_gtsam(self, p: np.ndarray) -> object:
+    def to_gtsam(self, p: np.ndarray) -> GtsamPose:
         if self.name == "se2":
             return gtsam.Pose2(float(p[0]), float(p[1]), float(p[2]))
         s, r, t = decompose_similarity(p)
@@ -68,7 +70,7 @@ class PoseKindAdapter:
             return gtsam.Pose3(rot, t)
         return gtsam.Similarity3(rot, t / s, s)  # gtsam maps p to s (R p + t')
 
-    def from_gtsam(self, g: object) -> np.ndarray:
+    def from_gtsam(self, g: GtsamPose) -> np.ndarray:
         if self.name == "se2":
             return np.array([g.x(), g.y(), g.theta()])
         if self.name == "se3":

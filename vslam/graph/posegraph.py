@@ -27,12 +27,12 @@ import logging
 import time
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import gtsam
 import numpy as np
 
-from vslam.graph.kinds import PoseKind, PoseKindAdapter
+from vslam.graph.kinds import GtsamPose, PoseKind, PoseKindAdapter
 
 logger = logging.getLogger(__name__)
 
@@ -97,10 +97,10 @@ class PoseGraph:
         self._order: list[int] = []
         self._initial: dict[int, np.ndarray] = {}
         self._estimate: dict[int, np.ndarray] = {}
-        self._gt_estimate: dict[int, object] = {}
+        self._gt_estimate: dict[int, GtsamPose] = {}
         self._fixed: set[int] = set()
         self._edges: list[Edge] = []
-        self._gt_edges: list[tuple[object, object]] = []  # (gtsam measurement, gtsam Gaussian noise)
+        self._gt_edges: list[tuple[GtsamPose, Any]] = []  # (gtsam measurement, gtsam Gaussian noise)
         self._eval_graph = gtsam.NonlinearFactorGraph()
         self._last_robust: tuple[str | None, float | None] = (None, None)
         self._last_outliers: frozenset[int] = frozenset()
@@ -240,7 +240,7 @@ class PoseGraph:
                 out.append(i)
         return tuple(out)
 
-    def _noise(self, k: int, robust: str | None, scale: float | None) -> object:
+    def _noise(self, k: int, robust: str | None, scale: float | None) -> Any:
         base = self._gt_edges[k][1]
         if robust in (None, "gnc"):
             return base
@@ -249,7 +249,7 @@ class PoseGraph:
         kernel = m_estimator.Huber if robust == "huber" else m_estimator.Cauchy
         return gtsam.noiseModel.Robust.Create(kernel.Create(width), base)
 
-    def _factor(self, k: int, fixed: set[int], robust: str | None, scale: float | None) -> object | None:
+    def _factor(self, k: int, fixed: set[int], robust: str | None, scale: float | None) -> Any:
         """Factor of edge ``k`` with fixed poses as constants; ``None`` when both ends are fixed."""
         e = self._edges[k]
         gm = self._gt_edges[k][0]
@@ -316,7 +316,7 @@ class PoseGraph:
         feeding). ``relative_tolerance`` / ``absolute_tolerance``: LM / GN stop on the relative / absolute
         decrease of gtsam's error (chi2 / 2); iSAM2 stops when chi2 changes by less than
         ``relative_tolerance``. ``relinearize_threshold``: iSAM2's relinearization threshold on the tangent
-        delta (checked at every update); the iSAM2 answer matches the batch one to a small fraction of it.
+        delta (checked at every update); the iSAM2 answer matches the batch one to about 1 % of it.
         """
         if method not in _METHODS:
             raise ValueError(f"unknown method {method!r} (choose {', '.join(_METHODS)})")
