@@ -13,8 +13,10 @@ sequence's own. The SLAM settings are ``SlamConfig.for_image(width, height, seed
 
 A first Ctrl-C (SIGINT) stops feeding frames after the current one; the run then finishes (final bundle
 adjustment), evaluates and writes its outputs for the frames done so far, and :attr:`RunResult.interrupted`
-is true. A second Ctrl-C aborts at once (``KeyboardInterrupt``). The SIGINT handler is only installed while
-frames are fed, and only when :func:`run` is called from the main thread with Python's default handler.
+is true. A second Ctrl-C aborts without outputs (``KeyboardInterrupt``). The SIGINT handler is only installed
+while frames are fed, and only when :func:`run` is called from the main thread with Python's default handler;
+SIGINT is blocked while a frame is tracked (it takes effect after the frame), which also keeps it from the
+bundle adjustment worker process.
 
 ``summary.json`` (:attr:`RunResult.summary`) holds at least ``frames`` (frames fed to the tracker),
 ``frames_tracked`` (poses in ``trajectory.tum``), ``initialized_at_frame`` (0-based, counted in frames fed;
@@ -178,6 +180,24 @@ def _sigint_stops(stop: _StopRequest) -> Iterator[None]:
             signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
+@contextmanager
+def _sigint_deferred() -> Iterator[None]:
+    """Block SIGINT in this thread for the duration; a Ctrl-C meanwhile is delivered at the end.
+
+    Frames are tracked inside this, so a Ctrl-C never lands in the middle of a map update, and the bundle
+    adjustment worker process that :class:`~vslam.slam.system.Slam` spawns during a frame inherits the
+    blocked signal: a terminal's Ctrl-C (sent to the whole process group) then does not kill it.
+    """
+    if not hasattr(signal, "pthread_sigmask"):
+        yield
+        return
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
 def _peak_rss_mb() -> float:
     """Peak resident memory of this process plus the largest finished child (the BA worker), MB."""
     unit = 1.0 if sys.platform == "darwin" else 1024.0  # ru_maxrss: bytes on macOS, KiB on Linux
@@ -274,9 +294,10 @@ def run_config(config: RunConfig) -> RunResult:
                             path=frame.path,
                         )
                     previous = frame.timestamp
-                    result = slam.track(frame.image, frame.timestamp)
+                    dataset_index.append(frame.index)  # before track: its index counts even if it fails
+                    with _sigint_deferred():
+                        result = slam.track(frame.image, frame.timestamp)
                     results.append(result)
-                    dataset_index.append(frame.index)
                     bar.update(result.state.value, len(slam.map.keyframes), slam.map.n_landmarks)
                     if stop.requested:
                         break

@@ -1,0 +1,290 @@
+"""`vslam run`, its output folder and the Python API (`vslam.Slam`, `vslam.run`) on the bundled TUM sample."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+SAMPLE = REPO / "datasets" / "tum_fr3_teddy_sample"
+CAMERA = REPO / "calib" / "tum_fr3.yaml"
+SUMMARY_KEYS = {
+    "frames",
+    "frames_tracked",
+    "initialized_at_frame",
+    "keyframes",
+    "landmarks",
+    "lost_events",
+    "wall_s",
+    "track_ms_median",
+    "track_ms_p95",
+    "mapping_ms_median",
+    "peak_rss_mb",
+    "skipped_frames",
+    "states",
+    "ate_rmse_m",
+    "ate_matched",
+    "scale",
+}
+ATE_LINE = re.compile(r"^ATE (\d+\.\d+) m \(Sim3, (\d+) poses\)$")
+#: loose sanity bound on the Sim3 ATE of 60 sample frames; the accuracy targets live in the benchmark
+ATE_SANITY_M = 0.10
+
+
+def _env() -> dict[str, str]:
+    return {**os.environ, "PYTHONPATH": str(REPO)}
+
+
+def _reset_sigint() -> None:
+    """In the child before exec: default SIGINT even when the test runner ignores it (background jobs)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
+def _command(*args: str | Path) -> list[str]:
+    return [sys.executable, "-m", "vslam", "run", *map(str, args)]
+
+
+def vslam_run(*args: str | Path, timeout: float = 120) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        _command(*args), capture_output=True, text=True, timeout=timeout, cwd=REPO, env=_env()
+    )
+
+
+def tum_copy(dst: Path, n: int, order: list[int] | None = None) -> Path:
+    """A TUM folder with the first ``n`` sample frames (rgb.txt lines in ``order``), images copied."""
+    lines = (SAMPLE / "rgb.txt").read_text().splitlines()
+    header = [ln for ln in lines if ln.startswith("#")]
+    data = [ln for ln in lines if ln.strip() and not ln.startswith("#")][:n]
+    (dst / "rgb").mkdir(parents=True)
+    for ln in data:
+        name = ln.split()[1]
+        shutil.copyfile(SAMPLE / name, dst / name)
+    if order is not None:
+        data = [data[i] for i in order]
+    (dst / "rgb.txt").write_text("\n".join(header + data) + "\n")
+    shutil.copyfile(SAMPLE / "groundtruth.txt", dst / "groundtruth.txt")
+    return dst
+
+
+def assert_one_line_error(proc: subprocess.CompletedProcess[str], *words: str) -> str:
+    assert proc.returncode == 2, proc.stderr
+    assert "Traceback" not in proc.stderr
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1, proc.stderr
+    assert lines[0].startswith("vslam run: error: ")
+    for w in words:
+        assert w in lines[0], lines[0]
+    return lines[0]
+
+
+# ------------------------------------------------------------------------------------------ the sample
+
+
+def test_sample_run_outputs(tmp_path: Path) -> None:
+    from vslam.bench import collect_run
+    from vslam.bench_suite import SuiteEntry
+    from vslam.outputs import read_ply_points
+    from vslam.trajectory.io import read_trajectory
+
+    out = tmp_path / "out"
+    proc = vslam_run(SAMPLE, "--out", out, "--no-viewer", "--sync", "--max-frames", 60, "--seed", 0)
+    assert proc.returncode == 0, proc.stderr
+    assert "Traceback" not in proc.stderr
+    for name in ("trajectory.tum", "keyframes.tum", "points.ply", "summary.json", "groundtruth.tum"):
+        assert (out / name).is_file(), name
+    summary = json.loads((out / "summary.json").read_text())
+    assert SUMMARY_KEYS <= summary.keys()
+    assert summary["frames"] == 60 and summary["skipped_frames"] == 0 and not summary["interrupted"]
+    assert 0 < summary["frames_tracked"] <= summary["frames"]
+    assert summary["keyframes"] >= 2 and summary["landmarks"] > 0
+    assert 0 <= summary["initialized_at_frame"] < summary["frames"]
+    assert sum(summary["states"].values()) == summary["frames"]
+    assert summary["wall_s"] > 0 and summary["peak_rss_mb"] > 0
+    assert 0 < summary["track_ms_median"] <= summary["track_ms_p95"]
+
+    trajectory = read_trajectory(out / "trajectory.tum")
+    assert len(trajectory) == summary["frames_tracked"]
+    assert len(read_trajectory(out / "keyframes.tum")) == summary["keyframes"]
+    points = read_ply_points(out / "points.ply")
+    assert points.shape == (summary["landmarks"], 3) and np.isfinite(points).all()
+    gt = read_trajectory(out / "groundtruth.tum")
+    assert gt.timestamps[0] >= trajectory.timestamps[0] - 1.0 - 1e-6
+    assert gt.timestamps[-1] <= trajectory.timestamps[-1] + 1.0 + 1e-6
+
+    last = proc.stdout.strip().splitlines()[-1]
+    match = ATE_LINE.match(last)
+    assert match, proc.stdout
+    assert float(match.group(1)) == pytest.approx(summary["ate_rmse_m"], abs=1e-4)
+    assert int(match.group(2)) == summary["ate_matched"] >= 2
+    assert summary["ate_rmse_m"] < ATE_SANITY_M
+
+    # the bench reads this folder as it is
+    record = collect_run(SuiteEntry(name="sample", path=SAMPLE, align="sim3"), 1, out)
+    assert record.ok, record.error
+    assert record.metrics["ate_rmse_m"] == pytest.approx(summary["ate_rmse_m"], rel=1e-6)
+
+
+def test_sync_runs_are_identical(tmp_path: Path) -> None:
+    args = ("--no-viewer", "--sync", "--seed", "3", "--max-frames", "40", "--quiet")
+    procs = [
+        subprocess.Popen(
+            _command(SAMPLE, "--out", tmp_path / f"r{k}", *args),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            cwd=REPO,
+            env=_env(),
+        )
+        for k in (1, 2)
+    ]
+    for p in procs:
+        _, err = p.communicate(timeout=120)
+        assert p.returncode == 0, err
+    for name in ("trajectory.tum", "keyframes.tum", "points.ply"):
+        first, second = (tmp_path / "r1" / name).read_bytes(), (tmp_path / "r2" / name).read_bytes()
+        assert first == second, name
+    assert len((tmp_path / "r1" / "trajectory.tum").read_text().splitlines()) > 10
+
+
+def test_ctrl_c_writes_outputs(tmp_path: Path) -> None:
+    """SIGINT to the whole process group (as a terminal sends it), asynchronous mode with its BA worker."""
+    out = tmp_path / "out"
+    proc = subprocess.Popen(
+        _command(SAMPLE, "--out", out, "--no-viewer", "-v"),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=REPO,
+        env=_env(),
+        start_new_session=True,
+        preexec_fn=_reset_sigint,
+    )
+    assert proc.stderr is not None
+    seen = []
+    for line in proc.stderr:
+        seen.append(line)
+        if "vslam.pipeline: running" in line:
+            break
+    time.sleep(2.0)
+    os.killpg(proc.pid, signal.SIGINT)
+    stdout, stderr = proc.communicate(timeout=120)
+    stderr = "".join(seen) + stderr
+    assert proc.returncode == 130, stderr
+    assert "Traceback" not in stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["interrupted"] and 0 < summary["frames"] < 100
+    lines = [ln for ln in (out / "trajectory.tum").read_text().splitlines() if not ln.startswith("#")]
+    assert len(lines) == summary["frames_tracked"]
+    assert "interrupted" in stdout
+
+
+# ------------------------------------------------------------------------------------------- bad input
+
+
+def test_missing_path(tmp_path: Path) -> None:
+    assert_one_line_error(vslam_run(tmp_path / "nothing", "--out", tmp_path / "o"), "no such file")
+
+
+def test_empty_folder(tmp_path: Path) -> None:
+    (tmp_path / "empty").mkdir()
+    assert_one_line_error(vslam_run(tmp_path / "empty", "--out", tmp_path / "o"), "empty")
+
+
+def test_camera_missing_key(tmp_path: Path) -> None:
+    camera = tmp_path / "cam.yaml"
+    camera.write_text("\n".join(ln for ln in CAMERA.read_text().splitlines() if not ln.startswith("fx")))
+    proc = vslam_run(SAMPLE, "--camera", camera, "--out", tmp_path / "o")
+    assert_one_line_error(proc, "cam.yaml", "missing", "fx")
+
+
+def test_image_size_mismatch(tmp_path: Path) -> None:
+    camera = tmp_path / "cam.yaml"
+    camera.write_text(CAMERA.read_text().replace("width: 640", "width: 320"))
+    proc = vslam_run(SAMPLE, "--camera", camera, "--out", tmp_path / "o")
+    assert_one_line_error(proc, "640x480", "320x480")
+
+
+def test_non_monotonic_timestamps(tmp_path: Path) -> None:
+    seq = tum_copy(tmp_path / "seq", 6, order=[0, 1, 3, 2, 4, 5])
+    proc = vslam_run(seq, "--out", tmp_path / "o")
+    assert_one_line_error(proc, "rgb.txt", "timestamp")
+
+
+def test_corrupt_image_is_skipped_and_counted(tmp_path: Path) -> None:
+    seq = tum_copy(tmp_path / "seq", 8)
+    victim = sorted((seq / "rgb").iterdir())[4]
+    data = victim.read_bytes()
+    victim.write_bytes(data[: len(data) // 2])  # truncated PNG
+    out = tmp_path / "o"
+    proc = vslam_run(seq, "--out", out, "--sync", "--no-viewer", "--quiet")
+    assert proc.returncode == 0, proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert victim.name in proc.stderr and "truncated" in proc.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["skipped_frames"] == 1
+    assert summary["frames"] == 7 and summary["frames_listed"] == 8
+
+
+def test_bad_option_values(tmp_path: Path) -> None:
+    assert_one_line_error(vslam_run(SAMPLE, "--max-frames", "0", "--out", tmp_path / "o"), "max_frames")
+    (tmp_path / "file").write_text("x")
+    assert_one_line_error(vslam_run(SAMPLE, "--out", tmp_path / "file", "--max-frames", "3"), "not a folder")
+
+
+# ------------------------------------------------------------------------------------------ Python API
+
+
+def test_import_is_light() -> None:
+    heavy = "('cv2', 'gtsam', 'numpy', 'vslam.slam.system')"
+    code = f"import sys, vslam; print(sorted(m for m in {heavy} if m in sys.modules))"
+    proc = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=_env(), check=True
+    )
+    assert proc.stdout.strip() == "[]"
+
+
+def test_python_slam_api() -> None:
+    import vslam
+    from vslam.sources import open_sequence
+
+    sequence = open_sequence(SAMPLE, max_frames=12)
+    slam = vslam.Slam(sequence.camera, vslam.SlamConfig.for_image(640, 480, seed=0))
+    try:
+        results = [slam.track(f.image, f.timestamp) for f in sequence]
+    finally:
+        slam.close()
+    assert all(isinstance(r.state, vslam.TrackingState) for r in results)
+    assert results[0].state == vslam.TrackingState.NOT_INITIALIZED and results[0].cam_from_world is None
+    tracked = [r for r in results if r.state == vslam.TrackingState.OK]
+    assert tracked, [r.state for r in results]
+    for r in tracked:
+        assert r.cam_from_world is not None and r.cam_from_world.shape == (4, 4)
+        assert np.isfinite(r.cam_from_world).all()
+        np.testing.assert_allclose(r.cam_from_world[3], [0, 0, 0, 1])
+        rotation = r.cam_from_world[:3, :3]
+        np.testing.assert_allclose(rotation @ rotation.T, np.eye(3), atol=1e-6)
+
+
+def test_python_run_api(tmp_path: Path) -> None:
+    import vslam
+
+    result = vslam.run(SAMPLE, camera=CAMERA, out=tmp_path / "o", max_frames=10, seed=1, asynchronous=False)
+    assert isinstance(result, vslam.RunResult) and not result.interrupted
+    assert result.summary["frames"] == 10
+    assert len(result.trajectory) == result.summary["frames_tracked"] == len(result.frame_indices)
+    assert len(result.keyframes) == result.summary["keyframes"]
+    assert result.landmarks.shape == (result.summary["landmarks"], 3)
+    assert {p.name for p in result.written} >= {"trajectory.tum", "summary.json", "groundtruth.tum"}
+    if result.evaluation is not None:
+        assert result.ate_rmse_m == pytest.approx(result.summary["ate_rmse_m"])
+    assert len(result.frames) == 10 and np.isfinite(result.trajectory.poses).all()
