@@ -132,6 +132,7 @@ def transform_points(a_from_b: FloatArray, points_b: FloatArray) -> FloatArray:
     a_from_b = np.asarray(a_from_b, dtype=float)
     return np.asarray(points_b, dtype=float) @ a_from_b[:3, :3].T + a_from_b[:3, 3]
 
+
 def quat_slerp_xyzw(q0: FloatArray, q1: FloatArray, alpha: FloatArray) -> FloatArray:
     """Spherical linear interpolation of unit quaternions ``(..., 4)`` (x y z w) at fractions ``alpha (...)``.
 
