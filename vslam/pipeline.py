@@ -35,7 +35,7 @@ import sys
 import threading
 import time
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import FrameType
@@ -239,18 +239,25 @@ class _Progress:
 
     def __init__(self, enabled: bool, total: int, name: str) -> None:
         self._bar = None
+        self._stack = ExitStack()
         if enabled:
             from tqdm import tqdm
+            from tqdm.contrib.logging import logging_redirect_tqdm
 
             self._bar = tqdm(total=total, desc=name, unit="frame", file=sys.stderr, disable=None,
                              dynamic_ncols=True, leave=True)
+            if not self._bar.disable:  # log lines above the bar instead of through it
+                self._stack.enter_context(logging_redirect_tqdm())
 
-    def update(self, state: str, keyframes: int, landmarks: int) -> None:
+    def update(self, position: int, state: str, keyframes: int, landmarks: int) -> None:
+        """Frames up to list position ``position`` done (skipped frames count as done)."""
         if self._bar is not None:
-            self._bar.set_postfix(state=state, KFs=keyframes, landmarks=landmarks, refresh=False)
-            self._bar.update(1)
+            postfix = {"state": state, "KFs": keyframes, "landmarks": landmarks}
+            self._bar.set_postfix(ordered_dict=postfix, refresh=False)
+            self._bar.update(max(0, position + 1 - self._bar.n))
 
     def close(self) -> None:
+        self._stack.close()
         if self._bar is not None:
             self._bar.close()
 
@@ -298,7 +305,7 @@ def run_config(config: RunConfig) -> RunResult:
                     with _sigint_deferred():
                         result = slam.track(frame.image, frame.timestamp)
                     results.append(result)
-                    bar.update(result.state.value, len(slam.map.keyframes), slam.map.n_landmarks)
+                    bar.update(frame.index, result.state.value, len(slam.map.keyframes), slam.map.n_landmarks)
                     if stop.requested:
                         break
         except KeyboardInterrupt:
