@@ -13,10 +13,10 @@ sequence's own. The SLAM settings are ``SlamConfig.for_image(width, height, seed
 
 A first Ctrl-C (SIGINT) stops feeding frames after the current one; the run then finishes (final bundle
 adjustment), evaluates and writes its outputs for the frames done so far, and :attr:`RunResult.interrupted`
-is true. A second Ctrl-C aborts without outputs (``KeyboardInterrupt``). The SIGINT handler is only installed
-while frames are fed, and only when :func:`run` is called from the main thread with Python's default handler;
-SIGINT is blocked while a frame is tracked (it takes effect after the frame), which also keeps it from the
-bundle adjustment worker process.
+is true. A second Ctrl-C stops at once (the final bundle adjustment is skipped; the outputs are still
+written). The SIGINT handler is only installed while frames are fed, and only when :func:`run` is called from
+the main thread with Python's default handler. SIGINT is blocked while a frame is tracked (it takes effect
+after the frame), which also keeps it from the bundle adjustment worker process that the frame may start.
 
 ``summary.json`` (:attr:`RunResult.summary`) holds at least ``frames`` (frames fed to the tracker),
 ``frames_tracked`` (poses in ``trajectory.tum``), ``initialized_at_frame`` (0-based, counted in frames fed;
@@ -162,7 +162,7 @@ class _StopRequest:
         if self.requested:
             raise KeyboardInterrupt
         self.requested = True
-        log.warning("interrupted: stopping after this frame and writing the outputs (Ctrl-C again to abort)")
+        log.warning("interrupted: stopping after this frame and writing the outputs (Ctrl-C again: at once)")
 
 
 @contextmanager
@@ -285,6 +285,7 @@ def run_config(config: RunConfig) -> RunResult:
              config.seed)
     results: list[FrameResult] = []
     dataset_index: list[int] = []
+    fed_stamps: list[float] = []
     stop = _StopRequest()
     interrupted = False
     slam = Slam(camera, slam_config, asynchronous=config.asynchronous)
@@ -302,6 +303,7 @@ def run_config(config: RunConfig) -> RunResult:
                         )
                     previous = frame.timestamp
                     dataset_index.append(frame.index)  # before track: its index counts even if it fails
+                    fed_stamps.append(frame.timestamp)
                     with _sigint_deferred():
                         result = slam.track(frame.image, frame.timestamp)
                     results.append(result)
@@ -341,12 +343,13 @@ def run_config(config: RunConfig) -> RunResult:
 
     groundtruth = None
     evaluation = None
-    if sequence.groundtruth is not None and results:
+    if sequence.groundtruth is not None and fed_stamps:
         from vslam.outputs import groundtruth_span
 
-        groundtruth = groundtruth_span(sequence.groundtruth, results[0].timestamp, results[-1].timestamp)
-        evaluation = _evaluate(groundtruth, trajectory, len(results))
+        groundtruth = groundtruth_span(sequence.groundtruth, fed_stamps[0], fed_stamps[-1])
+        evaluation = _evaluate(groundtruth, trajectory, slam.n_frames)
 
+    n_fed = slam.n_frames  # frames given to the tracker (a second Ctrl-C may lose the last FrameResult)
     track_ms = [r.track_ms for r in results]
     mapping_ms = [r.mapping_ms for r in results]
     states = {s.value: sum(1 for r in results if r.state == s) for s in TrackingState}
@@ -358,11 +361,11 @@ def run_config(config: RunConfig) -> RunResult:
         "mode": config.mode,
         "seed": config.seed,
         "asynchronous": config.asynchronous,
-        "frames": len(results),
+        "frames": n_fed,
         "frames_listed": len(sequence),
         "skipped_frames": sequence.skipped,
         "frames_tracked": len(trajectory),
-        "tracked_fraction": len(trajectory) / len(results) if results else None,
+        "tracked_fraction": len(trajectory) / n_fed if n_fed else None,
         "initialized_at_frame": slam.initialized_at_frame,
         "keyframes": len(keyframes),
         "landmarks": int(len(landmarks)),
@@ -370,7 +373,7 @@ def run_config(config: RunConfig) -> RunResult:
         "states": states,
         "interrupted": interrupted,
         "wall_s": wall,
-        "fps": len(results) / wall if wall > 0 else None,
+        "fps": n_fed / wall if wall > 0 else None,
         "track_ms_median": _percentile(track_ms, 50),
         "track_ms_p95": _percentile(track_ms, 95),
         "track_ms_max": max(track_ms, default=None),
