@@ -52,6 +52,8 @@ class SlamConfig:
     second of frames)."""
     keyframe_tracked_ratio: float = 0.9
     """A keyframe is due when the frame tracks fewer than this fraction of the reference keyframe's points."""
+    ba_keyframes: int = 20
+    """Covisible keyframes optimized with a new keyframe in local bundle adjustment (the rest are fixed)."""
     ba_iterations: int = 10
     """Levenberg-Marquardt iterations of local bundle adjustment (after the outlier pass)."""
     final_ba_iterations: int = 20

@@ -191,7 +191,7 @@ class LocalMapper:
     # -------------------------------------------------------------------- BA
     def local_problem(self, the_map: Map, kf: KeyFrame, max_fixed: int = 20) -> BundleProblem | None:
         """The local BA problem: ``kf`` and its covisible keyframes free, other observers fixed."""
-        local = [kf.id] + kf.best_covisible(self.config.local_keyframes)
+        local = [kf.id] + kf.best_covisible(self.config.ba_keyframes)
         point_ids = the_map.landmarks_of(local)
         if len(point_ids) == 0:
             return None
