@@ -98,6 +98,22 @@ def invert_pose(pose: FloatArray) -> FloatArray:
     return make_pose(r_t, -np.einsum("...ij,...j->...i", r_t, t))
 
 
+def orthonormalize_pose(pose: FloatArray) -> FloatArray:
+    """The rigid transform ``(4, 4)`` nearest to ``pose``: its rotation block projected onto SO(3) by SVD.
+
+    Products of many poses drift off SO(3) by rounding; a pose composed with the inverse of another
+    (``invert_pose`` transposes the rotation) amplifies that drift, so poses that are chained frame after
+    frame are cleaned with this.
+    """
+    out = np.array(pose, dtype=float, copy=True)
+    u, _, vt = np.linalg.svd(out[:3, :3])
+    if np.linalg.det(u @ vt) < 0:
+        u[:, -1] *= -1
+    out[:3, :3] = u @ vt
+    out[3] = (0.0, 0.0, 0.0, 1.0)
+    return out
+
+
 def skew(v: FloatArray) -> FloatArray:
     """Cross-product matrix ``(3, 3)`` of a 3-vector."""
     x, y, z = np.asarray(v, dtype=float)

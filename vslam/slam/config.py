@@ -52,6 +52,18 @@ class SlamConfig:
     second of frames)."""
     keyframe_tracked_ratio: float = 0.9
     """A keyframe is due when the frame tracks fewer than this fraction of the reference keyframe's points."""
+    weak_inliers: int = 60
+    """A frame tracked with fewer pose inliers is weak: its pose is output, but the next frame is still
+    predicted from the last strong frame (at most ``max_weak_frames`` in a row)."""
+    max_weak_frames: int = 3
+    """Weak frames in a row after which a weak frame is used like a strong one."""
+    keyframe_min_inliers: int = 80
+    """No keyframe is made from a frame tracked with fewer pose inliers (blurred frames give poor keyframes)."""
+    keyframe_redundancy: float = 0.9
+    """A keyframe is culled when more than this fraction of its landmarks is seen by three other keyframes."""
+    keyframe_min_observations: int = 30
+    """A keyframe left with fewer landmark observations after bundle adjustment is removed (its pose is
+    no longer supported by the map)."""
     ba_keyframes: int = 20
     """Covisible keyframes optimized with a new keyframe in local bundle adjustment (the rest are fixed)."""
     ba_iterations: int = 10

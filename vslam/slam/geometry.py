@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from vslam.transforms import so3_exp
+from vslam.transforms import orthonormalize_pose, so3_exp
 
 CHI2_2DOF = 5.991
 """95 % quantile of the chi-square distribution with 2 degrees of freedom (reprojection outlier test)."""
@@ -146,4 +146,4 @@ def optimize_pose(
         inliers = (chi2 < CHI2_2DOF) & (pc[:, 2] > 0)
         if inliers.sum() < 10 and rnd < rounds - 1:
             break
-    return PoseEstimate(pose, inliers)
+    return PoseEstimate(orthonormalize_pose(pose), inliers)

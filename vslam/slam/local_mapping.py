@@ -188,6 +188,41 @@ class LocalMapper:
             n += 1
         return n
 
+    # ------------------------------------------------------- keyframe culling
+    def redundant_keyframes(self, the_map: Map, kf: KeyFrame, protected: set[int]) -> list[int]:
+        """Covisible keyframes of ``kf`` whose landmarks are nearly all seen well by other keyframes.
+
+        A landmark counts as redundant for a keyframe when at least three other keyframes observe it at the
+        same or a finer pyramid level (one level of slack); a keyframe with more than
+        ``config.keyframe_redundancy`` of its landmarks redundant adds little and is culled. Keyframes in
+        ``protected`` are kept.
+        """
+        out = []
+        for k in kf.best_covisible(self.config.covisible_keyframes):
+            if k in protected:
+                continue
+            cand = the_map.keyframes[k]
+            kps = np.flatnonzero(cand.point_ids >= 0)
+            if len(kps) == 0:
+                continue
+            octaves = cand.features.octaves
+            redundant = 0
+            for kp in kps:
+                obs = the_map.observations[int(cand.point_ids[kp])]
+                if len(obs) <= 3:
+                    continue
+                level = octaves[kp]
+                seen = 0
+                for other, okp in obs.items():
+                    if other != k and the_map.keyframes[other].features.octaves[okp] <= level + 1:
+                        seen += 1
+                        if seen >= 3:
+                            redundant += 1
+                            break
+            if redundant > self.config.keyframe_redundancy * len(kps):
+                out.append(k)
+        return out
+
     # -------------------------------------------------------------------- BA
     def local_problem(self, the_map: Map, kf: KeyFrame, max_fixed: int = 20) -> BundleProblem | None:
         """The local BA problem: ``kf`` and its covisible keyframes free, other observers fixed."""

@@ -75,6 +75,8 @@ class Map:
         """``(capacity,)`` id of the keyframe that created it."""
         self.observations: dict[int, dict[int, int]] = {}
         """Landmark id -> {keyframe id: keypoint index}."""
+        self.merged_into: dict[int, int] = {}
+        """Landmark id -> id of the landmark it was fused into (see :meth:`resolve`)."""
         self._n_points = 0
         self._next_kf = 0
 
@@ -212,7 +214,18 @@ class Map:
         self.found[new] += self.found[old]
         self.observations.pop(old)
         self.alive[old] = False
+        self.merged_into[old] = new
         self.update_landmarks(np.array([new]))
+
+    def resolve(self, ids: np.ndarray) -> np.ndarray:
+        """Current ids ``(N,)`` of landmarks ``ids`` after fusions; -1 for removed ones (and for -1 inputs)."""
+        out = np.asarray(ids, dtype=np.int64).copy()
+        for i, pid in enumerate(out):
+            pid = int(pid)
+            while pid >= 0 and not self.alive[pid]:
+                pid = self.merged_into.get(pid, -1)
+            out[i] = pid
+        return out
 
     def update_landmarks(self, ids: np.ndarray) -> None:
         """Recompute normal, distance range and representative descriptor of landmarks ``ids``."""

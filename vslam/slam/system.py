@@ -19,13 +19,14 @@ import numpy as np
 from vslam.camera import Camera
 from vslam.slam import bundle
 from vslam.slam.config import SlamConfig
-from vslam.slam.features import Features, OrbExtractor
+from vslam.slam.features import Features, OrbExtractor, scale_sigma2
+from vslam.slam.geometry import optimize_pose
 from vslam.slam.initializer import Initializer
 from vslam.slam.local_mapping import LocalMapper, apply_bundle_result
 from vslam.slam.map import Map
 from vslam.slam.matching import PixelGrid
 from vslam.slam.tracking import FrameTracker, TrackResult
-from vslam.transforms import invert_pose
+from vslam.transforms import invert_pose, orthonormalize_pose
 
 log = logging.getLogger(__name__)
 
@@ -62,10 +63,19 @@ class FrameResult:
 
 @dataclass
 class _Record:
+    """A tracked frame: its pose relative to a reference keyframe, and its landmark matches (None for the
+    frame a keyframe was made from, whose pose is the keyframe's)."""
+
     index: int
     timestamp: float
     ref_kf: int
     cam_from_ref: np.ndarray
+    point_ids: np.ndarray | None = None
+    """``(M,)`` matched landmark ids."""
+    uv: np.ndarray | None = None
+    """``(M, 2)`` their keypoints, ideal pixels."""
+    sigma2: np.ndarray | None = None
+    """``(M,)`` keypoint variances, pixels^2."""
 
 
 @dataclass
@@ -91,10 +101,13 @@ class Slam:
         self.initialized_at_frame: int | None = None
         self.lost_events = 0
         self._records: list[_Record] = []
+        self._kf_records: dict[int, list[int]] = {}
         self._n_frames = 0
         self._init_ref: tuple[int, float, Features] | None = None
         self._last: _LastFrame | None = None
         self._velocity: np.ndarray | None = None
+        self._weak = 0
+        self._last_record = -1
         self._last_kf_frame = 0
         self._executor: ProcessPoolExecutor | None = None
         if asynchronous:
@@ -152,6 +165,7 @@ class Slam:
             problem = self.mapper.build_problem(self.map, kf_ids[1:], kf_ids[:1], self.map.live_ids(),
                                                 self.config.final_ba_iterations)
             apply_bundle_result(self.map, problem, bundle.solve(problem))
+            self._refine_frames()
         self._finished = True
 
     def close(self) -> None:
@@ -223,8 +237,9 @@ class Slam:
         m.update_landmarks(live)
         self.state = TrackingState.OK
         self.initialized_at_frame = index
-        self._records.append(_Record(ref_index, ref_ts, kf0.id, np.eye(4)))
-        self._records.append(_Record(index, timestamp, kf1.id, np.eye(4)))
+        self._add_record(_Record(ref_index, ref_ts, kf0.id, np.eye(4)))
+        self._add_record(_Record(index, timestamp, kf1.id, np.eye(4)))
+        self._last_record = len(self._records) - 1
         self._last = _LastFrame(features, kf1.cam_from_world.copy(), kf1.point_ids.copy(), kf1.id)
         self._velocity = None
         self._last_kf_frame = index
@@ -238,7 +253,9 @@ class Slam:
         coarse = PixelGrid(features.undistorted, 48.0)
         result: TrackResult | None = None
         if self.state == TrackingState.OK:
-            predicted = last.cam_from_world if self._velocity is None else self._velocity @ last.cam_from_world
+            predicted = last.cam_from_world
+            if self._velocity is not None:
+                predicted = np.linalg.matrix_power(self._velocity, self._weak + 1) @ last.cam_from_world
             result = self.tracker.track_motion_model(m, features, coarse, predicted, last.point_ids,
                                                      last.features.angles)
             if result is None and last.ref_kf in m.keyframes:
@@ -270,6 +287,7 @@ class Slam:
             log.info("tracking lost at frame %d", self._n_frames - 1)
         self.state = TrackingState.LOST
         self._velocity = None
+        self._weak = 0
 
     def _after_tracking(self, index: int, timestamp: float, features: Features, result: TrackResult) -> bool:
         m = self.map
@@ -280,19 +298,31 @@ class Slam:
             for kf_id in m.observations[int(pid)]:
                 counts[kf_id] = counts.get(kf_id, 0) + 1
         ref = max(counts, key=lambda k: counts[k]) if counts else last.ref_kf
-        self._velocity = result.cam_from_world @ invert_pose(last.cam_from_world)
-        keyframe = self._need_keyframe(index, result, ref)
+        weak = result.n_inliers < self.config.weak_inliers and self._weak < self.config.max_weak_frames
+        if weak:
+            self._weak += 1
+        else:
+            if self._weak == 0:
+                self._velocity = orthonormalize_pose(result.cam_from_world @ invert_pose(last.cam_from_world))
+            self._weak = 0
+        keyframe = not weak and self._need_keyframe(index, result, ref)
         if keyframe:
             kf = m.add_keyframe(index, timestamp, features, result.cam_from_world, result.point_ids)
             self._last_kf_frame = index
-            self._records.append(_Record(index, timestamp, kf.id, np.eye(4)))
+            self._add_record(_Record(index, timestamp, kf.id, np.eye(4)))
+            self._last_record = len(self._records) - 1
             self._last = _LastFrame(features, kf.cam_from_world.copy(), kf.point_ids.copy(), kf.id)
             self._local_mapping(kf.id)  # may move the keyframe: the last frame follows it
             self._last.point_ids = kf.point_ids.copy()
         else:
             ref_pose = m.keyframes[ref].cam_from_world
-            self._records.append(_Record(index, timestamp, ref, result.cam_from_world @ invert_pose(ref_pose)))
-            self._last = _LastFrame(features, result.cam_from_world, result.point_ids.copy(), ref)
+            kp = np.flatnonzero(result.point_ids >= 0)
+            self._add_record(_Record(index, timestamp, ref, result.cam_from_world @ invert_pose(ref_pose),
+                                     result.point_ids[kp], features.undistorted[kp],
+                                     scale_sigma2(self.config, features.octaves[kp])))
+            if not weak:
+                self._last = _LastFrame(features, result.cam_from_world, result.point_ids.copy(), ref)
+                self._last_record = len(self._records) - 1
         return keyframe
 
     def _need_keyframe(self, index: int, result: TrackResult, ref: int) -> bool:
@@ -305,7 +335,7 @@ class Slam:
         since = index - self._last_kf_frame
         idle = self._pending is None
         c1 = since >= self._max_interval() or (since >= self._min_interval() and idle)
-        c2 = result.n_inliers < cfg.keyframe_tracked_ratio * ref_tracked and result.n_inliers > 15
+        c2 = result.n_inliers < cfg.keyframe_tracked_ratio * ref_tracked and result.n_inliers >= cfg.keyframe_min_inliers
         return bool(c1 and c2)
 
     def _min_interval(self) -> int:
@@ -332,6 +362,7 @@ class Slam:
             problem = self.mapper.local_problem(m, kf)
             if problem is not None:
                 apply_bundle_result(m, problem, bundle.solve(problem))
+                self._cull_keyframes(problem)
                 self._refresh_last()
         elif self._pending is None:
             problem = self.mapper.local_problem(m, kf)
@@ -347,6 +378,7 @@ class Slam:
                 return
             apply_bundle_result(self.map, problem, future.result())
             self._pending = None
+            self._cull_keyframes(problem)
             self._refresh_last()
             if self._ba_due and self._executor is not None and self.map.keyframes:
                 self._ba_due = False
@@ -360,9 +392,83 @@ class Slam:
     def _refresh_last(self) -> None:
         """Re-anchor the last frame on its reference keyframe after the keyframes moved."""
         last = self._last
-        if last is None or not self._records:
+        if last is None or self._last_record < 0:
             return
-        rec = self._records[-1]
+        rec = self._records[self._last_record]
         kf = self.map.keyframes.get(rec.ref_kf)
         if kf is not None:
             last.cam_from_world = rec.cam_from_ref @ kf.cam_from_world
+
+    # ----------------------------------------------------- keyframe culling
+    def _cull_keyframes(self, problem: bundle.BundleProblem) -> None:
+        """After a bundle adjustment: remove the free keyframes it left with too few observations, and the
+        redundant neighbours of the newest keyframe. The first keyframe and the newest are never removed."""
+        m = self.map
+        if len(m.keyframes) <= 2:
+            return
+        newest = max(m.keyframes)
+        protected = {min(m.keyframes), newest}
+        if self._last is not None:
+            protected.add(self._last.ref_kf)
+        doomed = []
+        for i, kf_id in enumerate(problem.kf_ids):
+            kf = m.keyframes.get(int(kf_id))
+            if kf is None or problem.fixed[i] or kf.id in protected:
+                continue
+            if int((kf.point_ids >= 0).sum()) < self.config.keyframe_min_observations:
+                doomed.append(kf.id)
+        if newest == int(problem.kf_ids[0]):
+            doomed += [k for k in self.mapper.redundant_keyframes(m, m.keyframes[newest], protected)
+                       if k not in doomed]
+        for kf_id in doomed:
+            self._remove_keyframe(kf_id)
+        if doomed:
+            log.debug("culled keyframes %s", doomed)
+
+    def _remove_keyframe(self, kf_id: int) -> None:
+        """Remove a keyframe, re-anchoring the frames that refer to it on a neighbour keyframe."""
+        m = self.map
+        kf = m.keyframes[kf_id]
+        others = [k for k in kf.best_covisible(5) if k in m.keyframes]
+        if not others:
+            others = [min(m.keyframes, key=lambda k: abs(k - kf_id) if k != kf_id else 1 << 60)]
+        new_ref = m.keyframes[others[0]]
+        ref_from_new = kf.cam_from_world @ invert_pose(new_ref.cam_from_world)
+        moved = self._kf_records.pop(kf_id, [])
+        for i in moved:
+            rec = self._records[i]
+            if rec.point_ids is None:  # the keyframe's own frame: keep its matches for the final refinement
+                kp = np.flatnonzero(kf.point_ids >= 0)
+                rec.point_ids = kf.point_ids[kp].copy()
+                rec.uv = kf.features.undistorted[kp]
+                rec.sigma2 = scale_sigma2(self.config, kf.features.octaves[kp])
+            rec.cam_from_ref = rec.cam_from_ref @ ref_from_new
+            rec.ref_kf = new_ref.id
+        self._kf_records.setdefault(new_ref.id, []).extend(moved)
+        if self._last is not None and self._last.ref_kf == kf_id:
+            self._last.ref_kf = new_ref.id
+        m.remove_keyframe(kf_id)
+
+    def _add_record(self, rec: _Record) -> None:
+        self._kf_records.setdefault(rec.ref_kf, []).append(len(self._records))
+        self._records.append(rec)
+
+    def _refine_frames(self) -> None:
+        """Re-optimize the pose of every frame that is not a keyframe on its own matches in the final map."""
+        m = self.map
+        refined = 0
+        for rec in self._records:
+            kf = m.keyframes.get(rec.ref_kf)
+            if rec.point_ids is None or kf is None:
+                continue
+            ids = m.resolve(rec.point_ids)
+            ok = ids >= 0
+            if ok.sum() < self.config.min_tracked:
+                continue
+            assert rec.uv is not None and rec.sigma2 is not None
+            start = rec.cam_from_ref @ kf.cam_from_world
+            est = optimize_pose(self.camera.K, start, m.positions[ids[ok]], rec.uv[ok], rec.sigma2[ok])
+            if est.n_inliers >= self.config.min_tracked:
+                rec.cam_from_ref = est.cam_from_world @ invert_pose(kf.cam_from_world)
+                refined += 1
+        log.debug("refined %d frame poses on the final map", refined)
