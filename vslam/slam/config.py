@@ -26,7 +26,10 @@ class SlamConfig:
     init_min_triangulated: int = 80
     """Fewest well-triangulated points for an accepted initialization."""
     init_min_parallax_deg: float = 1.0
-    """Smallest median parallax of the initial triangulation, degrees."""
+    """Parallax that the ``init_parallax_rank``-th best-triangulated point must reach, degrees."""
+    init_parallax_rank: int = 50
+    """Which point's parallax (counted from the largest) is tested against ``init_min_parallax_deg``; a
+    median would wait for parallax on distant points, which forward motion (KITTI) gives late."""
     init_max_frames_apart: int = 30
     """A new reference frame is taken when initialization has failed this many frames against the old one."""
     search_radius_px: float = 15.0

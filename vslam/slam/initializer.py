@@ -105,10 +105,11 @@ class Initializer:
         if n_ok < cfg.init_min_triangulated:
             log.debug("init: %d good points of %d inliers, too few", n_ok, len(inl))
             return None
-        parallax = np.degrees(np.arccos(np.clip(np.sort(cos_par[ok])[::-1], -1, 1)))
+        parallax = np.sort(np.degrees(np.arccos(np.clip(cos_par[ok], -1, 1))))[::-1]
+        ranked = float(parallax[min(cfg.init_parallax_rank, len(parallax)) - 1])
         median_parallax = float(np.median(parallax))
-        if median_parallax < cfg.init_min_parallax_deg:
-            log.debug("init: median parallax %.2f deg, too small", median_parallax)
+        if ranked < cfg.init_min_parallax_deg:
+            log.debug("init: parallax of point %d is %.2f deg, too small", cfg.init_parallax_rank, ranked)
             return None
         pts = pts[ok]
         scale = 1.0 / float(np.median(pts[:, 2]))

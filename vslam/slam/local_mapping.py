@@ -237,11 +237,14 @@ class LocalMapper:
                 if k not in local_set:
                     fixed_counts[k] = fixed_counts.get(k, 0) + 1
         fixed = sorted(fixed_counts, key=lambda k: -fixed_counts[k])[:max_fixed]
-        if not fixed:
-            # gauge: hold the oldest keyframe of the window fixed
-            oldest = min(local)
-            fixed = [oldest]
-            local = [k for k in local if k != oldest]
+        if len(fixed) < 2:
+            # gauge of a monocular map: position, orientation and scale; two fixed keyframes hold all three
+            # (with one, the solver is free to shrink a low-parallax map towards it)
+            oldest = sorted(local)[: 2 - len(fixed)]
+            fixed += oldest
+            local = [k for k in local if k not in oldest]
+        if not local:
+            return None
         return self.build_problem(the_map, local, fixed, point_ids, self.config.ba_iterations)
 
     def build_problem(self, the_map: Map, free: list[int], fixed: list[int], point_ids: np.ndarray,

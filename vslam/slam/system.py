@@ -162,8 +162,9 @@ class Slam:
             self._executor = None
         if final_ba and self.config.final_ba_iterations > 0 and len(self.map.keyframes) >= 2:
             kf_ids = sorted(self.map.keyframes)
-            problem = self.mapper.build_problem(self.map, kf_ids[1:], kf_ids[:1], self.map.live_ids(),
-                                                self.config.final_ba_iterations)
+            n_fixed = 2 if len(kf_ids) > 2 else 1  # two fix the scale of a monocular map too
+            problem = self.mapper.build_problem(self.map, kf_ids[n_fixed:], kf_ids[:n_fixed],
+                                                self.map.live_ids(), self.config.final_ba_iterations)
             apply_bundle_result(self.map, problem, bundle.solve(problem))
             self._refine_frames()
         self._finished = True
