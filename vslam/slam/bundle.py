@@ -144,3 +144,7 @@ def solve(problem: BundleProblem) -> BundleResult:
             use &= _residual_test(problem, poses, points)
     inlier = _residual_test(problem, poses, points)
     return BundleResult(problem.kf_ids, poses, problem.point_ids, points, inlier, initial_error, final_error)
+
+
+def warm_up() -> None:
+    """Nothing: submitted once so that a worker process imports this module (and gtsam) ahead of time."""

@@ -48,11 +48,8 @@ class SlamConfig:
     """Neighbour keyframes used for local mapping triangulation and fusion."""
     local_keyframes: int = 20
     """Keyframes of the local map used by tracking."""
-    keyframe_max_interval: int = 30
-    """A keyframe is inserted at the latest after this many frames (about one second at 30 Hz)."""
     keyframe_min_interval: int = 0
-    """Frames after a keyframe before the next one may be inserted while mapping is idle (0: a tenth of a
-    second of frames)."""
+    """Frames after a keyframe before the next one may be inserted (0: a tenth of a second of frames)."""
     keyframe_tracked_ratio: float = 0.9
     """A keyframe is due when the frame tracks fewer than this fraction of the reference keyframe's points."""
     weak_inliers: int = 60

@@ -15,7 +15,7 @@ from vslam.slam.features import scale_sigma2
 from vslam.slam.geometry import CHI2_2DOF, parallax_cos, project, triangulate
 from vslam.slam.map import KeyFrame, Map
 from vslam.slam.matching import PixelGrid, hamming_matrix, match_by_radius
-from vslam.transforms import skew
+from vslam.transforms import invert_pose, orthonormalize_pose, skew
 
 log = logging.getLogger(__name__)
 
@@ -289,7 +289,12 @@ class LocalMapper:
 
 
 def apply_bundle_result(the_map: Map, problem: BundleProblem, result: BundleResult) -> None:
-    """Write optimized poses and positions back (for what still exists) and drop outlier observations."""
+    """Write optimized poses and positions back (for what still exists) and drop outlier observations.
+
+    A result that comes back from the worker finds keyframes and landmarks made while it ran; they were placed
+    relative to the newest keyframe of the problem, and move with it (rigidly) so that the map stays consistent.
+    """
+    _carry_newer(the_map, problem, result)
     for i, kf_id in enumerate(result.kf_ids):
         kf = the_map.keyframes.get(int(kf_id))
         if kf is not None and not problem.fixed[i]:
@@ -311,3 +316,28 @@ def apply_bundle_result(the_map: Map, problem: BundleProblem, result: BundleResu
             the_map.update_covisibility(kf_id)
     pts = np.array(touched_pts, dtype=np.int64)
     the_map.update_landmarks(pts[the_map.alive[pts]] if len(pts) else pts)
+
+
+def _carry_newer(the_map: Map, problem: BundleProblem, result: BundleResult) -> None:
+    """Move the keyframes newer than ``problem``'s newest free keyframe, and the landmarks they created, by
+    that keyframe's correction."""
+    free = ~problem.fixed
+    if not free.any():
+        return
+    i = int(np.argmax(np.where(free, problem.kf_ids, -1)))
+    newest = int(problem.kf_ids[i])
+    later = [k for k in the_map.keyframes if k > newest]
+    if not later:
+        return
+    old, new = problem.cam_from_world[i], result.cam_from_world[i]
+    kf_correction = invert_pose(old) @ new  # cam_from_world <- cam_from_world @ correction
+    for k in later:
+        kf = the_map.keyframes[k]
+        kf.cam_from_world = orthonormalize_pose(kf.cam_from_world @ kf_correction)
+    ids = the_map.live_ids()
+    in_problem = np.zeros(len(the_map.alive), dtype=bool)
+    in_problem[problem.point_ids] = True
+    ids = ids[(the_map.first_kf[ids] > newest) & ~in_problem[ids]]
+    if len(ids):
+        world_correction = invert_pose(new) @ old  # new_world_from_old_world
+        the_map.positions[ids] = the_map.positions[ids] @ world_correction[:3, :3].T + world_correction[:3, 3]

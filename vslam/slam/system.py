@@ -26,6 +26,7 @@ from vslam.slam.local_mapping import LocalMapper, apply_bundle_result
 from vslam.slam.map import Map
 from vslam.slam.matching import PixelGrid
 from vslam.slam.tracking import FrameTracker, TrackResult
+from vslam.slam.worker import init_worker
 from vslam.transforms import invert_pose, orthonormalize_pose
 
 log = logging.getLogger(__name__)
@@ -111,7 +112,9 @@ class Slam:
         self._last_kf_frame = 0
         self._executor: ProcessPoolExecutor | None = None
         if asynchronous:
-            self._executor = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"))
+            self._executor = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"),
+                                                 initializer=init_worker)
+            self._executor.submit(bundle.warm_up)  # load gtsam in the worker before the first keyframe
         self._pending: tuple[bundle.BundleProblem, Future[bundle.BundleResult]] | None = None
         self._ba_due = False
         self._finished = False
@@ -334,8 +337,9 @@ class Slam:
         ids = kf.point_ids[kf.point_ids >= 0]
         ref_tracked = sum(1 for p in ids if m.alive[p] and len(m.observations[int(p)]) >= min_obs)
         since = index - self._last_kf_frame
-        idle = self._pending is None
-        c1 = since >= self._max_interval() or (since >= self._min_interval() and idle)
+        # triangulation and fusion run in line, so the map is never behind the tracker; only bundle adjustment
+        # runs in the worker, and a keyframe made while it is busy is adjusted with the next one
+        c1 = since >= self._min_interval()
         c2 = result.n_inliers < cfg.keyframe_tracked_ratio * ref_tracked and result.n_inliers >= cfg.keyframe_min_inliers
         return bool(c1 and c2)
 
@@ -344,10 +348,6 @@ class Slam:
             return self.config.keyframe_min_interval
         fps = self.camera.fps or 30.0
         return max(1, int(round(fps / 10.0)))
-
-    def _max_interval(self) -> int:
-        fps = self.camera.fps or 30.0
-        return max(1, min(self.config.keyframe_max_interval, int(round(fps))))
 
     # -------------------------------------------------------- local mapping
     def _local_mapping(self, kf_id: int) -> None:
