@@ -7,6 +7,17 @@ all alike. A run writes ``trajectory.tum``, ``summary.json`` and, when the datas
 ``groundtruth`` (or that ``groundtruth.tum``) with the entry's alignment. Entries with ``estimate:`` are
 evaluated only. Cells over several runs are ``median [min-max]``. The table, with the commit, its dirty flag
 and the date, is written to ``docs/benchmarks.md``.
+
+Peer comparison (``--peer-python PY``): entries whose sequence the ORB-SLAM3 peer script knows (``run_peer.py``
+in ``../shared/peer``: TUM fr3/teddy mono or RGB-D, KITTI 07 mono, from its ``../data``) also run the peer, as
+its own process ``PY run_peer.py --sequence S --mode M --runs 1 --no-realtime --out DIR``, the same number of
+times, interleaved with our runs (ours run k, peer run k, next entry, ...). The peer is a separate GPL tool: it
+is only ever run as a command, never imported. Its full trajectory (``traj_full_tum.txt``) is evaluated with our
+evaluator, against the entry's ground truth (or the dataset's ground truth over the fed frames, read by our own
+readers), with the entry's alignment and association window, like our runs; its row in the table is
+``ORB-SLAM3 (peer)`` under ours, with the our/peer ratios of the ATE median and the track ms median. Frames
+are fed flat out to both by default (``vslam run`` does not pace); ``--peer-realtime`` paces the peer at the
+dataset rate instead. A peer run that fails is counted in its row's failures and never stops the bench.
 """
 
 from __future__ import annotations
@@ -15,10 +26,13 @@ import argparse
 import datetime as dt
 import json
 import logging
+import os
+import shutil
+import signal
 import subprocess
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -82,6 +96,9 @@ class BenchRow:
         track_ms_p95: median over runs of the per-frame tracking time 95th percentile, ms.
         peak_rss_mb: largest peak resident memory over runs, MB.
         errors: distinct failure messages.
+        system: ``vslam`` (ours) or ``peer`` (ORB-SLAM3).
+        peer_of: for a peer row, the name of the entry it was run on.
+        version: for a peer row, what ran (``pyorbslam3 0.1.1``), shown instead of the commit.
     """
 
     name: str
@@ -100,6 +117,9 @@ class BenchRow:
     track_ms_p95: float | None
     peak_rss_mb: float | None
     errors: list[str]
+    system: str = "vslam"
+    peer_of: str | None = None
+    version: str | None = None
 
 
 # --------------------------------------------------------------------------------------------- evaluation
@@ -247,6 +267,283 @@ def execute_run(entry: SuiteEntry, run: int, out_root: Path) -> RunRecord:
     return collect_run(entry, run, out_dir, wall)
 
 
+# --------------------------------------------------------------------------------------------- peer (ORB-SLAM3)
+
+#: the name of the peer's rows in the table
+PEER_NAME = "ORB-SLAM3 (peer)"
+#: default ``--peer-script``: the peer's runner beside the project (``../shared/peer``)
+DEFAULT_PEER_SCRIPT = REPO_ROOT.parent / "shared" / "peer" / "run_peer.py"
+#: the sequences that ``run_peer.py --sequence`` knows: folder under its ``../data`` -> (name, modes)
+PEER_SEQUENCES: dict[str, tuple[str, tuple[str, ...]]] = {
+    "tum_fr3_teddy": ("tum_fr3_teddy", ("mono", "rgbd")),
+    "kitti_07/sequences/07": ("kitti_07", ("mono",)),
+}
+#: seconds added to ``RUN_TIMEOUT_S`` (given to ``run_peer.py --timeout``) before the peer is stopped
+PEER_TIMEOUT_MARGIN_S = 300.0
+
+
+@dataclass(frozen=True)
+class PeerConfig:
+    """How to run the peer.
+
+    Attributes:
+        python: the python of the peer's own virtual environment.
+        script: ``run_peer.py``.
+        realtime: feed the peer at the dataset rate (``run_peer.py`` without ``--no-realtime``); by default it
+            is fed flat out, as ``vslam run`` is.
+        vocab: ``run_peer.py --vocab`` (``None``: its default, the vocabulary of ``train_vocab.py``).
+    """
+
+    python: Path
+    script: Path = DEFAULT_PEER_SCRIPT
+    realtime: bool = False
+    vocab: Path | None = None
+
+    @property
+    def data(self) -> Path:
+        """The data folder that ``run_peer.py`` reads its named sequences from (``../data`` beside it)."""
+        return self.script.resolve().parent.parent / "data"
+
+    @property
+    def pacing(self) -> str:
+        """How the peer is fed, for the table."""
+        return "paced" if self.realtime else "unpaced"
+
+
+def peer_sequence(entry: SuiteEntry, peer: PeerConfig) -> str | None:
+    """The ``run_peer.py --sequence`` name of an entry, or ``None`` when the peer does not know the entry's
+    sequence and mode (or the entry is estimate-only)."""
+    if entry.estimate_only or entry.path is None:
+        return None
+    try:
+        rel = entry.path.resolve().relative_to(peer.data.resolve()).as_posix()
+    except ValueError:
+        return None
+    known = PEER_SEQUENCES.get(rel)
+    if known is None or entry.mode not in known[1]:
+        return None
+    return known[0]
+
+
+def peer_command(entry: SuiteEntry, sequence: str, out_dir: Path, peer: PeerConfig) -> list[str]:
+    """The ``run_peer.py`` command line of one peer run (one run, written under ``out_dir``)."""
+    cmd = [
+        str(peer.python),
+        str(peer.script),
+        "--sequence",
+        sequence,
+        "--mode",
+        entry.mode,
+        "--runs",
+        "1",
+        "--out",
+        str(out_dir.resolve()),
+        "--timeout",
+        f"{RUN_TIMEOUT_S:.0f}",
+    ]
+    if not peer.realtime:
+        cmd.append("--no-realtime")
+    if entry.max_frames is not None:
+        cmd += ["--max-frames", str(entry.max_frames)]
+    if peer.vocab is not None:
+        cmd += ["--vocab", str(peer.vocab)]
+    return cmd
+
+
+def _run_measured(cmd: list[str], log_path: Path, timeout_s: float) -> tuple[int | None, float, float | None]:
+    """Run ``cmd`` (output to ``log_path``) in its own process group; ``(exit code or None on timeout, wall
+    seconds, peak resident MB of the process and the children it waited for)``."""
+    start = time.perf_counter()
+    with log_path.open("w", encoding="utf-8") as logf:
+        proc = subprocess.Popen(
+            cmd, stdout=logf, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, cwd=REPO_ROOT,
+            start_new_session=True,
+        )
+        try:
+            while True:
+                pid, status, usage = os.wait4(proc.pid, os.WNOHANG)
+                if pid:
+                    break
+                if time.perf_counter() - start > timeout_s:
+                    os.killpg(proc.pid, signal.SIGKILL)
+                    proc.wait()
+                    return None, time.perf_counter() - start, None
+                time.sleep(0.05)
+        except BaseException:  # Ctrl-C: stop the peer's whole process group too
+            if proc.returncode is None:
+                try:
+                    os.killpg(proc.pid, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
+                proc.wait()
+            raise
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    return proc.returncode, time.perf_counter() - start, usage.ru_maxrss / 1024.0  # Linux: kB
+
+
+def _last_line(path: Path) -> str | None:
+    try:
+        lines = [ln.strip() for ln in path.read_text(encoding="utf-8", errors="replace").splitlines()]
+    except OSError:
+        return None
+    lines = [ln for ln in lines if ln]
+    return lines[-1] if lines else None
+
+
+def _read_json(path: Path) -> dict[str, Any]:
+    data = json.loads(path.read_text(encoding="utf-8"))
+    if not isinstance(data, dict):
+        raise ValueError("not a JSON object")
+    return data
+
+
+def _fed_stamps(config_dir: Path) -> np.ndarray:
+    """Timestamps of the frames the peer was fed (``frames_fed.tsv``: ``idx src_frame t image depth``)."""
+    lines = (config_dir / "frames_fed.tsv").read_text(encoding="utf-8").splitlines()
+    header = lines[0].split("\t") if lines else []
+    if "t" not in header:
+        raise ValueError(f"{config_dir / 'frames_fed.tsv'}: no 't' column")
+    col = header.index("t")
+    return np.array([float(ln.split("\t")[col]) for ln in lines[1:] if ln.strip()])
+
+
+def peer_reference(entry: SuiteEntry, config_dir: Path, run_dir: Path) -> Path:
+    """The ground truth to evaluate a peer run against: the entry's ``groundtruth``, or else the dataset's own
+    ground truth over the span of the frames the peer was fed, read with our readers (as ``vslam run`` writes
+    its ``groundtruth.tum``) and written to ``run_dir/groundtruth.tum``. Raises :class:`InputError` without
+    one."""
+    if entry.groundtruth is not None:
+        return entry.groundtruth
+    from vslam.camera import Camera
+    from vslam.outputs import groundtruth_span
+    from vslam.sources import open_sequence
+    from vslam.trajectory.io import write_trajectory
+
+    assert entry.path is not None
+    sequence = open_sequence(
+        entry.path, None if entry.camera is None else Camera.load(entry.camera), None, entry.max_frames
+    )
+    if sequence.groundtruth is None:
+        raise InputError("no ground truth (neither groundtruth: nor one in the dataset)", path=entry.path)
+    stamps = _fed_stamps(config_dir)
+    if len(stamps) == 0:
+        raise InputError("the peer was fed no frame", path=config_dir / "frames_fed.tsv")
+    path = run_dir / "groundtruth.tum"
+    write_trajectory(path, groundtruth_span(sequence.groundtruth, float(stamps.min()), float(stamps.max())), "tum")
+    return path
+
+
+def collect_peer_run(
+    entry: SuiteEntry,
+    run: int,
+    out_dir: Path,
+    wall_s: float | None = None,
+    peak_rss_mb: float | None = None,
+) -> RunRecord:
+    """Read one finished ``run_peer.py --runs 1 --out OUT_DIR`` and evaluate its full trajectory with our
+    evaluator.
+
+    ``OUT_DIR/<config>/`` holds ``frames_fed.tsv``, ``summary.json`` (with ``pyorbslam3``, ``realtime``,
+    ``vocab_md5`` and the runs' ``log_counts``) and ``run1/`` with ``summary.json`` (``frames``, ``frames_ok``,
+    ``init_frame``, ``track_ms_median``, ``track_ms_p95``, ...), ``traj_full_tum.txt`` and ``ate.json`` (the
+    peer's own evo figures, kept for reference). The record's summary uses our keys (``frames_tracked`` =
+    frames in state OK, ``initialized_at_frame`` = the first OK frame) so that :func:`aggregate` applies."""
+
+    def failed(error: str, summary: dict[str, Any] | None = None) -> RunRecord:
+        return RunRecord(
+            entry.name, run, False, error, summary=summary or {}, wall_s=wall_s, out_dir=str(out_dir)
+        )
+
+    configs = sorted(d for d in out_dir.glob("*") if (d / "frames_fed.tsv").is_file()) if out_dir.is_dir() else []
+    if len(configs) != 1:
+        reason = _last_line(out_dir / "run_peer.log")
+        what = "no configuration folder" if not configs else f"{len(configs)} configuration folders"
+        return failed(f"peer: {what} in {out_dir}" + (f" ({reason})" if reason else ""))
+    config_dir = configs[0]
+    run_dir = config_dir / "run1"
+    try:
+        raw = _read_json(run_dir / "summary.json")
+        frames, ok = int(raw["frames"]), int(raw["frames_ok"])
+    except FileNotFoundError:
+        reason = _last_line(run_dir / "log.txt")
+        return failed("peer run failed: no run1/summary.json" + (f" ({reason})" if reason else ""))
+    except (KeyError, TypeError, ValueError) as exc:
+        return failed(f"peer: {run_dir / 'summary.json'}: {exc}")
+    summary: dict[str, Any] = {
+        "frames": frames,
+        "frames_tracked": ok,
+        "initialized_at_frame": raw.get("init_frame"),
+        "frames_lost": raw.get("frames_lost"),
+        "track_ms_median": raw.get("track_ms_median"),
+        "track_ms_p95": raw.get("track_ms_p95"),
+        "peak_rss_mb": peak_rss_mb,
+    }
+    try:
+        config = _read_json(config_dir / "summary.json")
+        summary.update({k: config[k] for k in ("pyorbslam3", "realtime", "vocab_md5") if k in config})
+        counts = (config.get("runs") or [{}])[0].get("log_counts") or {}
+        summary.update({k: counts[k] for k in ("relocalized", "map_resets") if k in counts})
+    except (OSError, ValueError, AttributeError, IndexError):
+        pass
+    try:
+        evo = _read_json(run_dir / "ate.json").get("full") or {}
+        if isinstance(evo.get("rmse"), (int, float)):
+            summary["peer_evo_ate_rmse_m"] = float(evo["rmse"])
+    except (OSError, ValueError):
+        pass
+    trajectory = run_dir / "traj_full_tum.txt"
+    if not trajectory.is_file():
+        return failed(f"peer: no trajectory ({ok} of {frames} frames tracked)", summary)
+    try:
+        reference = peer_reference(entry, config_dir, run_dir)
+        result = evaluate_files(
+            reference,
+            trajectory,
+            _options(entry, frames if frames > 0 else None),
+            allow_duplicates=entry.allow_duplicates,
+        )
+    except (InputError, OSError, ValueError) as exc:
+        return failed(f"peer: {exc}", summary)
+    return RunRecord(
+        entry.name, run, True, metrics=_headline(result.to_json()), summary=summary, wall_s=wall_s,
+        out_dir=str(out_dir),
+    )
+
+
+def execute_peer_run(entry: SuiteEntry, run: int, out_root: Path, peer: PeerConfig) -> RunRecord:
+    """Run the peer once on an entry (``out_root/<entry>/peer/run<k>/``) and evaluate it; any failure gives a
+    failed record."""
+    out_dir = out_root / entry.name / "peer" / f"run{run}"
+    sequence = peer_sequence(entry, peer)
+    if sequence is None:
+        return RunRecord(entry.name, run, False, "the peer does not know this sequence", out_dir=str(out_dir))
+    try:
+        if out_dir.exists():
+            shutil.rmtree(out_dir)  # an old run must not pass for this one
+        out_dir.mkdir(parents=True)
+        cmd = peer_command(entry, sequence, out_dir, peer)
+        log.info("peer run %d of %s: %s", run, entry.name, " ".join(cmd))
+        rc, wall, peak = _run_measured(cmd, out_dir / "run_peer.log", RUN_TIMEOUT_S + PEER_TIMEOUT_MARGIN_S)
+    except OSError as exc:
+        return RunRecord(entry.name, run, False, f"peer could not run: {exc}", out_dir=str(out_dir))
+    if rc is None:
+        return RunRecord(
+            entry.name, run, False, f"peer timed out after {RUN_TIMEOUT_S + PEER_TIMEOUT_MARGIN_S:.0f} s",
+            wall_s=wall, out_dir=str(out_dir),
+        )
+    if rc != 0:
+        reason = _last_line(out_dir / "run_peer.log") or f"exit code {rc}"
+        return RunRecord(
+            entry.name, run, False, f"run_peer.py failed ({rc}): {reason}", wall_s=wall, out_dir=str(out_dir)
+        )
+    try:
+        return collect_peer_run(entry, run, out_dir, wall, peak)
+    except Exception as exc:  # noqa: BLE001 - whatever the peer left, the bench goes on
+        return RunRecord(
+            entry.name, run, False, f"peer: {type(exc).__name__}: {exc}", wall_s=wall, out_dir=str(out_dir)
+        )
+
+
 # --------------------------------------------------------------------------------------------- aggregation
 
 
@@ -301,6 +598,31 @@ def aggregate(entry: SuiteEntry, records: list[RunRecord]) -> BenchRow:
     )
 
 
+def aggregate_peer(entry: SuiteEntry, records: list[RunRecord], peer: PeerConfig) -> BenchRow:
+    """The peer's row of an entry: :func:`aggregate` of its runs, named ``ORB-SLAM3 (peer)``."""
+    versions = sorted({str(r.summary["pyorbslam3"]) for r in records if r.summary.get("pyorbslam3")})
+    return replace(
+        aggregate(entry, records),
+        name=PEER_NAME,
+        mode=f"{entry.mode}, {peer.pacing}",
+        system="peer",
+        peer_of=entry.name,
+        version="pyorbslam3 " + "/".join(versions) if versions else "ORB-SLAM3",
+    )
+
+
+def ratios(ours: BenchRow, peer: BenchRow) -> dict[str, float | None]:
+    """Our / the peer's median ATE and median track ms (``None`` where either is missing or zero)."""
+
+    def ratio(a: float | None, b: float | None) -> float | None:
+        return a / b if a is not None and b else None
+
+    return {
+        "ate": ratio(ours.ate_m[0] if ours.ate_m else None, peer.ate_m[0] if peer.ate_m else None),
+        "track_ms": ratio(ours.track_ms_median, peer.track_ms_median),
+    }
+
+
 # --------------------------------------------------------------------------------------------- table
 
 
@@ -323,10 +645,28 @@ TABLE_HEADER = (
 )
 
 
+#: the column added before ``commit`` when the table has peer rows
+PEER_COLUMN = "ours / peer: ATE, track ms"
+
+
+def _ratio_cell(rows: list[BenchRow], i: int) -> str:
+    """The ratio cell of row ``i``: on a peer row, our row of the same entry divided by it."""
+    r = rows[i]
+    if r.system != "peer":
+        return ""
+    ours = next((o for o in rows if o.system != "peer" and o.name == r.peer_of), None)
+    if ours is None:
+        return "-"
+    q = ratios(ours, r)
+    return f"{_f(q['ate'], 2)}, {_f(q['track_ms'], 2)}"
+
+
 def markdown_table(rows: list[BenchRow], commit: str) -> str:
-    """The Markdown table of the rows."""
-    lines = [TABLE_HEADER, "|" + "---|" * TABLE_HEADER.count(" | ") + "---|"]
-    for r in rows:
+    """The Markdown table of the rows; with peer rows, it has the ``ours / peer`` column."""
+    with_peer = any(r.system == "peer" for r in rows)
+    header = TABLE_HEADER.replace(" | commit |", f" | {PEER_COLUMN} | commit |") if with_peer else TABLE_HEADER
+    lines = [header, "|" + "---|" * header.count(" | ") + "---|"]
+    for i, r in enumerate(rows):
         tracked = _range(r.tracked_pct, 1)
         if r.tracked_after_init_pct is not None:
             tracked += f" ({r.tracked_after_init_pct:.1f})"
@@ -335,7 +675,8 @@ def markdown_table(rows: list[BenchRow], commit: str) -> str:
         lines.append(
             f"| {r.name} | {r.mode} | {r.align} | {frames} | {tracked} | {_range(r.ate_m, 4)} | {rpe} "
             f"| {_f(r.track_ms_median, 1)} | {_f(r.track_ms_p95, 1)} | {_f(r.peak_rss_mb, 0)} "
-            f"| {r.runs} ({r.failed}) | {commit} |"
+            f"| {r.runs} ({r.failed}) |{f' {_ratio_cell(rows, i)} |' if with_peer else ''} "
+            f"{r.version if r.system == 'peer' and r.version else commit} |"
         )
     return "\n".join(lines)
 
@@ -368,7 +709,7 @@ def git_commit(repo: Path = REPO_ROOT) -> str:
 def benchmarks_markdown(table: str, commit: str, suite: Path, rows: list[BenchRow]) -> str:
     """The content of ``docs/benchmarks.md``."""
     date = dt.datetime.now(dt.UTC).strftime("%Y-%m-%d %H:%M UTC")
-    notes = [f"- {r.name}: {e}" for r in rows for e in r.errors]
+    notes = [f"- {f'{r.peer_of}, {PEER_NAME}' if r.system == 'peer' else r.name}: {e}" for r in rows for e in r.errors]
     try:
         suite_name = suite.resolve().relative_to(REPO_ROOT)
     except ValueError:
@@ -385,6 +726,21 @@ def benchmarks_markdown(table: str, commit: str, suite: Path, rows: list[BenchRo
         "run's median and p95); peak MB: largest peak resident memory. Mode `eval`: a given estimate, "
         "evaluated only.",
         "",
+    ]
+    peer_rows = [r for r in rows if r.system == "peer"]
+    if peer_rows:
+        text += [
+            f"{PEER_NAME}: ORB-SLAM3 ({peer_rows[0].version}, run by `../shared/peer/run_peer.py` in its own "
+            "environment, never imported) on the same frames, each run interleaved with ours; its full "
+            "trajectory is evaluated by our evaluator with the same ground truth, alignment and association. "
+            f"Mode `unpaced`: frames fed as fast as possible, as `vslam run` does (`--no-realtime`); `paced`: at "
+            "the dataset rate. Tracked: frames in ORB-SLAM3's state OK; track ms: its track call (ORB extraction "
+            "included, image decoding not); peak MB: the peer's process tree. "
+            f"`{PEER_COLUMN}`: our median ATE and median track ms divided by the peer's (below 1: ours is "
+            "better / faster). Timings vary by about 30 % between runs.",
+            "",
+        ]
+    text += [
         table,
         "",
     ]
@@ -412,6 +768,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--no-table", action="store_true", help="only print the table")
     parser.add_argument("--only", nargs="+", metavar="NAME", help="only these entries")
+    peer = parser.add_argument_group("ORB-SLAM3 peer comparison (a separate tool, run as a command)")
+    peer.add_argument(
+        "--peer-python",
+        metavar="PATH",
+        help="python of the peer's venv (e.g. ~/venvs/vslam-peer/bin/python): also run ORB-SLAM3 on the entries "
+        "that run_peer.py knows, interleaved with our runs",
+    )
+    peer.add_argument(
+        "--peer-script",
+        default=str(DEFAULT_PEER_SCRIPT),
+        metavar="PATH",
+        help="the peer's run_peer.py (default: ../shared/peer/run_peer.py beside the repository)",
+    )
+    peer.add_argument(
+        "--peer-realtime",
+        action="store_true",
+        help="feed the peer at the dataset rate (default: flat out, --no-realtime, as vslam run is fed)",
+    )
+    peer.add_argument("--peer-vocab", metavar="FILE", help="run_peer.py --vocab (default: its own default)")
 
 
 def select(entries: list[SuiteEntry], only: list[str] | None) -> list[SuiteEntry]:
@@ -434,9 +809,20 @@ def select(entries: list[SuiteEntry], only: list[str] | None) -> list[SuiteEntry
     return kept
 
 
-def run_suite(entries: list[SuiteEntry], runs: int | None, out_root: Path) -> dict[str, list[RunRecord]]:
-    """All runs of all entries, interleaved; estimate-only entries are evaluated once."""
+def run_suite(
+    entries: list[SuiteEntry],
+    runs: int | None,
+    out_root: Path,
+    peer: PeerConfig | None = None,
+    peer_records: dict[str, list[RunRecord]] | None = None,
+) -> dict[str, list[RunRecord]]:
+    """All runs of all entries, interleaved; estimate-only entries are evaluated once. With ``peer``, the
+    entries that the peer knows also run the peer right after each of our runs (its records go to
+    ``peer_records``, by entry name)."""
     records: dict[str, list[RunRecord]] = {e.name: [] for e in entries}
+    with_peer = [] if peer is None else [e for e in entries if peer_sequence(e, peer) is not None]
+    if peer_records is not None:
+        peer_records.update({e.name: [] for e in with_peer})
     for e in entries:
         if e.estimate_only:
             records[e.name].append(evaluate_estimate(e))
@@ -449,7 +835,29 @@ def run_suite(entries: list[SuiteEntry], runs: int | None, out_root: Path) -> di
                 if not rec.ok:
                     log.warning("%s run %d: %s", e.name, k, rec.error)
                 records[e.name].append(rec)
+                if peer is not None and e in with_peer:
+                    prec = execute_peer_run(e, k, out_root, peer)
+                    if not prec.ok:
+                        log.warning("%s peer run %d: %s", e.name, k, prec.error)
+                    if peer_records is not None:
+                        peer_records[e.name].append(prec)
     return records
+
+
+def peer_config(args: argparse.Namespace) -> PeerConfig | None:
+    """The peer options, checked (``None`` without ``--peer-python``)."""
+    if not args.peer_python:
+        return None
+    python = Path(args.peer_python).expanduser()
+    script = Path(args.peer_script).expanduser()
+    if not script.is_absolute() and not script.exists():
+        script = REPO_ROOT / script
+    if not (python.is_file() and os.access(python, os.X_OK)):
+        raise InputError("--peer-python is not an executable file", path=python)
+    if not script.is_file():
+        raise InputError("--peer-script: no such file", path=script)
+    vocab = None if args.peer_vocab is None else Path(args.peer_vocab).expanduser().resolve()
+    return PeerConfig(python=python, script=script.resolve(), realtime=args.peer_realtime, vocab=vocab)
 
 
 def main(args: argparse.Namespace) -> int:
@@ -461,8 +869,19 @@ def main(args: argparse.Namespace) -> int:
     if not entries:
         raise InputError("no suite entry has its inputs present: nothing to benchmark", path=suite)
     out_root = Path(args.out)
-    records = run_suite(entries, args.runs, out_root)
-    rows = [aggregate(e, records[e.name]) for e in entries]
+    peer = peer_config(args)
+    if peer is not None:
+        unknown = [e.name for e in entries if peer_sequence(e, peer) is None]
+        if unknown:
+            log.warning("no peer run for %s: run_peer.py does not know the sequence (it knows %s under %s)",
+                        ", ".join(unknown), ", ".join(PEER_SEQUENCES), peer.data)
+    peer_records: dict[str, list[RunRecord]] = {}
+    records = run_suite(entries, args.runs, out_root, peer, peer_records)
+    rows = []
+    for e in entries:
+        rows.append(aggregate(e, records[e.name]))
+        if peer is not None and e.name in peer_records:
+            rows.append(aggregate_peer(e, peer_records[e.name], peer))
     commit = git_commit()
     table = markdown_table(rows, commit)
     print(table)
@@ -473,11 +892,20 @@ def main(args: argparse.Namespace) -> int:
         "rows": [r.__dict__ for r in rows],
         "runs": {name: [r.__dict__ for r in recs] for name, recs in records.items()},
     }
+    if peer is not None:
+        ours = {r.name: r for r in rows if r.system != "peer"}
+        results["peer"] = {
+            "python": str(peer.python),
+            "script": str(peer.script),
+            "realtime": peer.realtime,
+            "runs": {name: [r.__dict__ for r in recs] for name, recs in peer_records.items()},
+            "ratios": {r.peer_of: ratios(ours[r.peer_of], r) for r in rows if r.system == "peer"},
+        }
     (out_root / "results.json").write_text(json.dumps(results, indent=2) + "\n", encoding="utf-8")
     if not args.no_table:
         path = Path(args.table)
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(benchmarks_markdown(table, commit, suite, rows), encoding="utf-8")
         print(f"wrote {path}")
-    all_failed = all(r.failed == r.runs for r in rows)
+    all_failed = all(r.failed == r.runs for r in rows if r.system != "peer")
     return 1 if all_failed else 0
