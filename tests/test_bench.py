@@ -6,12 +6,32 @@ from __future__ import annotations
 import json
 import logging
 import re
+import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from vslam.bench import aggregate, collect_run, markdown_table, run_command, select
+from vslam import bench
+from vslam.bench import (
+    PEER_COLUMN,
+    PEER_NAME,
+    PeerConfig,
+    RunRecord,
+    aggregate,
+    aggregate_peer,
+    benchmarks_markdown,
+    collect_peer_run,
+    collect_run,
+    execute_peer_run,
+    markdown_table,
+    peer_command,
+    peer_sequence,
+    ratios,
+    run_command,
+    select,
+)
 from vslam.bench_suite import REPO_ROOT, SuiteEntry, load_suite
 from vslam.cli import main
 from vslam.trajectory.evaluate import EvalOptions, evaluate_files
@@ -228,3 +248,262 @@ def test_unknown_only_name(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -
     suite.write_text("- {name: a, path: .}\n")
     assert main(["bench", str(suite), "--only", "b", "--no-table"]) == 2
     assert "unknown suite entries: b" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------------------------- peer (ORB-SLAM3)
+# The peer is never installed for these tests: its output is recorded in run_peer.py's layout in a tmp folder
+# (or written there by a stand-in script), and our own evaluator, readers and aggregation run on it for real.
+
+
+def _peer_run_summary(frames: int = 200, ok: int = 196, init: int | None = 4) -> dict:
+    """``<config>/run1/summary.json`` as run_peer.py's worker writes it."""
+    return {
+        "frames": frames,
+        "frames_ok": ok,
+        "frames_lost": 0,
+        "state_counts": {"NOT_INITIALIZED": frames - ok, "OK": ok},
+        "init_frame": init,
+        "map_changed_frames": [],
+        "track_ms_median": 14.6,
+        "track_ms_p95": 31.2,
+        "track_ms_mean": 16.0,
+        "track_ms_max": 60.0,
+        "track_s_total": 3.2,
+        "wall_s_loop": 5.0,
+        "init_s_incl_vocab_load": 1.8,
+        "saved": {"kf": "SaveKeyFrameTrajectoryTUM", "full": "SaveTrajectoryEuRoC converted to TUM (ns -> s)"},
+    }
+
+
+def _make_peer_output(
+    out: Path,
+    stamps: np.ndarray,
+    estimate: Trajectory | None,
+    run_summary: dict | None,
+    config: str = "tum_fr3_teddy_mono",
+    log_text: str = "",
+) -> Path:
+    """A recorded ``run_peer.py --runs 1 --out OUT`` in its layout; returns the run folder."""
+    cdir = out / config
+    rdir = cdir / "run1"
+    rdir.mkdir(parents=True)
+    fed = ["idx\tsrc_frame\tt\timage\tdepth"] + [f"{k}\t{k}\t{t:.6f}\t/x/{t:.6f}.png\t" for k, t in enumerate(stamps)]
+    (cdir / "frames_fed.tsv").write_text("\n".join(fed) + "\n")
+    (rdir / "log.txt").write_text(log_text)
+    if run_summary is not None:
+        (rdir / "summary.json").write_text(json.dumps(run_summary))
+        log_counts = {"relocalized": 0, "loop_detected": 0, "merge_detected": 0, "new_maps": 1, "map_resets": 0}
+        config_summary = {
+            "name": config,
+            "mode": "mono",
+            "runs": [{"run": 1, "rc": 0, **run_summary, "log_counts": log_counts}],
+            "frames_fed": len(stamps),
+            "pyorbslam3": "0.1.1",
+            "realtime": False,
+            "vocab_md5": "94bdc70045e44335a34edfcd3278f155",
+        }
+        (cdir / "summary.json").write_text(json.dumps(config_summary))
+        (rdir / "ate.json").write_text(json.dumps({"full": {"rmse": 0.0123, "poses": len(stamps)}}))
+    if estimate is not None:
+        write_trajectory(rdir / "traj_full_tum.txt", estimate, "tum")
+    return rdir
+
+
+def _peer_tree(tmp_path: Path) -> tuple[PeerConfig, Path]:
+    """A peer script location with run_peer.py's ``../data`` beside it (no peer inside)."""
+    script = tmp_path / "shared" / "peer" / "run_peer.py"
+    script.parent.mkdir(parents=True)
+    script.write_text("")
+    data = tmp_path / "shared" / "data"
+    (data / "tum_fr3_teddy").mkdir(parents=True)
+    (data / "kitti_07" / "sequences" / "07").mkdir(parents=True)
+    return PeerConfig(python=Path(sys.executable), script=script), data
+
+
+def test_peer_knows_teddy_and_kitti_and_its_command(tmp_path: Path) -> None:
+    peer, data = _peer_tree(tmp_path)
+    assert peer.data == data.resolve()
+    teddy = SuiteEntry(name="t", path=data / "tum_fr3_teddy", max_frames=50)
+    kitti = SuiteEntry(name="k", path=data / "kitti_07" / "sequences" / "07")
+    assert peer_sequence(teddy, peer) == "tum_fr3_teddy"
+    assert peer_sequence(replace(teddy, mode="rgbd"), peer) == "tum_fr3_teddy"
+    assert peer_sequence(kitti, peer) == "kitti_07"
+    assert peer_sequence(replace(kitti, mode="rgbd"), peer) is None
+    assert peer_sequence(SuiteEntry(name="s", path=REPO_ROOT / "datasets" / "tum_fr3_teddy_sample"), peer) is None
+    gt = data / "gt.txt"
+    assert peer_sequence(SuiteEntry(name="e", path=None, estimate=gt, groundtruth=gt), peer) is None
+
+    cmd = peer_command(teddy, "tum_fr3_teddy", tmp_path / "o", peer)
+    assert cmd[:2] == [sys.executable, str(peer.script)]
+    joined = " ".join(cmd)
+    for part in ("--sequence tum_fr3_teddy", "--mode mono", "--runs 1", f"--out {tmp_path / 'o'}", "--max-frames 50"):
+        assert part in joined
+    assert cmd.count("--no-realtime") == 1 and "--vocab" not in cmd  # fed flat out by default, as vslam run
+    paced = peer_command(kitti, "kitti_07", tmp_path / "o", replace(peer, realtime=True, vocab=tmp_path / "v.txt"))
+    assert "--no-realtime" not in paced and "--max-frames" not in paced
+    assert paced[paced.index("--vocab") + 1] == str(tmp_path / "v.txt")
+
+
+def _perturbed(traj: Trajectory, scale: float, sigma: float, seed: int) -> Trajectory:
+    poses = traj.poses.copy()
+    poses[:, :3, 3] = scale * poses[:, :3, 3] + np.random.default_rng(seed).normal(scale=sigma, size=(len(traj), 3))
+    return Trajectory(traj.timestamps, poses)
+
+
+@needs_samples
+def test_recorded_peer_output_is_evaluated_with_our_evaluator_and_tabled(tmp_path: Path) -> None:
+    gt = SAMPLES / "freiburg1_xyz-groundtruth.txt"
+    base = read_trajectory(SAMPLES / "freiburg1_xyz-rgbdslam.txt")
+    entry = SuiteEntry(name="fr1", path=tmp_path, align="sim3", groundtruth=gt)
+    peer = PeerConfig(python=Path(sys.executable))
+    est = _perturbed(base, 1.5, 0.004, 1)
+    rdir = _make_peer_output(tmp_path / "peer", base.timestamps, est, _peer_run_summary(798, 788, 10))
+    rec = collect_peer_run(entry, 1, tmp_path / "peer", wall_s=12.0, peak_rss_mb=290.0)
+    assert rec.ok, rec.error
+    want = evaluate_files(gt, rdir / "traj_full_tum.txt", EvalOptions(align="sim3", frames=798))
+    assert rec.metrics["ate_rmse_m"] == pytest.approx(want.ate.stats.rmse, rel=1e-12)
+    assert rec.metrics["scale"] == pytest.approx(1 / 1.5, rel=0.01)
+    s = rec.summary
+    assert (s["frames"], s["frames_tracked"], s["initialized_at_frame"]) == (798, 788, 10)
+    assert (s["track_ms_median"], s["track_ms_p95"], s["peak_rss_mb"]) == (14.6, 31.2, 290.0)
+    assert (s["pyorbslam3"], s["realtime"], s["relocalized"], s["peer_evo_ate_rmse_m"]) == ("0.1.1", False, 0, 0.0123)
+
+    # ours, from a run folder of the `vslam run` layout, then the table with the peer row under it
+    ours_dir = tmp_path / "ours"
+    _make_run(ours_dir, _perturbed(base, 2.0, 0.008, 2), gt, {"frames": 798, "frames_tracked": 790,
+              "initialized_at_frame": 8, "track_ms_median": 29.2, "track_ms_p95": 50.0, "peak_rss_mb": 400.0})
+    ours_rec = collect_run(entry, 1, ours_dir)
+    assert ours_rec.ok
+    ours_row, peer_row = aggregate(entry, [ours_rec]), aggregate_peer(entry, [rec], peer)
+    assert (peer_row.name, peer_row.mode, peer_row.peer_of) == (PEER_NAME, "mono, unpaced", "fr1")
+    assert peer_row.tracked_after_init_pct == pytest.approx(100 * 788 / 788)
+    q = ratios(ours_row, peer_row)
+    assert q["ate"] == pytest.approx(ours_rec.metrics["ate_rmse_m"] / rec.metrics["ate_rmse_m"])
+    assert q["track_ms"] == pytest.approx(2.0)
+    table = markdown_table([ours_row, peer_row], "abc1234")
+    lines = table.splitlines()
+    assert PEER_COLUMN in lines[0] and lines[0].count("|") == lines[1].count("|")
+    assert lines[2].startswith("| fr1 |") and lines[3].startswith(f"| {PEER_NAME} |")
+    cells = _row_cells(table, PEER_NAME)
+    assert cells[1:4] == ["mono, unpaced", "sim3", "798"]
+    assert cells[5] == f"{rec.metrics['ate_rmse_m']:.4f}"
+    assert cells[7:10] == ["14.6", "31.2", "290"]
+    assert cells[-2:] == [f"{q['ate']:.2f}, 2.00", "pyorbslam3 0.1.1"]
+    assert _row_cells(table, "fr1")[-2:] == ["", "abc1234"]
+    doc = benchmarks_markdown(table, "abc1234", TRAJ_SUITE, [ours_row, peer_row])
+    assert "--no-realtime" in doc and "never imported" in doc
+    # without peer rows the table keeps its columns
+    assert PEER_COLUMN not in markdown_table([ours_row], "abc1234")
+
+
+def test_peer_reference_from_the_dataset(tmp_path: Path) -> None:
+    """Without a `groundtruth:` the peer is evaluated against the dataset's ground truth over the fed frames,
+    read with our readers, as `vslam run` writes its groundtruth.tum."""
+    sample = REPO_ROOT / "datasets" / "tum_fr3_teddy_sample"
+    entry = SuiteEntry(name="teddy", path=sample, camera=REPO_ROOT / "calib" / "tum_fr3.yaml")
+    stamps = np.array([float(ln.split()[0]) for ln in (sample / "rgb.txt").read_text().splitlines()
+                       if ln.strip() and not ln.startswith("#")])
+    full_gt = read_trajectory(sample / "groundtruth.txt")
+    near = np.clip(np.searchsorted(full_gt.timestamps, stamps), 0, len(full_gt) - 1)
+    close = np.abs(full_gt.timestamps[near] - stamps) < 0.01
+    est = _perturbed(Trajectory(stamps[close], full_gt.poses[near[close]]), 0.7, 0.002, 3)
+    rdir = _make_peer_output(tmp_path, stamps, est, _peer_run_summary(len(stamps), len(est), 0))
+    rec = collect_peer_run(entry, 1, tmp_path)
+    assert rec.ok, rec.error
+    ref = read_trajectory(rdir / "groundtruth.tum")
+    span = (full_gt.timestamps >= stamps.min() - 1.0) & (full_gt.timestamps <= stamps.max() + 1.0)
+    np.testing.assert_array_equal(ref.timestamps, full_gt.timestamps[span])
+    assert rec.metrics["matched"] == len(est) and rec.metrics["scale"] == pytest.approx(1 / 0.7, rel=0.01)
+    assert rec.metrics["ate_rmse_m"] < 0.01
+
+
+def test_peer_failures_are_counted(tmp_path: Path) -> None:
+    entry = SuiteEntry(name="x", path=tmp_path, groundtruth=tmp_path / "gt.txt")
+    stamps = np.arange(10) * 0.1
+    empty = collect_peer_run(entry, 1, tmp_path / "nothing")
+    _make_peer_output(tmp_path / "crash", stamps, None, None, log_text="loading\nSegmentation fault\n")
+    crash = collect_peer_run(entry, 2, tmp_path / "crash")
+    _make_peer_output(tmp_path / "lost", stamps, None, _peer_run_summary(10, 0, None))
+    lost = collect_peer_run(entry, 3, tmp_path / "lost")
+    rdir = _make_peer_output(tmp_path / "bad", stamps, None, None)
+    (rdir / "summary.json").write_text("[1, 2]")
+    bad = collect_peer_run(entry, 4, tmp_path / "bad")
+    assert "no configuration folder" in (empty.error or "")
+    assert "no run1/summary.json (Segmentation fault)" in (crash.error or "")
+    assert "no trajectory (0 of 10 frames tracked)" in (lost.error or "")
+    assert "not a JSON object" in (bad.error or "")
+    row = aggregate_peer(entry, [empty, crash, lost, bad], PeerConfig(python=Path(sys.executable)))
+    assert row.failed == 4 and row.ate_m is None and row.version == "pyorbslam3 0.1.1"
+    ours = aggregate(entry, [])
+    cells = _row_cells(markdown_table([ours, row], "c0ffee1"), PEER_NAME)
+    assert cells[-3:] == ["4 (4)", "-, -", "pyorbslam3 0.1.1"]
+    doc = benchmarks_markdown(markdown_table([ours, row], "c0ffee1"), "c0ffee1", TRAJ_SUITE, [ours, row])
+    assert f"- x, {PEER_NAME}: peer: no trajectory (0 of 10 frames tracked)" in doc
+
+
+STAND_IN = '''
+import json, shutil, sys
+from pathlib import Path
+here = Path(__file__).parent
+args = sys.argv[1:]
+(here / "argv.json").write_text(json.dumps(args))
+if (here / "fail").exists():
+    sys.exit("vocabulary /nowhere/ORBvoc_peer.txt not found")
+out = Path(args[args.index("--out") + 1])
+shutil.copytree(here / "recorded", out, dirs_exist_ok=True)
+'''
+
+
+@needs_samples
+def test_peer_runs_as_a_command(tmp_path: Path) -> None:
+    """execute_peer_run with a stand-in run_peer.py that replays a recorded output (and one that fails)."""
+    peer, data = _peer_tree(tmp_path)
+    peer.script.write_text(STAND_IN)
+    gt = SAMPLES / "freiburg1_xyz-groundtruth.txt"
+    base = read_trajectory(SAMPLES / "freiburg1_xyz-rgbdslam.txt")
+    _make_peer_output(peer.script.parent / "recorded", base.timestamps, _perturbed(base, 1.2, 0.003, 4),
+                      _peer_run_summary(798, 788, 10))
+    entry = SuiteEntry(name="teddy", path=data / "tum_fr3_teddy", groundtruth=gt)
+    rec = execute_peer_run(entry, 2, tmp_path / "bench", peer)
+    assert rec.ok, rec.error
+    assert rec.out_dir == str(tmp_path / "bench" / "teddy" / "peer" / "run2")
+    assert rec.summary["peak_rss_mb"] > 1 and rec.wall_s is not None and rec.wall_s > 0
+    argv = json.loads((peer.script.parent / "argv.json").read_text())
+    assert argv[:4] == ["--sequence", "tum_fr3_teddy", "--mode", "mono"] and "--no-realtime" in argv
+    (peer.script.parent / "fail").write_text("")
+    failed = execute_peer_run(entry, 3, tmp_path / "bench", peer)
+    assert not failed.ok
+    assert failed.error == "run_peer.py failed (1): vocabulary /nowhere/ORBvoc_peer.txt not found"
+
+
+def test_runs_are_interleaved_with_the_peer(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    peer, data = _peer_tree(tmp_path)
+    known = SuiteEntry(name="a", path=data / "tum_fr3_teddy")
+    other = SuiteEntry(name="b", path=tmp_path)
+    order: list[tuple[str, str, int]] = []
+
+    def ours(e: SuiteEntry, k: int, out_root: Path) -> RunRecord:
+        order.append(("ours", e.name, k))
+        return RunRecord(e.name, k, True)
+
+    def theirs(e: SuiteEntry, k: int, out_root: Path, p: PeerConfig) -> RunRecord:
+        order.append(("peer", e.name, k))
+        return RunRecord(e.name, k, k == 1, None if k == 1 else "peer: failed")
+
+    monkeypatch.setattr(bench, "execute_run", ours)
+    monkeypatch.setattr(bench, "execute_peer_run", theirs)
+    peer_records: dict[str, list[RunRecord]] = {}
+    bench.run_suite([known, other], 2, tmp_path, peer, peer_records)
+    assert order == [("ours", "a", 1), ("peer", "a", 1), ("ours", "b", 1),
+                     ("ours", "a", 2), ("peer", "a", 2), ("ours", "b", 2)]
+    assert list(peer_records) == ["a"] and [r.ok for r in peer_records["a"]] == [True, False]
+
+
+def test_bad_peer_options_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    suite = tmp_path / "suite.yaml"
+    suite.write_text("- {name: a, path: .}\n")
+    args = ["bench", str(suite), "--no-table", "--out", str(tmp_path / "o")]
+    assert main([*args, "--peer-python", str(tmp_path / "no_python")]) == 2
+    assert "--peer-python is not an executable file" in capsys.readouterr().err
+    assert main([*args, "--peer-python", sys.executable, "--peer-script", str(tmp_path / "none.py")]) == 2
+    assert "--peer-script: no such file" in capsys.readouterr().err
