@@ -507,3 +507,34 @@ def test_bad_peer_options_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[s
     assert "--peer-python is not an executable file" in capsys.readouterr().err
     assert main([*args, "--peer-python", sys.executable, "--peer-script", str(tmp_path / "none.py")]) == 2
     assert "--peer-script: no such file" in capsys.readouterr().err
+
+
+@needs_samples
+def test_kitti_groundtruth_gets_the_sequence_times(tmp_path: Path) -> None:
+    """A KITTI poses file has no timestamps: both our rows and the peer's pair it through the sequence's
+    times.txt, not by index (the first frames, before initialization, have no estimate)."""
+    gt_file = SAMPLES / "KITTI_00_gt.txt"
+    gt = read_trajectory(gt_file)
+    n = 300
+    seq = tmp_path / "sequences" / "00"
+    seq.mkdir(parents=True)
+    times = np.arange(n) * 0.1036
+    (seq / "times.txt").write_text("".join(f"{t:.6e}\n" for t in times))
+    poses = tmp_path / "00.txt"
+    poses.write_text("".join(" ".join(f"{v:.9e}" for v in p[:3].ravel()) + "\n" for p in gt.poses[:n]))
+    entry = SuiteEntry(name="k", path=seq, groundtruth=poses)
+    assert bench.reference_times(entry, poses) == seq / "times.txt"
+    assert bench.reference_times(entry, SAMPLES / "freiburg1_xyz-groundtruth.txt") is None
+    assert bench.reference_times(replace(entry, path=tmp_path), poses) is None
+    # tracked from frame 4 on, at a monocular scale
+    est = Trajectory(times[4:], gt.poses[4:n].copy())
+    est.poses[:, :3, 3] *= 3.0
+    ours_dir = tmp_path / "ours"
+    ours_dir.mkdir()
+    write_trajectory(ours_dir / "trajectory.tum", est, "tum")
+    (ours_dir / "summary.json").write_text(json.dumps({"frames": n, "frames_tracked": n - 4}))
+    _make_peer_output(tmp_path / "peer", times, est, _peer_run_summary(n, n - 4, 4), config="kitti_07_mono")
+    for rec in (collect_run(entry, 1, ours_dir), collect_peer_run(entry, 1, tmp_path / "peer")):
+        assert rec.ok, rec.error
+        assert rec.metrics["matched"] == n - 4 and rec.metrics["ate_rmse_m"] < 1e-6
+        assert rec.metrics["scale"] == pytest.approx(1 / 3.0, rel=1e-6)

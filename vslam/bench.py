@@ -8,16 +8,18 @@ all alike. A run writes ``trajectory.tum``, ``summary.json`` and, when the datas
 evaluated only. Cells over several runs are ``median [min-max]``. The table, with the commit, its dirty flag
 and the date, is written to ``docs/benchmarks.md``.
 
-Peer comparison (``--peer-python PY``): entries whose sequence the ORB-SLAM3 peer script knows (``run_peer.py``
-in ``../shared/peer``: TUM fr3/teddy mono or RGB-D, KITTI 07 mono, from its ``../data``) also run the peer, as
-its own process ``PY run_peer.py --sequence S --mode M --runs 1 --no-realtime --out DIR``, the same number of
-times, interleaved with our runs (ours run k, peer run k, next entry, ...). The peer is a separate GPL tool: it
-is only ever run as a command, never imported. Its full trajectory (``traj_full_tum.txt``) is evaluated with our
-evaluator, against the entry's ground truth (or the dataset's ground truth over the fed frames, read by our own
-readers), with the entry's alignment and association window, like our runs; its row in the table is
-``ORB-SLAM3 (peer)`` under ours, with the our/peer ratios of the ATE median and the track ms median. Frames
-are fed flat out to both by default (``vslam run`` does not pace); ``--peer-realtime`` paces the peer at the
-dataset rate instead. A peer run that fails is counted in its row's failures and never stops the bench.
+Peer comparison (``--peer-python PY``): entries whose sequence the ORB-SLAM3 peer script knows
+(``run_peer.py`` in ``../shared/peer``: TUM fr3/teddy mono or RGB-D, KITTI 07 mono, from its ``../data``) also
+run the peer, as its own process ``PY run_peer.py --sequence S --mode M --runs 1 --no-realtime --out DIR``,
+the same number of times, interleaved with our runs (ours run k, peer run k, next entry, ...). The peer is a
+separate GPL tool: it is only ever run as a command, never imported. Its full trajectory
+(``traj_full_tum.txt``) is evaluated with our evaluator, against the entry's ground truth (or the dataset's
+ground truth over the fed frames, read by our own readers), with the entry's alignment and association window,
+like our runs (a KITTI poses file as ``groundtruth`` gets the timestamps of the sequence's ``times.txt``, for
+ours and the peer alike); its row in the table is ``ORB-SLAM3 (peer)`` under ours, with the our/peer ratios of
+the ATE median and the track ms median. Frames are fed flat out to both by default (``vslam run`` does not
+pace); ``--peer-realtime`` paces the peer at the dataset rate instead. A peer run that fails is counted in its
+row's failures and never stops the bench.
 """
 
 from __future__ import annotations
@@ -41,6 +43,7 @@ import numpy as np
 from vslam.bench_suite import DEFAULT_SUITE, REPO_ROOT, SuiteEntry, load_suite
 from vslam.errors import InputError
 from vslam.trajectory.evaluate import EvalOptions, evaluate_files
+from vslam.trajectory.io import detect_format
 
 log = logging.getLogger(__name__)
 
@@ -129,6 +132,18 @@ def _options(entry: SuiteEntry, frames: int | None) -> EvalOptions:
     return EvalOptions(align=entry.align, max_dt=entry.max_dt, kitti=entry.kitti, frames=frames)
 
 
+def reference_times(entry: SuiteEntry, reference: Path) -> Path | None:
+    """``times.txt`` of the entry's KITTI sequence when ``reference`` is a KITTI poses file (which has no
+    timestamps: without them the poses would be paired by index, wrong as soon as the first frames are not
+    tracked); otherwise ``None``."""
+    if entry.path is None or not (entry.path / "times.txt").is_file():
+        return None
+    try:
+        return entry.path / "times.txt" if detect_format(reference) == "kitti" else None
+    except (InputError, OSError):
+        return None
+
+
 def _headline(evaluation: dict[str, Any]) -> dict[str, Any]:
     keys = (
         "ate_rmse_m",
@@ -197,6 +212,7 @@ def collect_run(entry: SuiteEntry, run: int, out_dir: Path, wall_s: float | None
             gt,
             out_dir / "trajectory.tum",
             _options(entry, frames if isinstance(frames, int) and frames > 0 else None),
+            reference_times=reference_times(entry, gt),
             allow_duplicates=entry.allow_duplicates,
         )
     except InputError as exc:
@@ -500,6 +516,7 @@ def collect_peer_run(
             reference,
             trajectory,
             _options(entry, frames if frames > 0 else None),
+            reference_times=reference_times(entry, reference),
             allow_duplicates=entry.allow_duplicates,
         )
     except (InputError, OSError, ValueError) as exc:
