@@ -27,9 +27,15 @@ class SlamConfig:
     """Fewest well-triangulated points for an accepted initialization."""
     init_min_parallax_deg: float = 1.0
     """Parallax that the ``init_parallax_rank``-th best-triangulated point must reach, degrees."""
+    init_good_parallax_deg: float = 2.5
+    """Parallax asked of that point while the two frames are less than ``init_patience_s`` apart: a short
+    baseline over a shallow scene leaves the initial map distorted, so a little more motion is worth waiting
+    for, but not long (fast forward motion loses the overlap)."""
+    init_patience_s: float = 0.2
+    """Time during which initialization waits for ``init_good_parallax_deg``, seconds."""
     init_parallax_rank: int = 50
-    """Which point's parallax (counted from the largest) is tested against ``init_min_parallax_deg``; a
-    median would wait for parallax on distant points, which forward motion (KITTI) gives late."""
+    """Which point's parallax (counted from the largest) is tested; a median would wait for parallax on
+    distant points, which forward motion (KITTI) gives late."""
     init_max_frames_apart: int = 30
     """A new reference frame is taken when initialization has failed this many frames against the old one."""
     search_radius_px: float = 15.0
@@ -57,10 +63,12 @@ class SlamConfig:
     predicted from the last strong frame (at most ``max_weak_frames`` in a row)."""
     max_weak_frames: int = 3
     """Weak frames in a row after which a weak frame is used like a strong one."""
-    keyframe_min_inliers: int = 80
+    keyframe_min_inliers: int = 40
     """No keyframe is made from a frame tracked with fewer pose inliers (blurred frames give poor keyframes)."""
     keyframe_redundancy: float = 0.9
     """A keyframe is culled when more than this fraction of its landmarks is seen by three other keyframes."""
+    keyframe_cull_age: int = 10
+    """The newest keyframes, this many, are never culled as redundant."""
     keyframe_min_observations: int = 30
     """A keyframe left with fewer landmark observations after bundle adjustment is removed (its pose is
     no longer supported by the map)."""

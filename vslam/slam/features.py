@@ -71,46 +71,45 @@ class OrbExtractor:
         """Per level, keep the best strong keypoints per grid cell, filling weak cells from the weak pass."""
         cfg = self.config
         h, w = self.camera.height, self.camera.width
-        kps = list(strong) + list(weak)
-        if not kps:
-            return []
-        n_strong = len(strong)
-        pts = cv2.KeyPoint_convert(kps).reshape(-1, 2).astype(np.float64)
-        response = np.array([k.response for k in kps], dtype=np.float64)
-        level = np.array([k.octave for k in kps], dtype=np.int64)
-        is_weak = np.arange(len(kps)) >= n_strong
-        # the weak pass finds the strong corners again: drop its copies (same level, same quarter pixel)
-        key = (level * 100_000 + (pts[:, 1] * 4).astype(np.int64)) * 100_000 + (pts[:, 0] * 4).astype(np.int64)
-        keep = ~is_weak | ~np.isin(key, key[~is_weak])
-        chosen: list[np.ndarray] = []
-        for lv in range(len(self._level_budget)):
-            idx = np.flatnonzero(keep & (level == lv))
-            if len(idx) == 0:
+        chosen: list[cv2.KeyPoint] = []
+        by_level: dict[int, list[list[cv2.KeyPoint]]] = {}
+        for tag, kps in ((0, strong), (1, weak)):
+            for k in kps:
+                by_level.setdefault(k.octave, [[], []])[tag].append(k)
+        for level, (lv_strong, lv_weak) in sorted(by_level.items()):
+            if level >= len(self._level_budget):
                 continue
-            budget = int(self._level_budget[lv])
-            cell = cfg.grid_cell_px * cfg.scale_factor**lv
+            budget = int(self._level_budget[level])
+            cell = cfg.grid_cell_px * cfg.scale_factor**level
             ncx, ncy = max(1, int(np.ceil(w / cell))), max(1, int(np.ceil(h / cell)))
             per_cell = max(1, int(np.ceil(budget / (ncx * ncy))))
-            cx = np.minimum((pts[idx, 0] / cell).astype(np.int64), ncx - 1)
-            cy = np.minimum((pts[idx, 1] / cell).astype(np.int64), ncy - 1)
-            c = cy * ncx + cx
-            # strong before weak, then by response, within each cell
-            order = np.lexsort((-response[idx], is_weak[idx], c))
-            c_sorted = c[order]
-            start = np.searchsorted(c_sorted, c_sorted, side="left")
-            rank = np.arange(len(order)) - start
-            picked = idx[order[rank < per_cell]]
+            picked: list[cv2.KeyPoint] = []
+            counts = np.zeros(ncx * ncy, dtype=int)
+            leftovers: list[cv2.KeyPoint] = []
+            seen: set[tuple[int, int]] = set()
+            for source in (lv_strong, lv_weak):
+                source.sort(key=lambda k: -k.response)
+                for k in source:
+                    key = (int(k.pt[0] * 4), int(k.pt[1] * 4))
+                    if source is lv_strong:
+                        seen.add(key)
+                    elif key in seen:
+                        continue  # the weak pass finds the strong corners again
+                    c = min(int(k.pt[1] / cell), ncy - 1) * ncx + min(int(k.pt[0] / cell), ncx - 1)
+                    if counts[c] < per_cell:
+                        counts[c] += 1
+                        picked.append(k)
+                    elif source is lv_strong:
+                        leftovers.append(k)
             if len(picked) > budget:
-                picked = picked[np.argsort(-response[picked], kind="stable")[:budget]]
+                picked.sort(key=lambda k: -k.response)
+                picked = picked[:budget]
             elif len(picked) < budget:
                 # textured cells may give more than their share when other cells are empty
-                rest = idx[order[(rank >= per_cell) & ~is_weak[idx][order]]]
-                rest = rest[np.argsort(-response[rest], kind="stable")[: budget - len(picked)]]
-                picked = np.concatenate([picked, rest])
-            chosen.append(picked[np.lexsort((-response[picked], is_weak[picked]))])
-        if not chosen:
-            return []
-        return [kps[i] for i in np.concatenate(chosen)]
+                leftovers.sort(key=lambda k: -k.response)
+                picked += leftovers[: budget - len(picked)]
+            chosen += picked
+        return chosen
 
 
 def scale_sigma2(config: SlamConfig, octaves: np.ndarray) -> np.ndarray:

@@ -66,8 +66,9 @@ class Initializer:
                                     point_level=f2.octaves, level_window=1)
         return qi, pi
 
-    def try_initialize(self, f1: Features, f2: Features) -> TwoViewInit | None:
-        """An initialization from the two frames, or None when they do not support a good one."""
+    def try_initialize(self, f1: Features, f2: Features, min_parallax_deg: float | None = None) -> TwoViewInit | None:
+        """An initialization from the two frames, or None when they do not support a good one (the
+        ``init_parallax_rank``-th point's parallax must reach ``min_parallax_deg``, by default the config's)."""
         cfg = self.config
         i1, i2 = self.match(f1, f2)
         if len(i1) < cfg.init_min_matches:
@@ -108,13 +109,14 @@ class Initializer:
         parallax = np.sort(np.degrees(np.arccos(np.clip(cos_par[ok], -1, 1))))[::-1]
         ranked = float(parallax[min(cfg.init_parallax_rank, len(parallax)) - 1])
         median_parallax = float(np.median(parallax))
-        if ranked < cfg.init_min_parallax_deg:
+        if ranked < (cfg.init_min_parallax_deg if min_parallax_deg is None else min_parallax_deg):
             log.debug("init: parallax of point %d is %.2f deg, too small", cfg.init_parallax_rank, ranked)
             return None
         pts = pts[ok]
         scale = 1.0 / float(np.median(pts[:, 2]))
         rel = rel.copy()
         rel[:3, 3] *= scale
-        log.info("initialized with %s model: %d points, median parallax %.1f deg", cfg_name, n_ok,
-                 median_parallax)
+        log.info("initialized with %s model: %d points of %d matches (%d inliers), median parallax %.1f deg, "
+                 "parallax of point %d %.1f deg", cfg_name, n_ok, len(i1), len(inl), median_parallax,
+                 cfg.init_parallax_rank, ranked)
         return TwoViewInit(rel, i1[inl][ok], i2[inl][ok], pts * scale, cfg_name)

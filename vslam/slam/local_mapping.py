@@ -194,8 +194,9 @@ class LocalMapper:
 
         A landmark counts as redundant for a keyframe when at least three other keyframes observe it at the
         same or a finer pyramid level (one level of slack); a keyframe with more than
-        ``config.keyframe_redundancy`` of its landmarks redundant adds little and is culled. Keyframes in
-        ``protected`` are kept.
+        ``config.keyframe_redundancy`` of its landmarks redundant adds little and is culled, unless one of its
+        landmarks has only two observations (culling never destroys a landmark). Keyframes in ``protected``
+        are kept.
         """
         out = []
         for k in kf.best_covisible(self.config.covisible_keyframes):
@@ -207,8 +208,12 @@ class LocalMapper:
                 continue
             octaves = cand.features.octaves
             redundant = 0
+            sole = False
             for kp in kps:
                 obs = the_map.observations[int(cand.point_ids[kp])]
+                if len(obs) <= 2:
+                    sole = True  # removing the keyframe would destroy this landmark
+                    break
                 if len(obs) <= 3:
                     continue
                 level = octaves[kp]
@@ -219,7 +224,7 @@ class LocalMapper:
                         if seen >= 3:
                             redundant += 1
                             break
-            if redundant > self.config.keyframe_redundancy * len(kps):
+            if not sole and redundant > self.config.keyframe_redundancy * len(kps):
                 out.append(k)
         return out
 
@@ -248,8 +253,10 @@ class LocalMapper:
         return self.build_problem(the_map, local, fixed, point_ids, self.config.ba_iterations)
 
     def build_problem(self, the_map: Map, free: list[int], fixed: list[int], point_ids: np.ndarray,
-                      iterations: int, remove_outliers: bool = True) -> BundleProblem:
-        """A :class:`BundleProblem` over the given keyframes and landmarks (observations in those keyframes)."""
+                      iterations: int, remove_outliers: bool = True, scale_to: int | None = None) -> BundleProblem:
+        """A :class:`BundleProblem` over the given keyframes and landmarks (observations in those keyframes).
+
+        With ``scale_to`` (a free keyframe), its distance to the first fixed keyframe is held (scale gauge)."""
         kf_ids = np.array(free + fixed, dtype=np.int64)
         kf_index = {int(k): i for i, k in enumerate(kf_ids)}
         pt_index = {int(p): i for i, p in enumerate(point_ids)}
@@ -285,6 +292,7 @@ class LocalMapper:
             obs_sigma=np.sqrt(scale_sigma2(self.config, octaves)),
             iterations=iterations,
             remove_outliers=remove_outliers,
+            scale_pair=None if scale_to is None else (len(free), free.index(scale_to)),
         )
 
 

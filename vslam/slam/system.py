@@ -27,7 +27,7 @@ from vslam.slam.map import Map
 from vslam.slam.matching import PixelGrid
 from vslam.slam.tracking import FrameTracker, TrackResult
 from vslam.slam.worker import init_worker
-from vslam.transforms import invert_pose, orthonormalize_pose
+from vslam.transforms import interpolate_poses, invert_pose, orthonormalize_pose
 
 log = logging.getLogger(__name__)
 
@@ -210,7 +210,9 @@ class Slam:
             self._init_ref = (index, timestamp, features)
             return False
         ref_index, ref_ts, ref_features = self._init_ref
-        init = self.initializer.try_initialize(ref_features, features)
+        patient = timestamp - ref_ts < cfg.init_patience_s
+        init = self.initializer.try_initialize(
+            ref_features, features, cfg.init_good_parallax_deg if patient else cfg.init_min_parallax_deg)
         if init is None:
             n_matches = len(self.initializer.match(ref_features, features)[0])
             if n_matches < cfg.init_min_matches or index - ref_index > cfg.init_max_frames_apart:
@@ -245,7 +247,9 @@ class Slam:
         self._add_record(_Record(index, timestamp, kf1.id, np.eye(4)))
         self._last_record = len(self._records) - 1
         self._last = _LastFrame(features, kf1.cam_from_world.copy(), kf1.point_ids.copy(), kf1.id)
-        self._velocity = None
+        # the motion between the two frames, per frame, predicts the next one
+        self._velocity = orthonormalize_pose(interpolate_poses(np.eye(4), kf1.cam_from_world,
+                                                               1.0 / max(1, index - ref_index)))
         self._last_kf_frame = index
         return True
 
@@ -340,7 +344,7 @@ class Slam:
         # triangulation and fusion run in line, so the map is never behind the tracker; only bundle adjustment
         # runs in the worker, and a keyframe made while it is busy is adjusted with the next one
         c1 = since >= self._min_interval()
-        c2 = result.n_inliers < cfg.keyframe_tracked_ratio * ref_tracked and result.n_inliers >= cfg.keyframe_min_inliers
+        c2 = cfg.keyframe_min_inliers <= result.n_inliers < cfg.keyframe_tracked_ratio * ref_tracked
         return bool(c1 and c2)
 
     def _min_interval(self) -> int:
@@ -419,7 +423,9 @@ class Slam:
             if int((kf.point_ids >= 0).sum()) < self.config.keyframe_min_observations:
                 doomed.append(kf.id)
         if newest == int(problem.kf_ids[0]):
-            doomed += [k for k in self.mapper.redundant_keyframes(m, m.keyframes[newest], protected)
+            # young keyframes still gather the observations of their new landmarks: never culled as redundant
+            young = set(sorted(m.keyframes)[-self.config.keyframe_cull_age:])
+            doomed += [k for k in self.mapper.redundant_keyframes(m, m.keyframes[newest], protected | young)
                        if k not in doomed]
         for kf_id in doomed:
             self._remove_keyframe(kf_id)
