@@ -90,7 +90,8 @@ class BenchRow:
         runs: runs attempted; failed: runs that failed.
         frames: frames of the sequence (median over runs).
         tracked_pct: ``[median, min, max]`` of frames_tracked / frames, percent.
-        tracked_after_init_pct: median of frames_tracked / (frames - initialized_at_frame), percent.
+        tracked_after_init_pct: median of frames_tracked_after_init / (frames - initialized_at_frame), percent
+            (frames from the one that completed initialization on).
         ate_m: ``[median, min, max]`` of the ATE RMSE, metres.
         rpe_trans_m: median of the RPE translation RMSE, metres.
         rpe_rot_deg: median of the RPE rotation RMSE, degrees.
@@ -593,7 +594,8 @@ def aggregate(entry: SuiteEntry, records: list[RunRecord]) -> BenchRow:
 
     def tracked_after_init(r: RunRecord) -> float:
         d = r.summary
-        return 100.0 * d["frames_tracked"] / (d["frames"] - d["initialized_at_frame"])
+        after = d.get("frames_tracked_after_init", d["frames_tracked"])  # older summaries lack the key
+        return 100.0 * after / (d["frames"] - d["initialized_at_frame"])
 
     return BenchRow(
         name=entry.name,

@@ -365,6 +365,8 @@ def run_config(config: RunConfig) -> RunResult:
         "frames_listed": len(sequence),
         "skipped_frames": sequence.skipped,
         "frames_tracked": len(trajectory),
+        "frames_tracked_after_init": None if slam.initialized_at_frame is None else int(
+            sum(1 for r in results if r.index >= slam.initialized_at_frame and r.state == TrackingState.OK)),
         "tracked_fraction": len(trajectory) / n_fed if n_fed else None,
         "initialized_at_frame": slam.initialized_at_frame,
         "keyframes": len(keyframes),
