@@ -65,7 +65,7 @@ def test_tum_frames_and_depth() -> None:
     f = frames[0]
     assert f.index == 0 and f.timestamp == pytest.approx(1341841873.273798)
     assert f.image.shape == (480, 640) and f.image.dtype == np.uint8
-    assert Path(f.path) == TUM / "rgb" / "1341841873.273798.png"
+    assert Path(f.path).resolve() == (TUM / "rgb" / "1341841873.273798.png").resolve()
     colour = cv2.imread(f.path, cv2.IMREAD_COLOR)
     gray = cv2.cvtColor(colour, cv2.COLOR_BGR2GRAY)
     assert np.abs(gray.astype(int) - f.image.astype(int)).max() <= 1
@@ -234,11 +234,11 @@ def test_euroc_folder_and_mav0() -> None:
         assert detect_layout(path) == "euroc"
         seq = open_sequence(path)
         info = seq.info
-        assert (info.layout, info.name, info.num_frames, info.path) == (
+        assert (info.layout, info.name, info.num_frames, Path(info.path).resolve()) == (
             "euroc",
             "euroc_v101_static",
             40,
-            EUROC / "mav0",
+            (EUROC / "mav0").resolve(),
         )
         assert info.groundtruth is None  # state_groundtruth_estimate0/data.csv is missing here
     assert isinstance(seq, FileSequence)
