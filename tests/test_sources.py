@@ -20,7 +20,7 @@ from vslam.sources.tum import associate
 from vslam.trajectory.io import read_trajectory, write_trajectory
 
 ROOT = Path(__file__).resolve().parents[1]
-DATA = ROOT.parent / "shared" / "data"
+DATA = (ROOT.parent / "shared" / "data").resolve()  # CI may reach it through a symlink
 CALIB = ROOT / "calib"
 SAMPLE = ROOT / "datasets" / "tum_fr3_teddy_sample"
 TUM = DATA / "tum_fr3_teddy"
