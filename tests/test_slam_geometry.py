@@ -5,8 +5,9 @@ from __future__ import annotations
 import numpy as np
 
 from vslam.slam.geometry import optimize_pose, project, triangulate
+from vslam.slam.map import Map
 from vslam.slam.matching import PixelGrid, hamming, hamming_matrix, rotation_consistent
-from vslam.transforms import make_pose, so3_exp
+from vslam.transforms import invert_pose, make_pose, orthonormalize_pose, so3_exp
 
 K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
 
@@ -66,3 +67,33 @@ def test_rotation_consistency_keeps_the_dominant_rotation() -> None:
     b[:10] = rng.uniform(0, 360, 10) + 180
     keep = rotation_consistent(a, b)
     assert keep[10:].all()
+
+
+def test_orthonormalize_pose_keeps_rigid_poses_and_repairs_drifted_ones() -> None:
+    rng = np.random.default_rng(3)
+    pose = make_pose(so3_exp(rng.normal(size=3)), rng.normal(size=3))
+    np.testing.assert_allclose(orthonormalize_pose(pose), pose, atol=1e-12)
+    drifted = pose.copy()
+    drifted[:3, :3] += 1e-3 * rng.normal(size=(3, 3))
+    fixed = orthonormalize_pose(drifted)
+    r = fixed[:3, :3]
+    np.testing.assert_allclose(r @ r.T, np.eye(3), atol=1e-12)
+    assert np.linalg.det(r) > 0
+    assert np.abs(r - pose[:3, :3]).max() < 5e-3  # the nearest rotation, not another one
+    np.testing.assert_array_equal(fixed[:3, 3], pose[:3, 3])
+    # chaining with the inverse (a velocity) stays rigid after many steps
+    velocity = make_pose(so3_exp(np.array([0.01, -0.02, 0.03])), np.array([0.05, 0.0, 0.01]))
+    chained = pose
+    for _ in range(500):
+        step = orthonormalize_pose(velocity @ chained @ invert_pose(chained))
+        chained = orthonormalize_pose(step @ chained)
+    np.testing.assert_allclose(chained[:3, :3] @ chained[:3, :3].T, np.eye(3), atol=1e-12)
+
+
+def test_map_resolve_follows_fusions() -> None:
+    m = Map(1.2, 8)
+    ids = m.add_landmarks(np.zeros((4, 3)), np.zeros((4, 32), np.uint8), 0)
+    m.replace_landmark(int(ids[0]), int(ids[1]))  # 0 fused into 1
+    m.replace_landmark(int(ids[1]), int(ids[2]))  # 1 fused into 2
+    m.remove_landmark(int(ids[3]))
+    np.testing.assert_array_equal(m.resolve(np.array([ids[0], ids[1], ids[2], ids[3], -1])), [2, 2, 2, -1, -1])

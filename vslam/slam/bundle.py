@@ -46,9 +46,6 @@ class BundleProblem:
     """Levenberg-Marquardt iterations of the second solve (the first takes half as many)."""
     remove_outliers: bool = True
     """Whether to drop failing observations between the two solves."""
-    scale_pair: tuple[int, int] | None = None
-    """Indices into ``kf_ids`` of two keyframes whose distance is held (the scale gauge of a monocular map
-    when only one keyframe is fixed); the second stays free in rotation and direction."""
 
 
 @dataclass(frozen=True)
@@ -88,13 +85,6 @@ def _graph(problem: BundleProblem, use: np.ndarray, k: gtsam.Cal3_S2) -> gtsam.N
     fixed_model = gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)
     for i in np.flatnonzero(problem.fixed):
         graph.add(gtsam.PriorFactorPose3(X(int(i)), gtsam.Pose3(invert_pose(problem.cam_from_world[i])), fixed_model))
-    if problem.scale_pair is not None:
-        a, b = problem.scale_pair
-        ca = invert_pose(problem.cam_from_world[a])[:3, 3]
-        cb = invert_pose(problem.cam_from_world[b])[:3, 3]
-        distance = float(np.linalg.norm(ca - cb))
-        graph.add(gtsam.RangeFactorPose3(X(int(a)), X(int(b)), distance,
-                                         gtsam.noiseModel.Isotropic.Sigma(1, 1e-6 * max(distance, 1e-9))))
     return graph
 
 

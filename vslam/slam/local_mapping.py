@@ -253,10 +253,8 @@ class LocalMapper:
         return self.build_problem(the_map, local, fixed, point_ids, self.config.ba_iterations)
 
     def build_problem(self, the_map: Map, free: list[int], fixed: list[int], point_ids: np.ndarray,
-                      iterations: int, remove_outliers: bool = True, scale_to: int | None = None) -> BundleProblem:
-        """A :class:`BundleProblem` over the given keyframes and landmarks (observations in those keyframes).
-
-        With ``scale_to`` (a free keyframe), its distance to the first fixed keyframe is held (scale gauge)."""
+                      iterations: int, remove_outliers: bool = True) -> BundleProblem:
+        """A :class:`BundleProblem` over the given keyframes and landmarks (observations in those keyframes)."""
         kf_ids = np.array(free + fixed, dtype=np.int64)
         kf_index = {int(k): i for i, k in enumerate(kf_ids)}
         pt_index = {int(p): i for i, p in enumerate(point_ids)}
@@ -292,7 +290,6 @@ class LocalMapper:
             obs_sigma=np.sqrt(scale_sigma2(self.config, octaves)),
             iterations=iterations,
             remove_outliers=remove_outliers,
-            scale_pair=None if scale_to is None else (len(free), free.index(scale_to)),
         )
 
 
