@@ -14,24 +14,18 @@ import numpy as np
 import pytest
 
 from vslam import bench
-from vslam.bench import (
-    PEER_COLUMN,
+from vslam.bench import PEER_COLUMN, benchmarks_markdown, markdown_table, run_command, select
+from vslam.bench_peer import (
     PEER_NAME,
     PeerConfig,
-    RunRecord,
-    aggregate,
     aggregate_peer,
-    benchmarks_markdown,
     collect_peer_run,
-    collect_run,
     execute_peer_run,
-    markdown_table,
     peer_command,
     peer_sequence,
     ratios,
-    run_command,
-    select,
 )
+from vslam.bench_records import RunRecord, aggregate, collect_run, reference_times
 from vslam.bench_suite import REPO_ROOT, SuiteEntry, load_suite
 from vslam.cli import main
 from vslam.trajectory.evaluate import EvalOptions, evaluate_files
@@ -523,9 +517,9 @@ def test_kitti_groundtruth_gets_the_sequence_times(tmp_path: Path) -> None:
     poses = tmp_path / "00.txt"
     poses.write_text("".join(" ".join(f"{v:.9e}" for v in p[:3].ravel()) + "\n" for p in gt.poses[:n]))
     entry = SuiteEntry(name="k", path=seq, groundtruth=poses)
-    assert bench.reference_times(entry, poses) == seq / "times.txt"
-    assert bench.reference_times(entry, SAMPLES / "freiburg1_xyz-groundtruth.txt") is None
-    assert bench.reference_times(replace(entry, path=tmp_path), poses) is None
+    assert reference_times(entry, poses) == seq / "times.txt"
+    assert reference_times(entry, SAMPLES / "freiburg1_xyz-groundtruth.txt") is None
+    assert reference_times(replace(entry, path=tmp_path), poses) is None
     # tracked from frame 4 on, at a monocular scale
     est = Trajectory(times[4:], gt.poses[4:n].copy())
     est.poses[:, :3, 3] *= 3.0
