@@ -244,8 +244,7 @@ class Slam:
         self.state = TrackingState.OK
         self.initialized_at_frame = index
         self._add_record(_Record(ref_index, ref_ts, kf0.id, np.eye(4)))
-        self._add_record(_Record(index, timestamp, kf1.id, np.eye(4)))
-        self._last_record = len(self._records) - 1
+        self._last_record = self._add_record(_Record(index, timestamp, kf1.id, np.eye(4)))
         self._last = _LastFrame(features, kf1.cam_from_world.copy(), kf1.point_ids.copy(), kf1.id)
         # the motion between the two frames, per frame, predicts the next one
         self._velocity = orthonormalize_pose(interpolate_poses(np.eye(4), kf1.cam_from_world,
@@ -317,20 +316,17 @@ class Slam:
         if keyframe:
             kf = m.add_keyframe(index, timestamp, features, result.cam_from_world, result.point_ids)
             self._last_kf_frame = index
-            self._add_record(_Record(index, timestamp, kf.id, np.eye(4)))
-            self._last_record = len(self._records) - 1
+            self._last_record = self._add_record(_Record(index, timestamp, kf.id, np.eye(4)))
             self._last = _LastFrame(features, kf.cam_from_world.copy(), kf.point_ids.copy(), kf.id)
             self._local_mapping(kf.id)  # may move the keyframe: the last frame follows it
             self._last.point_ids = kf.point_ids.copy()
         else:
             ref_pose = m.keyframes[ref].cam_from_world
-            kp = np.flatnonzero(result.point_ids >= 0)
-            self._add_record(_Record(index, timestamp, ref, result.cam_from_world @ invert_pose(ref_pose),
-                                     result.point_ids[kp], features.undistorted[kp],
-                                     scale_sigma2(self.config, features.octaves[kp])))
+            rec = _Record(index, timestamp, ref, result.cam_from_world @ invert_pose(ref_pose))
+            index_of_record = self._add_record(self._with_matches(rec, features, result.point_ids))
             if not weak:
                 self._last = _LastFrame(features, result.cam_from_world, result.point_ids.copy(), ref)
-                self._last_record = len(self._records) - 1
+                self._last_record = index_of_record
         return keyframe
 
     def _need_keyframe(self, index: int, result: TrackResult, ref: int) -> bool:
@@ -445,10 +441,7 @@ class Slam:
         for i in moved:
             rec = self._records[i]
             if rec.point_ids is None:  # the keyframe's own frame: keep its matches for the final refinement
-                kp = np.flatnonzero(kf.point_ids >= 0)
-                rec.point_ids = kf.point_ids[kp].copy()
-                rec.uv = kf.features.undistorted[kp]
-                rec.sigma2 = scale_sigma2(self.config, kf.features.octaves[kp])
+                self._with_matches(rec, kf.features, kf.point_ids)
             rec.cam_from_ref = rec.cam_from_ref @ ref_from_new
             rec.ref_kf = new_ref.id
         self._kf_records.setdefault(new_ref.id, []).extend(moved)
@@ -456,9 +449,19 @@ class Slam:
             self._last.ref_kf = new_ref.id
         m.remove_keyframe(kf_id)
 
-    def _add_record(self, rec: _Record) -> None:
+    def _with_matches(self, rec: _Record, features: Features, point_ids: np.ndarray) -> _Record:
+        """``rec`` given the landmark matches ``point_ids`` (per keypoint, -1 for none) of its frame."""
+        kp = np.flatnonzero(point_ids >= 0)
+        rec.point_ids = point_ids[kp].copy()
+        rec.uv = features.undistorted[kp]
+        rec.sigma2 = scale_sigma2(self.config, features.octaves[kp])
+        return rec
+
+    def _add_record(self, rec: _Record) -> int:
+        """Append a frame record; returns its index."""
         self._kf_records.setdefault(rec.ref_kf, []).append(len(self._records))
         self._records.append(rec)
+        return len(self._records) - 1
 
     def _refine_frames(self) -> None:
         """Re-optimize the pose of every frame that is not a keyframe on its own matches in the final map."""
