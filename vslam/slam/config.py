@@ -36,6 +36,12 @@ class SlamConfig:
     init_parallax_rank: int = 50
     """Which point's parallax (counted from the largest) is tested; a median would wait for parallax on
     distant points, which forward motion (KITTI) gives late."""
+    init_consensus_runs: int = 3
+    """RANSAC runs of the two-view estimator, with seeds ``seed``, ``seed + 1``, ...: a pair is accepted only
+    when all of them find the same relative pose. A short baseline leaves the essential matrix ill-conditioned
+    (its twisted-pair and bas-relief solutions score alike), and such a pair's pose depends on the seed."""
+    init_consensus_deg: float = 5.0
+    """Largest rotation or translation-direction difference between the runs' poses, degrees."""
     init_max_frames_apart: int = 30
     """A new reference frame is taken when initialization has failed this many frames against the old one."""
     search_radius_px: float = 15.0

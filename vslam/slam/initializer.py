@@ -24,6 +24,14 @@ from vslam.slam.matching import PixelGrid, match_by_radius
 log = logging.getLogger(__name__)
 
 
+def _pose_difference_deg(a: np.ndarray, b: np.ndarray) -> float:
+    """Larger of the rotation angle and the translation-direction angle between two ``(4, 4)`` relative poses
+    with unit translations, degrees."""
+    cos_r = (np.trace(a[:3, :3] @ b[:3, :3].T) - 1.0) / 2.0
+    cos_t = float(a[:3, 3] @ b[:3, 3])
+    return float(np.degrees(max(np.arccos(np.clip(cos_r, -1, 1)), np.arccos(np.clip(cos_t, -1, 1)))))
+
+
 @dataclass(frozen=True)
 class TwoViewInit:
     """An accepted initialization."""
@@ -52,11 +60,16 @@ class Initializer:
         self.camera = camera
         self.config = config
         self._cam = _pycolmap_camera(camera)
-        self._options = pycolmap.TwoViewGeometryOptions()
-        self._options.ransac.max_error = 2.0
-        self._options.ransac.random_seed = config.seed
-        self._options.ransac.min_num_trials = 200
-        self._options.ransac.num_threads = 1
+        self._options = [self._make_options(config.seed + k) for k in range(max(1, config.init_consensus_runs))]
+
+    @staticmethod
+    def _make_options(seed: int) -> pycolmap.TwoViewGeometryOptions:
+        options = pycolmap.TwoViewGeometryOptions()
+        options.ransac.max_error = 2.0
+        options.ransac.random_seed = seed
+        options.ransac.min_num_trials = 200
+        options.ransac.num_threads = 1
+        return options
 
     def match(self, f1: Features, f2: Features) -> tuple[np.ndarray, np.ndarray]:
         """Keypoint matches ``(i1, i2)`` for initialization: a 100-pixel window, same pyramid level +-1."""
@@ -65,6 +78,25 @@ class Initializer:
                                     self.config.match_threshold_low, 0.9, query_level=f1.octaves,
                                     point_level=f2.octaves, level_window=1)
         return qi, pi
+
+    def _two_view(self, uv1: np.ndarray, uv2: np.ndarray, options: pycolmap.TwoViewGeometryOptions
+                  ) -> tuple[str, np.ndarray, np.ndarray] | None:
+        """``(model name, (4, 4) cam2_from_cam1 with unit translation, inlier match indices)`` or None."""
+        matches = np.stack([np.arange(len(uv1))] * 2, axis=1).astype(np.uint32)
+        geom = pycolmap.estimate_calibrated_two_view_geometry(self._cam, uv1, self._cam, uv2, matches, options)
+        name = pycolmap.TwoViewGeometryConfiguration(geom.config).name
+        if name not in ("CALIBRATED", "PLANAR", "PLANAR_OR_PANORAMIC"):
+            log.debug("init: two-view model %s rejected", name)
+            return None
+        if not pycolmap.estimate_two_view_geometry_pose(self._cam, uv1, self._cam, uv2, geom):
+            return None
+        rel = np.eye(4)
+        rel[:3] = geom.cam2_from_cam1.matrix()
+        norm = float(np.linalg.norm(rel[:3, 3]))
+        if norm < 1e-9:
+            return None
+        rel[:3, 3] /= norm
+        return name, rel, np.asarray(geom.inlier_matches)[:, 0].astype(int)
 
     def try_initialize(self, f1: Features, f2: Features, min_parallax_deg: float | None = None) -> TwoViewInit | None:
         """An initialization from the two frames, or None when they do not support a good one (the
@@ -76,19 +108,16 @@ class Initializer:
             return None
         uv1 = f1.undistorted[i1]
         uv2 = f2.undistorted[i2]
-        matches = np.stack([np.arange(len(i1))] * 2, axis=1).astype(np.uint32)
-        geom = pycolmap.estimate_calibrated_two_view_geometry(self._cam, uv1, self._cam, uv2, matches,
-                                                              self._options)
-        cfg_name = pycolmap.TwoViewGeometryConfiguration(geom.config).name
-        if cfg_name not in ("CALIBRATED", "PLANAR", "PLANAR_OR_PANORAMIC"):
-            log.debug("init: two-view model %s rejected", cfg_name)
-            return None
-        if not pycolmap.estimate_two_view_geometry_pose(self._cam, uv1, self._cam, uv2, geom):
-            return None
-        inl = np.asarray(geom.inlier_matches)[:, 0].astype(int)
-        rel = np.eye(4)
-        rel[:3] = geom.cam2_from_cam1.matrix()
-        if np.linalg.norm(rel[:3, 3]) < 1e-9:
+        estimates = []
+        for options in self._options:
+            estimate = self._two_view(uv1, uv2, options)
+            if estimate is None:
+                return None
+            estimates.append(estimate)
+        cfg_name, rel, inl = estimates[0]
+        spread = max((_pose_difference_deg(rel, other[1]) for other in estimates[1:]), default=0.0)
+        if spread > cfg.init_consensus_deg:
+            log.debug("init: RANSAC runs disagree by %.1f deg, two-view pose ill-conditioned", spread)
             return None
         K = self.camera.K  # noqa: N806
         pts = triangulate(K, np.eye(4), rel, uv1[inl], uv2[inl])
