@@ -6,7 +6,7 @@ import numpy as np
 
 from vslam.slam.geometry import optimize_pose, project, triangulate
 from vslam.slam.map import Map
-from vslam.slam.matching import PixelGrid, hamming, hamming_matrix, rotation_consistent
+from vslam.slam.matching import PixelGrid, hamming, hamming_matrix, mutual_best_pairs, rotation_consistent
 from vslam.transforms import invert_pose, make_pose, orthonormalize_pose, so3_exp
 
 K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
@@ -46,6 +46,24 @@ def test_hamming_agrees_with_bit_count() -> None:
     expected = np.array([[sum(bin(x ^ y).count("1") for x, y in zip(r, s, strict=True)) for s in b] for r in a])
     np.testing.assert_array_equal(hamming_matrix(a, b), expected)
     np.testing.assert_array_equal(hamming(a, b[:20]), np.diag(expected[:, :20]))
+    big_a, big_b = np.repeat(a, 5, axis=0), np.repeat(b, 5, axis=0)  # 100 x 125: the bit-matrix path
+    np.testing.assert_array_equal(hamming_matrix(big_a, big_b), np.repeat(np.repeat(expected, 5, 0), 5, 1))
+
+
+def test_mutual_best_pairs_agree_with_the_dense_masked_matrix() -> None:
+    rng = np.random.default_rng(8)
+    for trial in range(20):
+        nq, npt = rng.integers(2, 40, 2)
+        dense = rng.integers(0, 120, (nq, npt))
+        mask = rng.random((nq, npt)) < 0.3
+        masked = np.where(mask, dense, 256)
+        qi, pi = np.nonzero(mask)
+        got_q, got_p = mutual_best_pairs(qi, pi, dense[qi, pi], 50, 0.6)
+        part = np.sort(masked, axis=1)
+        best = masked.argmin(1)
+        ok = (part[:, 0] <= 50) & (part[:, 0] < 0.6 * part[:, 1]) & (masked.argmin(0)[best] == np.arange(nq))
+        np.testing.assert_array_equal(got_q, np.flatnonzero(ok), err_msg=f"trial {trial}")
+        np.testing.assert_array_equal(got_p, best[ok], err_msg=f"trial {trial}")
 
 
 def test_pixel_grid_pairs_match_brute_force() -> None:

@@ -14,7 +14,7 @@ from vslam.slam.config import SlamConfig
 from vslam.slam.features import scale_sigma2
 from vslam.slam.geometry import CHI2_2DOF, parallax_cos, project, triangulate
 from vslam.slam.map import KeyFrame, Map
-from vslam.slam.matching import PixelGrid, hamming_matrix, match_by_radius
+from vslam.slam.matching import PixelGrid, hamming, match_by_radius, mutual_best_pairs
 from vslam.transforms import invert_pose, orthonormalize_pose, skew
 
 log = logging.getLogger(__name__)
@@ -67,7 +67,7 @@ class LocalMapper:
             c2 = other.center
             free1 = np.flatnonzero(kf.point_ids < 0)
             free2 = np.flatnonzero(other.point_ids < 0)
-            if len(free1) == 0 or len(free2) == 0:
+            if len(free1) == 0 or len(free2) < 2:
                 continue
             ids = other.point_ids[other.point_ids >= 0]
             if len(ids):
@@ -82,23 +82,16 @@ class LocalMapper:
             fmat = kinv.T @ e @ kinv
             x1 = np.c_[f1.undistorted[free1], np.ones(len(free1))]
             x2 = np.c_[f2.undistorted[free2], np.ones(len(free2))]
-            lines = x1 @ fmat.T  # (n1, 3) lines in image 2
-            num = (x2 @ lines.T).T  # (n1, n2)
-            den = np.sqrt(lines[:, 0:1] ** 2 + lines[:, 1:2] ** 2)
-            epi2 = (num / np.maximum(den, 1e-12)) ** 2
-            sig2 = scale_sigma2(cfg, f2.octaves[free2])
-            epi_ok = epi2 < CHI2_1DOF * sig2[None, :]
-            d = hamming_matrix(f1.descriptors[free1], f2.descriptors[free2])
-            d = np.where(epi_ok, d, 256)
-            if d.shape[1] < 2:
-                continue
-            part = np.partition(d, 1, axis=1)
-            best = d.argmin(1)
-            ok = (part[:, 0] <= cfg.match_threshold_low) & (part[:, 0] < 0.6 * part[:, 1])
-            back = d.argmin(0)
-            ok &= back[best] == np.arange(len(free1))
-            i1 = free1[ok]
-            i2 = free2[best[ok]]
+            lines = x1 @ fmat.T  # (n1, 3) lines in image 2, scaled so that line . x2 is a distance in pixels
+            lines /= np.maximum(np.hypot(lines[:, 0], lines[:, 1]), 1e-12)[:, None]
+            band = np.sqrt(CHI2_1DOF * scale_sigma2(cfg, f2.octaves[free2]))
+            # candidate pairs near the epipolar line (float32: a distance of a few pixels needs no more)
+            near = np.abs(lines.astype(np.float32) @ x2.T.astype(np.float32)) < band.astype(np.float32)[None, :]
+            qa, qb = np.nonzero(near)
+            dist = hamming(f1.descriptors[free1[qa]], f2.descriptors[free2[qb]])
+            a, b = mutual_best_pairs(qa, qb, dist, cfg.match_threshold_low, 0.6)
+            i1 = free1[a]
+            i2 = free2[b]
             if len(i1) == 0:
                 continue
             pts = triangulate(self.K, kf.cam_from_world, other.cam_from_world, f1.undistorted[i1],

@@ -228,35 +228,36 @@ class Map:
         return out
 
     def update_landmarks(self, ids: np.ndarray) -> None:
-        """Recompute normal, distance range and representative descriptor of landmarks ``ids``."""
+        """Recompute normal, distance range and representative descriptor of landmarks ``ids``.
+
+        The representative descriptor is the observation with the smallest median Hamming distance to the
+        others; the distance range comes from the first keyframe's observation and its pyramid level.
+        """
+        centers: dict[int, np.ndarray] = {}
         for pid in ids:
             pid = int(pid)
             obs = self.observations.get(pid)
             if not obs:
                 continue
-            p = self.positions[pid]
-            normals = []
-            descs = []
-            ref_dist = None
-            ref_level = 0
-            for kf_id, kp in obs.items():
-                kf = self.keyframes[kf_id]
-                d = p - kf.center
-                dn = np.linalg.norm(d)
-                normals.append(d / max(dn, 1e-12))
-                descs.append(kf.features.descriptors[kp])
-                if kf_id == self.first_kf[pid] or ref_dist is None:
-                    ref_dist, ref_level = dn, int(kf.features.octaves[kp])
-            normal = np.mean(normals, axis=0)
-            self.normals[pid] = normal / max(np.linalg.norm(normal), 1e-12)
-            level_scale = self.scale_factor**ref_level
-            self.max_distance[pid] = ref_dist * level_scale
+            kf_ids = list(obs)
+            for k in kf_ids:
+                if k not in centers:
+                    centers[k] = self.keyframes[k].center
+            rays = self.positions[pid] - np.array([centers[k] for k in kf_ids])
+            dists = np.sqrt((rays**2).sum(1))
+            normal = (rays / np.maximum(dists, 1e-12)[:, None]).mean(0)
+            self.normals[pid] = normal / max(float(np.sqrt(normal @ normal)), 1e-12)
+            first = kf_ids.index(int(self.first_kf[pid])) if int(self.first_kf[pid]) in obs else 0
+            ref_kf = self.keyframes[kf_ids[first]]
+            ref_level = int(ref_kf.features.octaves[obs[kf_ids[first]]])
+            self.max_distance[pid] = dists[first] * self.scale_factor**ref_level
             self.min_distance[pid] = self.max_distance[pid] / self.scale_factor ** (self.n_levels - 1)
-            if len(descs) > 2:
-                d = hamming_matrix(np.array(descs), np.array(descs))
+            if len(kf_ids) > 2:
+                descs = np.array([self.keyframes[k].features.descriptors[obs[k]] for k in kf_ids])
+                d = hamming_matrix(descs, descs)
                 self.descriptors[pid] = descs[int(np.argmin(np.median(d, axis=1)))]
             else:
-                self.descriptors[pid] = descs[0]
+                self.descriptors[pid] = self.keyframes[kf_ids[0]].features.descriptors[obs[kf_ids[0]]]
 
     def predict_levels(self, ids: np.ndarray, distances: np.ndarray) -> np.ndarray:
         """Predicted pyramid level ``(P,)`` of landmarks ``ids`` seen from ``distances`` ``(P,)``."""

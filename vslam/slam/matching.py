@@ -14,13 +14,21 @@ _POPCOUNT = np.array([bin(i).count("1") for i in range(256)], dtype=np.uint8)
 
 def hamming(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Row-wise Hamming distances ``(N,)`` between uint8 descriptor arrays ``(N, 32)`` and ``(N, 32)``."""
-    return _POPCOUNT[np.bitwise_xor(a, b)].sum(axis=1, dtype=np.int32)
+    if a.shape[-1] % 8 or len(a) == 0:
+        return _POPCOUNT[np.bitwise_xor(a, b)].sum(axis=1, dtype=np.int32)
+    words_a = np.ascontiguousarray(a).view(np.uint64)
+    words_b = np.ascontiguousarray(b).view(np.uint64)
+    return np.bitwise_count(np.bitwise_xor(words_a, words_b)).sum(axis=1, dtype=np.int32)
 
 
 def hamming_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """All Hamming distances ``(N, M)`` between descriptors ``(N, 32)`` and ``(M, 32)``."""
     if len(a) == 0 or len(b) == 0:
         return np.zeros((len(a), len(b)), dtype=np.int32)
+    if len(a) * len(b) <= 4096 and a.shape[1] % 8 == 0:  # small sets: popcount of the xor of 64-bit words
+        words_a = np.ascontiguousarray(a).view(np.uint64)
+        words_b = np.ascontiguousarray(b).view(np.uint64)
+        return np.bitwise_count(words_a[:, None, :] ^ words_b[None, :, :]).sum(axis=2, dtype=np.int32)
     bits_a = np.unpackbits(a, axis=1).astype(np.float32)
     bits_b = np.unpackbits(b, axis=1).astype(np.float32)
     # |a xor b| = |a| + |b| - 2 a.b for bit vectors
@@ -171,3 +179,39 @@ def match_brute_force(
     best_a_for_b = d.argmin(axis=0)
     ia = np.flatnonzero(ok & (best_a_for_b[best_b] == np.arange(len(desc_a))))
     return ia, best_b[ia], best[ia]
+
+
+def mutual_best_pairs(
+    qi: np.ndarray, pi: np.ndarray, dist: np.ndarray, max_dist: int, ratio: float, no_match: int = 256
+) -> tuple[np.ndarray, np.ndarray]:
+    """Mutual best matches among candidate pairs ``(qi, pi)`` ``(C,)`` with descriptor distances ``dist``.
+
+    The sparse form of a masked distance matrix whose other entries are ``no_match``: a query keeps its best
+    point (ties: the lowest index) when the distance is <= ``max_dist`` and below ``ratio`` times its second
+    best (``no_match`` when it has one candidate), and that point's best query (ties: the lowest index) is the
+    query itself. Returns ``(query indices, point indices)``, sorted by query.
+    """
+    # a pair this far can neither pass nor fail another pair's ratio test, nor beat a passing pair: dropped
+    near = dist < np.ceil(max_dist / ratio)
+    qi, pi, dist = qi[near], pi[near], dist[near]
+    if len(qi) == 0:
+        e = np.zeros(0, np.int64)
+        return e, e
+    order = np.lexsort((pi, dist, qi))
+    q, p, d = qi[order], pi[order], dist[order]
+    first = np.ones(len(q), dtype=bool)
+    first[1:] = q[1:] != q[:-1]
+    at = np.flatnonzero(first)
+    second = np.full(len(at), no_match, dtype=np.int64)
+    nxt = at + 1
+    has = nxt < np.append(at[1:], len(q))
+    second[has] = d[nxt[has]]
+    ok = (d[at] <= max_dist) & (d[at] < ratio * second)
+    order = np.lexsort((qi, dist, pi))
+    pq, pp = qi[order], pi[order]
+    head = np.ones(len(pp), dtype=bool)
+    head[1:] = pp[1:] != pp[:-1]
+    back = dict(zip(pp[head].tolist(), pq[head].tolist(), strict=True))
+    best_q, best_p = q[at][ok], p[at][ok]
+    mutual = np.array([back[b] == a for a, b in zip(best_q.tolist(), best_p.tolist(), strict=True)], dtype=bool)
+    return best_q[mutual], best_p[mutual]
