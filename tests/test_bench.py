@@ -109,6 +109,9 @@ def test_aggregation_of_run_folders(tmp_path: Path) -> None:
             "wall_s": 30.0,
             "track_ms_median": 20.0,
             "track_ms_p95": 35.0,
+            "frame_ms_median": 30.0,
+            "frame_ms_p95": 90.0,
+            "fps": 26.6,
             "peak_rss_mb": 900.0,
         },
         {
@@ -121,6 +124,9 @@ def test_aggregation_of_run_folders(tmp_path: Path) -> None:
             "wall_s": 31.0,
             "track_ms_median": 24.0,
             "track_ms_p95": 41.0,
+            "frame_ms_median": 36.0,
+            "frame_ms_p95": 120.0,
+            "fps": 25.7,
             "peak_rss_mb": 950.0,
         },
         {
@@ -133,6 +139,9 @@ def test_aggregation_of_run_folders(tmp_path: Path) -> None:
             "wall_s": 29.0,
             "track_ms_median": 22.0,
             "track_ms_p95": 39.0,
+            "frame_ms_median": 31.0,
+            "frame_ms_p95": 100.0,
+            "fps": 27.5,
             "peak_rss_mb": 920.0,
         },
     ]
@@ -163,7 +172,8 @@ def test_aggregation_of_run_folders(tmp_path: Path) -> None:
     assert (row.track_ms_median, row.track_ms_p95, row.peak_rss_mb) == (22.0, 39.0, 950.0)
     cells = _row_cells(markdown_table([row], "abc1234"), "fr1")
     assert cells[5] == f"{np.median(want_ate):.4f} [{min(want_ate):.4f}-{max(want_ate):.4f}]"
-    assert cells[7:11] == ["22.0", "39.0", "950", "3 (0)"]
+    assert (row.frame_ms_median, row.frame_ms_p95, row.fps) == (31.0, 100.0, 26.6)
+    assert cells[7:13] == ["22.0", "39.0", "31.0 / 100.0", "26.6", "950", "3 (0)"]
 
 
 def test_failed_runs_are_counted(tmp_path: Path) -> None:
@@ -381,7 +391,7 @@ def test_recorded_peer_output_is_evaluated_with_our_evaluator_and_tabled(tmp_pat
     cells = _row_cells(table, PEER_NAME)
     assert cells[1:4] == ["mono, unpaced", "sim3", "798"]
     assert cells[5] == f"{rec.metrics['ate_rmse_m']:.4f}"
-    assert cells[7:10] == ["14.6", "31.2", "290"]
+    assert cells[7:12] == ["14.6", "31.2", "14.6 / 31.2", "-", "290"]
     assert cells[-2:] == [f"{q['ate']:.2f}, 2.00", "pyorbslam3 0.1.1"]
     assert _row_cells(table, "fr1")[-2:] == ["", "abc1234"]
     doc = benchmarks_markdown(table, "abc1234", TRAJ_SUITE, [ours_row, peer_row])

@@ -29,6 +29,9 @@ SUMMARY_KEYS = {
     "track_ms_median",
     "track_ms_p95",
     "mapping_ms_median",
+    "frame_ms_median",
+    "frame_ms_p95",
+    "fps",
     "peak_rss_mb",
     "skipped_frames",
     "states",
@@ -111,6 +114,8 @@ def test_sample_run_outputs(tmp_path: Path) -> None:
     assert sum(summary["states"].values()) == summary["frames"]
     assert summary["wall_s"] > 0 and summary["peak_rss_mb"] > 0
     assert 0 < summary["track_ms_median"] <= summary["track_ms_p95"]
+    assert summary["track_ms_median"] <= summary["frame_ms_median"] <= summary["frame_ms_p95"]
+    assert summary["fps"] == pytest.approx(summary["frames"] / summary["wall_s"])
 
     trajectory = read_trajectory(out / "trajectory.tum")
     assert len(trajectory) == summary["frames_tracked"]

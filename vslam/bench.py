@@ -126,7 +126,8 @@ def _range(values: list[float] | None, digits: int) -> str:
 
 TABLE_HEADER = (
     "| sequence | mode | align | frames | tracked % (after init) | ATE rmse m, median [min-max] "
-    "| RPE trans m / rot deg | track ms median | track ms p95 | peak MB | runs (failed) | commit |"
+    "| RPE trans m / rot deg | track ms median | track ms p95 | frame ms median / p95 | fps | peak MB "
+    "| runs (failed) | commit |"
 )
 
 
@@ -146,6 +147,12 @@ def _ratio_cell(rows: list[BenchRow], i: int) -> str:
     return f"{_f(q['ate'], 2)}, {_f(q['track_ms'], 2)}"
 
 
+def _frame_ms(r: BenchRow) -> str:
+    if r.system == "peer":  # its mapping runs in other threads: the track call is the tracking thread's time
+        return f"{_f(r.track_ms_median, 1)} / {_f(r.track_ms_p95, 1)}"
+    return f"{_f(r.frame_ms_median, 1)} / {_f(r.frame_ms_p95, 1)}"
+
+
 def markdown_table(rows: list[BenchRow], commit: str) -> str:
     """The Markdown table of the rows; with peer rows, it has the ``ours / peer`` column."""
     with_peer = any(r.system == "peer" for r in rows)
@@ -159,7 +166,8 @@ def markdown_table(rows: list[BenchRow], commit: str) -> str:
         frames = "-" if r.frames is None else f"{r.frames:.0f}"
         lines.append(
             f"| {r.name} | {r.mode} | {r.align} | {frames} | {tracked} | {_range(r.ate_m, 4)} | {rpe} "
-            f"| {_f(r.track_ms_median, 1)} | {_f(r.track_ms_p95, 1)} | {_f(r.peak_rss_mb, 0)} "
+            f"| {_f(r.track_ms_median, 1)} | {_f(r.track_ms_p95, 1)} | {_frame_ms(r)} | {_f(r.fps, 1)} "
+            f"| {_f(r.peak_rss_mb, 0)} "
             f"| {r.runs} ({r.failed}) |{f' {_ratio_cell(rows, i)} |' if with_peer else ''} "
             f"{r.version if r.system == 'peer' and r.version else commit} |"
         )
@@ -208,8 +216,10 @@ def benchmarks_markdown(table: str, commit: str, suite: Path, rows: list[BenchRo
         "ATE: RMSE of the translation error after the listed Umeyama alignment, median [min-max] over runs; "
         "RPE: RMSE over consecutive frames (median over runs); tracked %: frames tracked / frames "
         "(in parentheses: after initialization); track ms: per-frame tracking time (median over runs of each "
-        "run's median and p95); peak MB: largest peak resident memory. Mode `eval`: a given estimate, "
-        "evaluated only.",
+        "run's median and p95); frame ms: tracking plus the mapping work done in line on the tracking thread "
+        "(keyframe insertion, triangulation, fusion; bundle adjustment runs in a worker process), i.e. the "
+        "time the tracking thread spends per frame; fps: frames / wall time of the whole run (median over "
+        "runs); peak MB: largest peak resident memory. Mode `eval`: a given estimate, evaluated only.",
         "",
     ]
     peer_rows = [r for r in rows if r.system == "peer"]

@@ -66,6 +66,10 @@ class BenchRow:
         scale: median Sim3 scale.
         track_ms_median: median over runs of the per-frame tracking time median, ms.
         track_ms_p95: median over runs of the per-frame tracking time 95th percentile, ms.
+        frame_ms_median: median over runs of the per-frame median of tracking plus the mapping work done in
+            line (keyframe insertion, triangulation, fusion): the time the tracking thread spends on a frame, ms.
+        frame_ms_p95: the same for the 95th percentile, ms.
+        fps: median over runs of frames / wall time of the run.
         peak_rss_mb: largest peak resident memory over runs, MB.
         errors: distinct failure messages.
         system: ``vslam`` (ours) or ``peer`` (ORB-SLAM3).
@@ -89,6 +93,9 @@ class BenchRow:
     track_ms_p95: float | None
     peak_rss_mb: float | None
     errors: list[str]
+    frame_ms_median: float | None = None
+    frame_ms_p95: float | None = None
+    fps: float | None = None
     system: str = "vslam"
     peer_of: str | None = None
     version: str | None = None
@@ -251,4 +258,7 @@ def aggregate(entry: SuiteEntry, records: list[RunRecord]) -> BenchRow:
         track_ms_p95=_med(_values(ok, lambda r: r.summary["track_ms_p95"])),
         peak_rss_mb=max(_values(ok, lambda r: r.summary["peak_rss_mb"]), default=None),
         errors=sorted({r.error for r in records if r.error}),
+        frame_ms_median=_med(_values(ok, lambda r: r.summary.get("frame_ms_median"))),
+        frame_ms_p95=_med(_values(ok, lambda r: r.summary.get("frame_ms_p95"))),
+        fps=_med(_values(ok, lambda r: r.summary.get("fps"))),
     )

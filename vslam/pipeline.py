@@ -352,6 +352,7 @@ def run_config(config: RunConfig) -> RunResult:
     n_fed = slam.n_frames  # frames given to the tracker (a second Ctrl-C may lose the last FrameResult)
     track_ms = [r.track_ms for r in results]
     mapping_ms = [r.mapping_ms for r in results]
+    frame_ms = [r.track_ms + r.mapping_ms for r in results]
     states = {s.value: sum(1 for r in results if r.state == s) for s in TrackingState}
     ev = evaluation
     summary: dict[str, Any] = {
@@ -381,6 +382,8 @@ def run_config(config: RunConfig) -> RunResult:
         "track_ms_max": max(track_ms, default=None),
         "mapping_ms_median": _percentile(mapping_ms, 50),
         "mapping_ms_p95": _percentile(mapping_ms, 95),
+        "frame_ms_median": _percentile(frame_ms, 50),
+        "frame_ms_p95": _percentile(frame_ms, 95),
         "peak_rss_mb": _peak_rss_mb(),
         "groundtruth": groundtruth is not None,
         "align": EVAL_ALIGN,
