@@ -14,7 +14,7 @@ from vslam.slam.config import SlamConfig
 from vslam.slam.features import scale_sigma2
 from vslam.slam.geometry import CHI2_2DOF, parallax_cos, project, triangulate
 from vslam.slam.map import KeyFrame, Map
-from vslam.slam.matching import PixelGrid, hamming, match_by_radius, mutual_best_pairs
+from vslam.slam.matching import PixelGrid, hamming_pairs, match_by_radius, mutual_best_pairs
 from vslam.transforms import invert_pose, orthonormalize_pose, skew
 
 log = logging.getLogger(__name__)
@@ -86,9 +86,10 @@ class LocalMapper:
             lines /= np.maximum(np.hypot(lines[:, 0], lines[:, 1]), 1e-12)[:, None]
             band = np.sqrt(CHI2_1DOF * scale_sigma2(cfg, f2.octaves[free2]))
             # candidate pairs near the epipolar line (float32: a distance of a few pixels needs no more)
-            near = np.abs(lines.astype(np.float32) @ x2.T.astype(np.float32)) < band.astype(np.float32)[None, :]
-            qa, qb = np.nonzero(near)
-            dist = hamming(f1.descriptors[free1[qa]], f2.descriptors[free2[qb]])
+            dist_px = lines.astype(np.float32) @ x2.T.astype(np.float32)
+            near = np.less(np.abs(dist_px, out=dist_px), band.astype(np.float32)[None, :]).ravel()
+            qa, qb = np.divmod(np.flatnonzero(near), len(free2))  # (np.nonzero of the 2-D mask is slower)
+            dist = hamming_pairs(f1.descriptors[free1], f2.descriptors[free2], qa, qb)
             a, b = mutual_best_pairs(qa, qb, dist, cfg.match_threshold_low, 0.6)
             i1 = free1[a]
             i2 = free2[b]

@@ -21,6 +21,16 @@ def hamming(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.bitwise_count(np.bitwise_xor(words_a, words_b)).sum(axis=1, dtype=np.int32)
 
 
+def hamming_pairs(a: np.ndarray, b: np.ndarray, ia: np.ndarray, ib: np.ndarray) -> np.ndarray:
+    """Hamming distances ``(C,)`` of the pairs ``(a[ia], b[ib])`` of descriptors ``(N, 32)`` and ``(M, 32)``
+    (gathered as 64-bit words, which is faster than gathering bytes)."""
+    if a.shape[-1] % 8:
+        return hamming(a[ia], b[ib])
+    words_a = np.ascontiguousarray(a).view(np.uint64)
+    words_b = np.ascontiguousarray(b).view(np.uint64)
+    return np.bitwise_count(words_a[ia] ^ words_b[ib]).sum(axis=1, dtype=np.int32)
+
+
 def hamming_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """All Hamming distances ``(N, M)`` between descriptors ``(N, 32)`` and ``(M, 32)``."""
     if len(a) == 0 or len(b) == 0:
