@@ -6,7 +6,14 @@ import numpy as np
 
 from vslam.slam.geometry import optimize_pose, project, triangulate
 from vslam.slam.map import Map
-from vslam.slam.matching import PixelGrid, hamming, hamming_matrix, mutual_best_pairs, rotation_consistent
+from vslam.slam.matching import (
+    PixelGrid,
+    hamming,
+    hamming_matrix,
+    hamming_pairs,
+    mutual_best_pairs,
+    rotation_consistent,
+)
 from vslam.transforms import invert_pose, make_pose, orthonormalize_pose, so3_exp
 
 K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
@@ -46,6 +53,8 @@ def test_hamming_agrees_with_bit_count() -> None:
     expected = np.array([[sum(bin(x ^ y).count("1") for x, y in zip(r, s, strict=True)) for s in b] for r in a])
     np.testing.assert_array_equal(hamming_matrix(a, b), expected)
     np.testing.assert_array_equal(hamming(a, b[:20]), np.diag(expected[:, :20]))
+    ia, ib = rng.integers(0, 20, 60), rng.integers(0, 25, 60)
+    np.testing.assert_array_equal(hamming_pairs(a, b, ia, ib), expected[ia, ib])
     big_a, big_b = np.repeat(a, 5, axis=0), np.repeat(b, 5, axis=0)  # 100 x 125: the bit-matrix path
     np.testing.assert_array_equal(hamming_matrix(big_a, big_b), np.repeat(np.repeat(expected, 5, 0), 5, 1))
 
