@@ -70,7 +70,9 @@ class SlamConfig:
     max_weak_frames: int = 3
     """Weak frames in a row after which a weak frame is used like a strong one."""
     keyframe_min_inliers: int = 40
-    """No keyframe is made from a frame tracked with fewer pose inliers (blurred frames give poor keyframes)."""
+    """No keyframe is made from a frame tracked with fewer pose inliers (blurred frames give poor keyframes),
+    except from a frame that follows ``max_weak_frames`` weak frames: there the matches are dwindling, and a
+    keyframe with ``min_tracked`` inliers is better than losing tracking."""
     keyframe_redundancy: float = 0.9
     """A keyframe is culled when more than this fraction of its landmarks is seen by three other keyframes."""
     keyframe_cull_age: int = 10

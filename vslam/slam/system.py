@@ -305,14 +305,18 @@ class Slam:
             for kf_id in m.observations[int(pid)]:
                 counts[kf_id] = counts.get(kf_id, 0) + 1
         ref = max(counts, key=lambda k: counts[k]) if counts else last.ref_kf
-        weak = result.n_inliers < self.config.weak_inliers and self._weak < self.config.max_weak_frames
+        streak = self._weak
+        weak = result.n_inliers < self.config.weak_inliers and streak < self.config.max_weak_frames
         if weak:
             self._weak += 1
         else:
             if self._weak == 0:
                 self._velocity = orthonormalize_pose(result.cam_from_world @ invert_pose(last.cam_from_world))
             self._weak = 0
-        keyframe = not weak and self._need_keyframe(index, result, ref)
+        # after a run of weak frames the matches are dwindling, not blurred away for a frame: a keyframe with
+        # as few as min_tracked inliers brings new landmarks before tracking is lost
+        floor = self.config.min_tracked if streak >= self.config.max_weak_frames else self.config.keyframe_min_inliers
+        keyframe = not weak and self._need_keyframe(index, result, ref, floor)
         if keyframe:
             kf = m.add_keyframe(index, timestamp, features, result.cam_from_world, result.point_ids)
             self._last_kf_frame = index
@@ -329,7 +333,7 @@ class Slam:
                 self._last_record = index_of_record
         return keyframe
 
-    def _need_keyframe(self, index: int, result: TrackResult, ref: int) -> bool:
+    def _need_keyframe(self, index: int, result: TrackResult, ref: int, min_inliers: int) -> bool:
         cfg = self.config
         m = self.map
         kf = m.keyframes[ref]
@@ -340,7 +344,7 @@ class Slam:
         # triangulation and fusion run in line, so the map is never behind the tracker; only bundle adjustment
         # runs in the worker, and a keyframe made while it is busy is adjusted with the next one
         c1 = since >= self._min_interval()
-        c2 = cfg.keyframe_min_inliers <= result.n_inliers < cfg.keyframe_tracked_ratio * ref_tracked
+        c2 = min_inliers <= result.n_inliers < cfg.keyframe_tracked_ratio * ref_tracked
         return bool(c1 and c2)
 
     def _min_interval(self) -> int:
