@@ -268,7 +268,8 @@ class Slam:
             if result is None and last.ref_kf in m.keyframes:
                 result = self.tracker.track_keyframe(m, features, m.keyframes[last.ref_kf])
         else:
-            for kf_id in sorted(m.keyframes, reverse=True)[:5]:
+            # relocalization: every keyframe, newest first (a place-recognition index would rank them instead)
+            for kf_id in sorted(m.keyframes, reverse=True):
                 result = self.tracker.track_keyframe(m, features, m.keyframes[kf_id])
                 if result is not None:
                     log.info("relocalized against keyframe %d", kf_id)
