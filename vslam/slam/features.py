@@ -68,48 +68,55 @@ class OrbExtractor:
         return Features(pixels, undistorted, octaves, angles, desc)
 
     def _distribute(self, strong: list[cv2.KeyPoint], weak: list[cv2.KeyPoint]) -> list[cv2.KeyPoint]:
-        """Per level, keep the best strong keypoints per grid cell, filling weak cells from the weak pass."""
+        """Per level, keep the best strong keypoints per grid cell, filling weak cells from the weak pass.
+
+        On each level the strong keypoints, then the weak ones that the strong pass did not find (same quarter
+        pixel), are taken by decreasing response while their cell has room (``per_cell``); the budget is then
+        trimmed by response, or topped up with the best strong keypoints that found their cell full.
+        """
         cfg = self.config
         h, w = self.camera.height, self.camera.width
-        chosen: list[cv2.KeyPoint] = []
-        by_level: dict[int, list[list[cv2.KeyPoint]]] = {}
-        for tag, kps in ((0, strong), (1, weak)):
-            for k in kps:
-                by_level.setdefault(k.octave, [[], []])[tag].append(k)
-        for level, (lv_strong, lv_weak) in sorted(by_level.items()):
-            if level >= len(self._level_budget):
+        kps = list(strong) + list(weak)
+        if not kps:
+            return []
+        pts = cv2.KeyPoint_convert(kps).reshape(-1, 2).astype(np.float64)
+        response = np.array([k.response for k in kps], dtype=np.float64)
+        level = np.array([k.octave for k in kps], dtype=np.int64)
+        is_strong = np.arange(len(kps)) < len(strong)
+        quarter = (pts * 4).astype(np.int64)
+        chosen: list[np.ndarray] = []
+        for lv in np.unique(level):
+            if lv >= len(self._level_budget) or lv < 0:
                 continue
-            budget = int(self._level_budget[level])
-            cell = cfg.grid_cell_px * cfg.scale_factor**level
+            budget = int(self._level_budget[lv])
+            cell = cfg.grid_cell_px * cfg.scale_factor**lv
             ncx, ncy = max(1, int(np.ceil(w / cell))), max(1, int(np.ceil(h / cell)))
             per_cell = max(1, int(np.ceil(budget / (ncx * ncy))))
-            picked: list[cv2.KeyPoint] = []
-            counts = np.zeros(ncx * ncy, dtype=int)
-            leftovers: list[cv2.KeyPoint] = []
-            seen: set[tuple[int, int]] = set()
-            for source in (lv_strong, lv_weak):
-                source.sort(key=lambda k: -k.response)
-                for k in source:
-                    key = (int(k.pt[0] * 4), int(k.pt[1] * 4))
-                    if source is lv_strong:
-                        seen.add(key)
-                    elif key in seen:
-                        continue  # the weak pass finds the strong corners again
-                    c = min(int(k.pt[1] / cell), ncy - 1) * ncx + min(int(k.pt[0] / cell), ncx - 1)
-                    if counts[c] < per_cell:
-                        counts[c] += 1
-                        picked.append(k)
-                    elif source is lv_strong:
-                        leftovers.append(k)
+            on_level = level == lv
+            s_idx = np.flatnonzero(on_level & is_strong)
+            s_idx = s_idx[np.argsort(-response[s_idx], kind="stable")]
+            w_idx = np.flatnonzero(on_level & ~is_strong)
+            w_idx = w_idx[np.argsort(-response[w_idx], kind="stable")]
+            # the weak pass finds the strong corners again
+            s_keys = quarter[s_idx, 0] * (1 << 32) + quarter[s_idx, 1]
+            w_idx = w_idx[~np.isin(quarter[w_idx, 0] * (1 << 32) + quarter[w_idx, 1], s_keys)]
+            seq = np.concatenate([s_idx, w_idx])
+            cx = np.minimum((pts[seq, 0] / cell).astype(np.int64), ncx - 1)
+            cy = np.minimum((pts[seq, 1] / cell).astype(np.int64), ncy - 1)
+            c = cy * ncx + cx
+            by_cell = np.argsort(c, kind="stable")
+            c_sorted = c[by_cell]
+            rank = np.empty(len(seq), dtype=np.int64)
+            rank[by_cell] = np.arange(len(seq)) - np.searchsorted(c_sorted, c_sorted, side="left")
+            take = rank < per_cell
+            picked = seq[take]
             if len(picked) > budget:
-                picked.sort(key=lambda k: -k.response)
-                picked = picked[:budget]
+                picked = picked[np.argsort(-response[picked], kind="stable")[:budget]]
             elif len(picked) < budget:
-                # textured cells may give more than their share when other cells are empty
-                leftovers.sort(key=lambda k: -k.response)
-                picked += leftovers[: budget - len(picked)]
-            chosen += picked
-        return chosen
+                leftovers = seq[: len(s_idx)][~take[: len(s_idx)]]  # already by decreasing response
+                picked = np.concatenate([picked, leftovers[: budget - len(picked)]])
+            chosen.append(picked)
+        return [kps[i] for i in np.concatenate(chosen)] if chosen else []
 
 
 def scale_sigma2(config: SlamConfig, octaves: np.ndarray) -> np.ndarray:
