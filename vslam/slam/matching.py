@@ -12,22 +12,28 @@ import numpy as np
 _POPCOUNT = np.array([bin(i).count("1") for i in range(256)], dtype=np.uint8)
 
 
+def _words(desc: np.ndarray) -> np.ndarray | None:
+    """Descriptors ``(N, B)`` uint8 viewed as ``(N, B / 8)`` uint64 words, or None when B is not a multiple of 8
+    (popcounts of 64-bit words are several times faster than a byte lookup table)."""
+    if desc.shape[-1] % 8:
+        return None
+    return np.ascontiguousarray(desc).view(np.uint64)
+
+
 def hamming(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Row-wise Hamming distances ``(N,)`` between uint8 descriptor arrays ``(N, 32)`` and ``(N, 32)``."""
-    if a.shape[-1] % 8 or len(a) == 0:
+    words_a, words_b = _words(a), _words(b)
+    if words_a is None or words_b is None or len(a) == 0:
         return _POPCOUNT[np.bitwise_xor(a, b)].sum(axis=1, dtype=np.int32)
-    words_a = np.ascontiguousarray(a).view(np.uint64)
-    words_b = np.ascontiguousarray(b).view(np.uint64)
     return np.bitwise_count(np.bitwise_xor(words_a, words_b)).sum(axis=1, dtype=np.int32)
 
 
 def hamming_pairs(a: np.ndarray, b: np.ndarray, ia: np.ndarray, ib: np.ndarray) -> np.ndarray:
     """Hamming distances ``(C,)`` of the pairs ``(a[ia], b[ib])`` of descriptors ``(N, 32)`` and ``(M, 32)``
     (gathered as 64-bit words, which is faster than gathering bytes)."""
-    if a.shape[-1] % 8:
+    words_a, words_b = _words(a), _words(b)
+    if words_a is None or words_b is None:
         return hamming(a[ia], b[ib])
-    words_a = np.ascontiguousarray(a).view(np.uint64)
-    words_b = np.ascontiguousarray(b).view(np.uint64)
     return np.bitwise_count(words_a[ia] ^ words_b[ib]).sum(axis=1, dtype=np.int32)
 
 
@@ -35,9 +41,8 @@ def hamming_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """All Hamming distances ``(N, M)`` between descriptors ``(N, 32)`` and ``(M, 32)``."""
     if len(a) == 0 or len(b) == 0:
         return np.zeros((len(a), len(b)), dtype=np.int32)
-    if len(a) * len(b) <= 4096 and a.shape[1] % 8 == 0:  # small sets: popcount of the xor of 64-bit words
-        words_a = np.ascontiguousarray(a).view(np.uint64)
-        words_b = np.ascontiguousarray(b).view(np.uint64)
+    words_a, words_b = _words(a), _words(b)
+    if len(a) * len(b) <= 4096 and words_a is not None and words_b is not None:  # small sets: word popcounts
         return np.bitwise_count(words_a[:, None, :] ^ words_b[None, :, :]).sum(axis=2, dtype=np.int32)
     bits_a = np.unpackbits(a, axis=1).astype(np.float32)
     bits_b = np.unpackbits(b, axis=1).astype(np.float32)
@@ -94,6 +99,22 @@ class PixelGrid:
         return qi[keep], pi[keep]
 
 
+def _run_heads(keys: np.ndarray) -> np.ndarray:
+    """Indices ``(R,)`` where the runs of equal values of a sorted ``(N,)`` array start."""
+    first = np.ones(len(keys), dtype=bool)
+    first[1:] = keys[1:] != keys[:-1]
+    return np.flatnonzero(first)
+
+
+def _second_of_run(heads: np.ndarray, values: np.ndarray, missing: int) -> np.ndarray:
+    """``values`` ``(N,)`` just after each run head ``(R,)`` when the run has a second element, else ``missing``."""
+    second = np.full(len(heads), missing, dtype=np.int64)
+    nxt = heads + 1
+    has = nxt < np.append(heads[1:], len(values))
+    second[has] = values[nxt[has]]
+    return second
+
+
 def best_matches(
     qi: np.ndarray,
     pi: np.ndarray,
@@ -112,23 +133,16 @@ def best_matches(
         return e, e, np.zeros(0, np.int32)
     order = np.lexsort((dist, qi))
     qi, pi, dist = qi[order], pi[order], dist[order]
-    first = np.ones(len(qi), dtype=bool)
-    first[1:] = qi[1:] != qi[:-1]
-    idx_first = np.flatnonzero(first)
+    idx_first = _run_heads(qi)
     best_q, best_p, best_d = qi[idx_first], pi[idx_first], dist[idx_first]
     ok = best_d <= max_dist
     if ratio is not None:
-        second = np.full(len(idx_first), np.iinfo(np.int32).max, dtype=np.int64)
-        nxt = idx_first + 1
-        has_next = (nxt < len(qi)) & (nxt < np.append(idx_first[1:], len(qi)))
-        second[has_next] = dist[nxt[has_next]]
-        ok &= best_d < ratio * second
+        ok &= best_d < ratio * _second_of_run(idx_first, dist, np.iinfo(np.int32).max)
     best_q, best_p, best_d = best_q[ok], best_p[ok], best_d[ok]
     # resolve conflicts: each point to its closest query
     order = np.lexsort((best_d, best_p))
     best_q, best_p, best_d = best_q[order], best_p[order], best_d[order]
-    keep = np.ones(len(best_p), dtype=bool)
-    keep[1:] = best_p[1:] != best_p[:-1]
+    keep = _run_heads(best_p)
     return best_q[keep], best_p[keep], best_d[keep]
 
 
@@ -209,19 +223,13 @@ def mutual_best_pairs(
         return e, e
     order = np.lexsort((pi, dist, qi))
     q, p, d = qi[order], pi[order], dist[order]
-    first = np.ones(len(q), dtype=bool)
-    first[1:] = q[1:] != q[:-1]
-    at = np.flatnonzero(first)
-    second = np.full(len(at), no_match, dtype=np.int64)
-    nxt = at + 1
-    has = nxt < np.append(at[1:], len(q))
-    second[has] = d[nxt[has]]
-    ok = (d[at] <= max_dist) & (d[at] < ratio * second)
+    at = _run_heads(q)
+    ok = (d[at] <= max_dist) & (d[at] < ratio * _second_of_run(at, d, no_match))
     order = np.lexsort((qi, dist, pi))
     pq, pp = qi[order], pi[order]
-    head = np.ones(len(pp), dtype=bool)
-    head[1:] = pp[1:] != pp[:-1]
-    back = dict(zip(pp[head].tolist(), pq[head].tolist(), strict=True))
+    head = _run_heads(pp)
+    back = np.full(int(pp[-1]) + 1, -1, dtype=np.int64)  # each point's best query
+    back[pp[head]] = pq[head]
     best_q, best_p = q[at][ok], p[at][ok]
-    mutual = np.array([back[b] == a for a, b in zip(best_q.tolist(), best_p.tolist(), strict=True)], dtype=bool)
+    mutual = back[best_p] == best_q
     return best_q[mutual], best_p[mutual]
