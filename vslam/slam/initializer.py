@@ -20,6 +20,7 @@ from vslam.slam.config import SlamConfig
 from vslam.slam.features import Features, scale_sigma2
 from vslam.slam.geometry import CHI2_2DOF, parallax_cos, project, triangulate
 from vslam.slam.matching import PixelGrid, match_by_radius
+from vslam.transforms import rotation_angle
 
 log = logging.getLogger(__name__)
 
@@ -27,9 +28,9 @@ log = logging.getLogger(__name__)
 def _pose_difference_deg(a: np.ndarray, b: np.ndarray) -> float:
     """Larger of the rotation angle and the translation-direction angle between two ``(4, 4)`` relative poses
     with unit translations, degrees."""
-    cos_r = (np.trace(a[:3, :3] @ b[:3, :3].T) - 1.0) / 2.0
-    cos_t = float(a[:3, 3] @ b[:3, 3])
-    return float(np.degrees(max(np.arccos(np.clip(cos_r, -1, 1)), np.arccos(np.clip(cos_t, -1, 1)))))
+    rotation = float(rotation_angle(a[:3, :3] @ b[:3, :3].T))
+    direction = float(np.arctan2(np.linalg.norm(np.cross(a[:3, 3], b[:3, 3])), a[:3, 3] @ b[:3, 3]))
+    return float(np.degrees(max(rotation, direction)))
 
 
 @dataclass(frozen=True)
@@ -98,11 +99,13 @@ class Initializer:
         rel[:3, 3] /= norm
         return name, rel, np.asarray(geom.inlier_matches)[:, 0].astype(int)
 
-    def try_initialize(self, f1: Features, f2: Features, min_parallax_deg: float | None = None) -> TwoViewInit | None:
+    def try_initialize(self, f1: Features, f2: Features, min_parallax_deg: float | None = None,
+                       matches: tuple[np.ndarray, np.ndarray] | None = None) -> TwoViewInit | None:
         """An initialization from the two frames, or None when they do not support a good one (the
-        ``init_parallax_rank``-th point's parallax must reach ``min_parallax_deg``, by default the config's)."""
+        ``init_parallax_rank``-th point's parallax must reach ``min_parallax_deg``, by default the config's).
+        ``matches`` are those of :meth:`match` when the caller has them already."""
         cfg = self.config
-        i1, i2 = self.match(f1, f2)
+        i1, i2 = self.match(f1, f2) if matches is None else matches
         if len(i1) < cfg.init_min_matches:
             log.debug("init: %d matches, too few", len(i1))
             return None
@@ -143,8 +146,7 @@ class Initializer:
             return None
         pts = pts[ok]
         scale = 1.0 / float(np.median(pts[:, 2]))
-        rel = rel.copy()
-        rel[:3, 3] *= scale
+        rel[:3, 3] *= scale  # rel is this call's own array
         log.info("initialized with %s model: %d points of %d matches (%d inliers), median parallax %.1f deg, "
                  "parallax of point %d %.1f deg", cfg_name, n_ok, len(i1), len(inl), median_parallax,
                  cfg.init_parallax_rank, ranked)

@@ -211,11 +211,11 @@ class Slam:
             return False
         ref_index, ref_ts, ref_features = self._init_ref
         patient = timestamp - ref_ts < cfg.init_patience_s
+        matches = self.initializer.match(ref_features, features)
         init = self.initializer.try_initialize(
-            ref_features, features, cfg.init_good_parallax_deg if patient else cfg.init_min_parallax_deg)
+            ref_features, features, cfg.init_good_parallax_deg if patient else cfg.init_min_parallax_deg, matches)
         if init is None:
-            n_matches = len(self.initializer.match(ref_features, features)[0])
-            if n_matches < cfg.init_min_matches or index - ref_index > cfg.init_max_frames_apart:
+            if len(matches[0]) < cfg.init_min_matches or index - ref_index > cfg.init_max_frames_apart:
                 self._init_ref = (index, timestamp, features)
             return False
         m = self.map
@@ -311,7 +311,7 @@ class Slam:
         if weak:
             self._weak += 1
         else:
-            if self._weak == 0:
+            if streak == 0:
                 self._velocity = orthonormalize_pose(result.cam_from_world @ invert_pose(last.cam_from_world))
             self._weak = 0
         # after a run of weak frames the matches are dwindling, not blurred away for a frame: a keyframe with
