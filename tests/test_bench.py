@@ -3,9 +3,12 @@ errors."""
 
 from __future__ import annotations
 
+import argparse
 import json
 import logging
+import os
 import re
+import subprocess
 import sys
 from dataclasses import replace
 from pathlib import Path
@@ -13,23 +16,35 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from vslam import bench
-from vslam.bench import PEER_COLUMN, benchmarks_markdown, markdown_table, run_command, select
-from vslam.bench_peer import (
+from vslam.bench import (
+    PEER_COLUMN,
     PEER_NAME,
     PeerConfig,
+    RunRecord,
+    SuiteEntry,
+    aggregate,
     aggregate_peer,
+    benchmarks_markdown,
     collect_peer_run,
+    collect_run,
     execute_peer_run,
+    load_suite,
+    markdown_table,
     peer_command,
+    peer_config,
     peer_sequence,
     ratios,
+    run_command,
+    select,
 )
-from vslam.bench_records import RunRecord, aggregate, collect_run, reference_times
-from vslam.bench_suite import REPO_ROOT, SuiteEntry, load_suite
+from vslam.bench import runner as bench_runner
+from vslam.bench.records import reference_times
 from vslam.cli import main
+from vslam.errors import InputError
 from vslam.trajectory.evaluate import EvalOptions, evaluate_files
 from vslam.trajectory.io import Trajectory, read_trajectory, write_trajectory
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
 
 DATA = REPO_ROOT.parent / "shared" / "data"
 SAMPLES = DATA / "trajectories" / "tum_kitti_euroc_samples"
@@ -49,6 +64,8 @@ def test_estimate_only_suite(tmp_path: Path, capsys: pytest.CaptureFixture[str])
         [
             "bench",
             str(TRAJ_SUITE),
+            "--root",
+            str(REPO_ROOT),
             "--out",
             str(tmp_path / "out"),
             "--table",
@@ -214,7 +231,7 @@ def test_run_command_follows_the_contract(tmp_path: Path) -> None:
 
 
 def test_default_suite_paths_and_missing_entries(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
-    entries = load_suite(REPO_ROOT / "tools" / "suites" / "default.yaml")
+    entries = load_suite(REPO_ROOT / "tools" / "suites" / "default.yaml", REPO_ROOT)
     assert [e.name for e in entries] == ["tum_fr3_teddy_sample", "tum_fr3_teddy", "kitti_07"]
     assert entries[0].path == REPO_ROOT / "datasets" / "tum_fr3_teddy_sample"
     assert entries[1].path == (REPO_ROOT / ".." / "shared" / "data" / "tum_fr3_teddy").resolve()
@@ -252,6 +269,78 @@ def test_unknown_only_name(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -
     suite.write_text("- {name: a, path: .}\n")
     assert main(["bench", str(suite), "--only", "b", "--no-table"]) == 2
     assert "unknown suite entries: b" in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------------------------- root: cwd or --root
+
+
+def _checkout(root: Path) -> Trajectory:
+    """A fake checkout: ``tools/suites/default.yaml`` with one estimate-only entry whose files are under
+    ``root/data`` (not beside the suite: they resolve from the root)."""
+    stamps = np.arange(50) * 0.1
+    poses = np.tile(np.eye(4), (50, 1, 1))
+    poses[:, 0, 3] = np.sin(stamps)
+    poses[:, 1, 3] = stamps
+    gt = Trajectory(stamps, poses)
+    (root / "data").mkdir(parents=True)
+    write_trajectory(root / "data" / "gt.tum", gt, "tum")
+    write_trajectory(root / "data" / "est.tum", _perturbed(gt, 1.0, 0.01, 5), "tum")
+    (root / "tools" / "suites").mkdir(parents=True)
+    (root / "tools" / "suites" / "default.yaml").write_text(
+        "- {name: here, groundtruth: data/gt.tum, estimate: data/est.tum, align: se3}\n"
+    )
+    return gt
+
+
+def test_default_suite_and_table_come_from_the_working_directory(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    root = tmp_path / "checkout"
+    _checkout(root)
+    monkeypatch.chdir(root)
+    assert main(["bench", "--out", str(tmp_path / "o")]) == 0
+    assert "| here | eval | se3 |" in capsys.readouterr().out
+    doc = (root / "docs" / "benchmarks.md").read_text()
+    assert "`vslam bench tools/suites/default.yaml`" in doc and "| here | eval | se3 |" in doc
+    results = json.loads((tmp_path / "o" / "results.json").read_text())
+    assert results["runs"]["here"][0]["ok"] and results["root"] == str(root)
+
+    # from elsewhere, --root names the checkout
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)
+    (root / "docs" / "benchmarks.md").unlink()
+    assert main(["bench", "--root", str(root), "--out", str(tmp_path / "o2")]) == 0
+    assert (root / "docs" / "benchmarks.md").is_file() and not (elsewhere / "docs").exists()
+    # a SUITE argument: its entries' paths still resolve from the root
+    assert main(["bench", str(root / "tools" / "suites" / "default.yaml"), "--root", str(root), "--no-table",
+                 "--out", str(tmp_path / "o3")]) == 0
+
+
+def test_no_default_suite_away_from_a_checkout(tmp_path: Path) -> None:
+    """Run from a folder without tools/suites/default.yaml and without a SUITE: one line, exit code 2."""
+    env = {**os.environ, "PYTHONPATH": str(REPO_ROOT)}
+    proc = subprocess.run([sys.executable, "-m", "vslam", "bench", "--no-table"], cwd=tmp_path,
+                          capture_output=True, text=True, timeout=60, env=env)
+    assert proc.returncode == 2, proc.stderr
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1, proc.stderr
+    assert lines[0].startswith("vslam bench: error: no default suite tools/suites/default.yaml under ")
+    assert "run from the repository root or give SUITE" in lines[0]
+    proc = subprocess.run([sys.executable, "-m", "vslam", "bench", "--root", str(tmp_path / "none")],
+                          cwd=tmp_path, capture_output=True, text=True, timeout=60, env=env)
+    assert proc.returncode == 2 and "--root: not a folder" in proc.stderr
+
+
+def test_peer_script_default_is_beside_the_root(tmp_path: Path) -> None:
+    peer, _ = _peer_tree(tmp_path)
+    root = tmp_path / "checkout"
+    root.mkdir()
+    args = argparse.Namespace(peer_python=sys.executable, peer_script=None, peer_realtime=False, peer_vocab=None)
+    config = peer_config(args, root)
+    assert config is not None and config.script == peer.script.resolve()
+    with pytest.raises(InputError, match="--peer-script: no such file"):
+        peer_config(args, tmp_path)  # tmp_path/../shared/peer/run_peer.py does not exist
 
 
 # --------------------------------------------------------------------------------------------- peer (ORB-SLAM3)
@@ -486,7 +575,7 @@ def test_runs_are_interleaved_with_the_peer(tmp_path: Path, monkeypatch: pytest.
     other = SuiteEntry(name="b", path=tmp_path)
     order: list[tuple[str, str, int]] = []
 
-    def ours(e: SuiteEntry, k: int, out_root: Path) -> RunRecord:
+    def ours(e: SuiteEntry, k: int, out_root: Path, **_: object) -> RunRecord:
         order.append(("ours", e.name, k))
         return RunRecord(e.name, k, True)
 
@@ -494,10 +583,10 @@ def test_runs_are_interleaved_with_the_peer(tmp_path: Path, monkeypatch: pytest.
         order.append(("peer", e.name, k))
         return RunRecord(e.name, k, k == 1, None if k == 1 else "peer: failed")
 
-    monkeypatch.setattr(bench, "execute_run", ours)
-    monkeypatch.setattr(bench, "execute_peer_run", theirs)
+    monkeypatch.setattr(bench_runner, "execute_run", ours)
+    monkeypatch.setattr(bench_runner, "execute_peer_run", theirs)
     peer_records: dict[str, list[RunRecord]] = {}
-    bench.run_suite([known, other], 2, tmp_path, peer, peer_records)
+    bench_runner.run_suite([known, other], 2, tmp_path, peer, peer_records)
     assert order == [("ours", "a", 1), ("peer", "a", 1), ("ours", "b", 1),
                      ("ours", "a", 2), ("peer", "a", 2), ("ours", "b", 2)]
     assert list(peer_records) == ["a"] and [r.ok for r in peer_records["a"]] == [True, False]

@@ -94,8 +94,7 @@ def assert_one_line_error(proc: subprocess.CompletedProcess[str], *words: str) -
 
 
 def test_sample_run_outputs(tmp_path: Path) -> None:
-    from vslam.bench import collect_run
-    from vslam.bench_suite import SuiteEntry
+    from vslam.bench import SuiteEntry, collect_run
     from vslam.outputs import read_ply_points
     from vslam.trajectory.io import read_trajectory
 

@@ -18,7 +18,7 @@ from vslam.errors import InputError
 COMMANDS: dict[str, tuple[str, str]] = {
     "run": ("vslam.run_cli", "run SLAM on an image folder, a video or a dataset sequence"),
     "eval": ("vslam.trajectory.cli", "evaluate a trajectory against ground truth (ATE / RPE)"),
-    "bench": ("vslam.bench", "run the benchmark suite and print its Markdown table"),
+    "bench": ("vslam.bench.cli", "run the benchmark suite and print its Markdown table"),
     "graph": ("vslam.graph.cli", "pose-graph tools (optimize g2o files)"),
     "calibrate": ("vslam.calibration.cli", "calibrate a camera from chessboard / ChArUco images"),
 }

@@ -1,5 +1,6 @@
-# Default benchmark suite of `vslam bench` (see vslam/bench_suite.py for the keys).
-# Paths are relative to this file's folder when they exist there, otherwise to the repository root;
+# Default benchmark suite of `vslam bench` (see vslam/bench/suite.py for the keys).
+# Paths are relative to this file's folder when they exist there, otherwise to the root (the checkout
+# `vslam bench` runs from, or its --root);
 # entries whose path is missing (e.g. no ../shared/data on this machine) are skipped with a note.
 - name: tum_fr3_teddy_sample
   path: datasets/tum_fr3_teddy_sample

@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from vslam.bench_suite import SuiteEntry
+from vslam.bench.suite import SuiteEntry
 from vslam.errors import InputError
 from vslam.trajectory.evaluate import EvalOptions, evaluate_files
 from vslam.trajectory.io import detect_format

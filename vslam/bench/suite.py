@@ -18,7 +18,9 @@ Each entry::
       kitti: false                 # optional: also compute the KITTI odometry metric
 
 Relative paths are taken relative to the suite file's folder when they exist there, otherwise relative to the
-repository root (so that ``../shared/data/...`` works from ``tools/suites/``).
+root: the repository checkout the bench runs from, i.e. the current working directory or ``vslam bench --root DIR``
+(so that ``../shared/data/...`` and ``calib/...`` work from ``tools/suites/``). The root is never taken from where
+the package is installed.
 """
 
 from __future__ import annotations
@@ -36,8 +38,19 @@ from vslam.trajectory.associate import DEFAULT_MAX_DT
 
 log = logging.getLogger(__name__)
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
-DEFAULT_SUITE = REPO_ROOT / "tools" / "suites" / "default.yaml"
+#: the default suite, relative to the root (the repository checkout: the working directory or ``--root``)
+DEFAULT_SUITE = Path("tools") / "suites" / "default.yaml"
+
+
+def default_suite(root: Path) -> Path:
+    """``root/tools/suites/default.yaml``; :class:`InputError` in one line when it is not there."""
+    suite = root / DEFAULT_SUITE
+    if not suite.is_file():
+        raise InputError(
+            f"no default suite {DEFAULT_SUITE} under {root.resolve()}: run from the repository root or give SUITE"
+            " (or --root DIR)"
+        )
+    return suite
 
 _KEYS = {
     "name",
@@ -108,7 +121,7 @@ class SuiteEntry:
         return [p for p in paths if p is not None and not p.exists()]
 
 
-def _resolve(value: Any, base: Path, suite: Path, key: str) -> Path | None:
+def _resolve(value: Any, base: Path, root: Path, suite: Path, key: str) -> Path | None:
     if value is None:
         return None
     if not isinstance(value, str) or not value:
@@ -116,9 +129,9 @@ def _resolve(value: Any, base: Path, suite: Path, key: str) -> Path | None:
     p = Path(value).expanduser()
     if p.is_absolute():
         return p
-    for root in (base, REPO_ROOT):
-        if (root / p).exists():
-            return (root / p).resolve()
+    for folder in (base, root):
+        if (folder / p).exists():
+            return (folder / p).resolve()
     return (base / p).resolve()
 
 
@@ -131,7 +144,7 @@ def _int(raw: dict[str, Any], key: str, suite: Path, minimum: int = 1) -> int | 
     return value
 
 
-def _entry(raw: Any, index: int, suite: Path) -> SuiteEntry:
+def _entry(raw: Any, index: int, suite: Path, root: Path) -> SuiteEntry:
     if not isinstance(raw, dict):
         raise InputError(f"entry {index + 1} is not a mapping", path=suite)
     unknown = set(raw) - _KEYS
@@ -158,12 +171,12 @@ def _entry(raw: Any, index: int, suite: Path) -> SuiteEntry:
     base = suite.parent
     return SuiteEntry(
         name=name,
-        path=_resolve(raw.get("path"), base, suite, "path"),
-        camera=_resolve(raw.get("camera"), base, suite, "camera"),
+        path=_resolve(raw.get("path"), base, root, suite, "path"),
+        camera=_resolve(raw.get("camera"), base, root, suite, "camera"),
         mode=str(raw.get("mode", "mono")),
         align=align,
-        groundtruth=_resolve(raw.get("groundtruth"), base, suite, "groundtruth"),
-        estimate=_resolve(raw.get("estimate"), base, suite, "estimate"),
+        groundtruth=_resolve(raw.get("groundtruth"), base, root, suite, "groundtruth"),
+        estimate=_resolve(raw.get("estimate"), base, root, suite, "estimate"),
         max_frames=_int(raw, "max_frames", suite),
         runs=_int(raw, "runs", suite),
         extra_args=tuple(str(a) for a in extra),
@@ -174,9 +187,11 @@ def _entry(raw: Any, index: int, suite: Path) -> SuiteEntry:
     )
 
 
-def load_suite(path: str | Path) -> list[SuiteEntry]:
-    """The entries of a suite file; raises :class:`InputError` for a malformed file."""
+def load_suite(path: str | Path, root: str | Path | None = None) -> list[SuiteEntry]:
+    """The entries of a suite file, relative paths resolved against its folder or else ``root`` (default: the
+    current working directory); raises :class:`InputError` for a malformed file."""
     suite = Path(path)
+    base_root = Path.cwd() if root is None else Path(root)
     try:
         data = yaml.safe_load(suite.read_text(encoding="utf-8"))
     except FileNotFoundError:
@@ -191,7 +206,7 @@ def load_suite(path: str | Path) -> list[SuiteEntry]:
         raise InputError(
             "a suite is a non-empty YAML list of entries (or a mapping with 'sequences:')", path=suite
         )
-    entries = [_entry(raw, i, suite) for i, raw in enumerate(data)]
+    entries = [_entry(raw, i, suite, base_root) for i, raw in enumerate(data)]
     names = [e.name for e in entries]
     dup = sorted({n for n in names if names.count(n) > 1})
     if dup:

@@ -16,8 +16,8 @@ from typing import Any
 
 import numpy as np
 
-from vslam.bench_records import RUN_TIMEOUT_S, BenchRow, RunRecord, _headline, _options, aggregate, reference_times
-from vslam.bench_suite import REPO_ROOT, SuiteEntry
+from vslam.bench.records import RUN_TIMEOUT_S, BenchRow, RunRecord, _headline, _options, aggregate, reference_times
+from vslam.bench.suite import SuiteEntry
 from vslam.errors import InputError
 from vslam.trajectory.evaluate import evaluate_files
 
@@ -27,8 +27,9 @@ log = logging.getLogger(__name__)
 
 #: the name of the peer's rows in the table
 PEER_NAME = "ORB-SLAM3 (peer)"
-#: default ``--peer-script``: the peer's runner beside the project (``../shared/peer``)
-DEFAULT_PEER_SCRIPT = REPO_ROOT.parent / "shared" / "peer" / "run_peer.py"
+#: default ``--peer-script``, relative to the root (the repository checkout the bench runs from): the peer's
+#: runner beside the project (``../shared/peer``)
+DEFAULT_PEER_SCRIPT = Path("..") / "shared" / "peer" / "run_peer.py"
 #: the sequences that ``run_peer.py --sequence`` knows: folder under its ``../data`` -> (name, modes)
 PEER_SEQUENCES: dict[str, tuple[str, tuple[str, ...]]] = {
     "tum_fr3_teddy": ("tum_fr3_teddy", ("mono", "rgbd")),
@@ -44,7 +45,8 @@ class PeerConfig:
 
     Attributes:
         python: the python of the peer's own virtual environment.
-        script: ``run_peer.py``.
+        script: ``run_peer.py`` (the command line resolves it against the root; a relative path here is taken
+            from the working directory).
         realtime: feed the peer at the dataset rate (``run_peer.py`` without ``--no-realtime``); by default it
             is fed flat out, as ``vslam run`` is.
         vocab: ``run_peer.py --vocab`` (``None``: its default, the vocabulary of ``train_vocab.py``).
@@ -112,8 +114,7 @@ def _run_measured(cmd: list[str], log_path: Path, timeout_s: float) -> tuple[int
     start = time.perf_counter()
     with log_path.open("w", encoding="utf-8") as logf:
         proc = subprocess.Popen(
-            cmd, stdout=logf, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, cwd=REPO_ROOT,
-            start_new_session=True,
+            cmd, stdout=logf, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True,
         )
         try:
             while True:

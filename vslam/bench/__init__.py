@@ -1,0 +1,88 @@
+"""``vslam bench [SUITE]``: run ``vslam run`` on each sequence of a suite N times, evaluate, print a table.
+
+Each run is its own process (``python -m vslam run PATH --out DIR --no-viewer --seed K ...``); runs are
+interleaved across the sequences (run 1 of every sequence, then run 2, ...) so that machine-load drift affects
+all alike. A run writes ``trajectory.tum``, ``summary.json`` and, when the dataset has one,
+``groundtruth.tum`` into its folder; the bench evaluates ``trajectory.tum`` against the entry's
+``groundtruth`` (or that ``groundtruth.tum``) with the entry's alignment. Entries with ``estimate:`` are
+evaluated only. Cells over several runs are ``median [min-max]``. The table, with the commit, its dirty flag
+and the date, is written to ``docs/benchmarks.md`` of the root.
+
+Peer comparison (``--peer-python PY``): entries whose sequence the ORB-SLAM3 peer script knows
+(``run_peer.py`` in ``../shared/peer``: TUM fr3/teddy mono or RGB-D, KITTI 07 mono, from its ``../data``) also
+run the peer, as its own process ``PY run_peer.py --sequence S --mode M --runs 1 --no-realtime --out DIR``,
+the same number of times, interleaved with our runs (ours run k, peer run k, next entry, ...). The peer is a
+separate GPL tool: it is only ever run as a command, never imported. Its full trajectory
+(``traj_full_tum.txt``) is evaluated with our evaluator, against the entry's ground truth (or the dataset's
+ground truth over the fed frames, read by our own readers), with the entry's alignment and association window,
+like our runs (a KITTI poses file as ``groundtruth`` gets the timestamps of the sequence's ``times.txt``, for
+ours and the peer alike); its row in the table is ``ORB-SLAM3 (peer)`` under ours, with the our/peer ratios of
+the ATE median and the track ms median. Frames are fed flat out to both by default (``vslam run`` does not
+pace); ``--peer-realtime`` paces the peer at the dataset rate instead. A peer run that fails is counted in its
+row's failures and never stops the bench.
+
+Where things are looked up: the root is the repository checkout the bench is run from (the working directory,
+or ``--root DIR``); see :mod:`vslam.bench.cli`.
+
+Modules: :mod:`.suite` (suite files), :mod:`.records` (run records, evaluation, aggregation into rows),
+:mod:`.peer` (the ORB-SLAM3 peer), :mod:`.runner` (the run processes), :mod:`.table` (the Markdown table and
+``docs/benchmarks.md``), :mod:`.cli` (the options and the whole bench).
+"""
+
+from __future__ import annotations
+
+from vslam.bench.cli import DEFAULT_OUT, DEFAULT_TABLE, add_arguments, bench_root, main, peer_config
+from vslam.bench.peer import (
+    DEFAULT_PEER_SCRIPT,
+    PEER_NAME,
+    PEER_SEQUENCES,
+    PeerConfig,
+    aggregate_peer,
+    collect_peer_run,
+    execute_peer_run,
+    peer_command,
+    peer_sequence,
+    ratios,
+)
+from vslam.bench.records import RUN_TIMEOUT_S, BenchRow, RunRecord, aggregate, collect_run, evaluate_estimate
+from vslam.bench.runner import DEFAULT_RUNS, execute_run, run_command, run_suite, select
+from vslam.bench.suite import DEFAULT_SUITE, SuiteEntry, default_suite, load_suite
+from vslam.bench.table import PEER_COLUMN, benchmarks_markdown, git_commit, markdown_table
+
+__all__ = [
+    "DEFAULT_OUT",
+    "DEFAULT_PEER_SCRIPT",
+    "DEFAULT_RUNS",
+    "DEFAULT_SUITE",
+    "DEFAULT_TABLE",
+    "PEER_COLUMN",
+    "PEER_NAME",
+    "PEER_SEQUENCES",
+    "RUN_TIMEOUT_S",
+    "BenchRow",
+    "PeerConfig",
+    "RunRecord",
+    "SuiteEntry",
+    "add_arguments",
+    "aggregate",
+    "aggregate_peer",
+    "bench_root",
+    "benchmarks_markdown",
+    "collect_peer_run",
+    "collect_run",
+    "default_suite",
+    "evaluate_estimate",
+    "execute_peer_run",
+    "execute_run",
+    "git_commit",
+    "load_suite",
+    "main",
+    "markdown_table",
+    "peer_command",
+    "peer_config",
+    "peer_sequence",
+    "ratios",
+    "run_command",
+    "run_suite",
+    "select",
+]
