@@ -93,6 +93,7 @@ def assert_one_line_error(proc: subprocess.CompletedProcess[str], *words: str) -
 # ------------------------------------------------------------------------------------------ the sample
 
 
+@pytest.mark.slow
 def test_sample_run_outputs(tmp_path: Path) -> None:
     from vslam.bench import SuiteEntry, collect_run
     from vslam.outputs import read_ply_points
@@ -138,6 +139,7 @@ def test_sample_run_outputs(tmp_path: Path) -> None:
     assert record.metrics["ate_rmse_m"] == pytest.approx(summary["ate_rmse_m"], rel=1e-6)
 
 
+@pytest.mark.slow
 def test_sync_runs_are_identical(tmp_path: Path) -> None:
     args = ("--no-viewer", "--sync", "--seed", "3", "--max-frames", "40", "--quiet")
     procs = [

@@ -24,6 +24,7 @@ def _need(path: Path) -> Path:
     return path
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     ("path", "camera", "max_ate_m"),
     [

@@ -7,6 +7,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 import vslam
 from vslam.sources import open_sequence
@@ -19,6 +20,7 @@ MAX_CENTRE_DIFF = 0.02
 MAX_ROTATION_DIFF_DEG = 1.0
 
 
+@pytest.mark.slow
 def test_relocalizes_on_an_old_keyframe_at_the_first_pass_pose() -> None:
     frames = list(open_sequence(SAMPLE))
     camera = open_sequence(SAMPLE).camera
