@@ -32,6 +32,13 @@ SUMMARY_KEYS = {
     "frame_ms_median",
     "frame_ms_p95",
     "fps",
+    "feed_s",
+    "feed_fps",
+    "finish_s",
+    "frames_listed",
+    "frames_arrived",
+    "frames_dropped",
+    "realtime",
     "peak_rss_mb",
     "skipped_frames",
     "states",
@@ -116,6 +123,11 @@ def test_sample_run_outputs(tmp_path: Path) -> None:
     assert 0 < summary["track_ms_median"] <= summary["track_ms_p95"]
     assert summary["track_ms_median"] <= summary["frame_ms_median"] <= summary["frame_ms_p95"]
     assert summary["fps"] == pytest.approx(summary["frames"] / summary["wall_s"])
+    assert summary["feed_fps"] == pytest.approx(summary["frames"] / summary["feed_s"])
+    assert 0 < summary["feed_s"] and 0 <= summary["finish_s"]
+    assert summary["feed_s"] + summary["finish_s"] < summary["wall_s"]
+    assert not summary["realtime"] and summary["frames_dropped"] == 0
+    assert summary["frames_arrived"] == summary["frames_listed"] == 60
 
     trajectory = read_trajectory(out / "trajectory.tum")
     assert len(trajectory) == summary["frames_tracked"]
@@ -192,6 +204,141 @@ def test_ctrl_c_writes_outputs(tmp_path: Path) -> None:
     lines = [ln for ln in (out / "trajectory.tum").read_text().splitlines() if not ln.startswith("#")]
     assert len(lines) == summary["frames_tracked"]
     assert "interrupted" in stdout
+
+
+# ------------------------------------------------------------------------------- live-camera mode (--realtime)
+
+
+class FakeClock:
+    """A wall clock that only moves when the test (or the pacer's sleep) moves it."""
+
+    def __init__(self, now: float = 100.0) -> None:
+        self.now = now
+        self.events: list[tuple[str, int | float]] = []
+
+    def __call__(self) -> float:
+        return self.now
+
+    def sleep(self, seconds: float) -> None:
+        self.events.append(("sleep", round(seconds, 9)))
+        self.now += seconds
+
+
+def paced(stamps: list[float], track_s, load_s: float = 0.0, nap: float | None = None):
+    """Feed frames with these timestamps through a Pacer on a fake clock; tracking frame i takes
+    ``track_s(i)`` (or ``track_s``) seconds, loading one ``load_s``. Returns the pacer, the taken frames with the
+    clock time they were handed out, and the clock's events (loads and sleeps, in order)."""
+    from vslam.pacing import Pacer
+
+    clock = FakeClock()
+
+    def load(i: int) -> str:
+        clock.events.append(("load", i))
+        clock.now += load_s
+        return f"image{i}"
+
+    def sleep(seconds: float) -> None:
+        clock.sleep(seconds if nap is None else min(seconds, nap))
+
+    pacer = Pacer(range(len(stamps)), stamp=lambda i: stamps[i], load=load, clock=clock, sleep=sleep)
+    taken = []
+    for i, image in pacer:
+        assert image == f"image{i}"
+        taken.append((i, round(clock.now - 100.0, 9)))
+        clock.now += track_s(i) if callable(track_s) else track_s
+    return pacer, taken, clock.events
+
+
+def test_pacer_fast_tracker_takes_every_frame_and_waits_for_each() -> None:
+    pacer, taken, events = paced([0.0, 1.0, 2.0, 3.0], 0.25)
+    assert taken == [(0, 0.0), (1, 1.0), (2, 2.0), (3, 3.0)]  # each at its arrival
+    assert (pacer.taken, pacer.dropped) == (4, 0) and pacer.waited_s == pytest.approx(3 * 0.75)
+    # an early frame is loaded before the wait for it: decoding does not count against the pacing
+    assert events == [("load", 0), ("load", 1), ("sleep", 0.75), ("load", 2), ("sleep", 0.75),
+                      ("load", 3), ("sleep", 0.75)]
+
+
+def test_pacer_slow_tracker_takes_the_newest_arrived_frame() -> None:
+    """Frames every 1 s, tracking takes 2.5 s: at 2.5 frames 1 and 2 have arrived (1 dropped), at 5.0 frames 3-5
+    (3 and 4 dropped), at 7.5 frames 6-7, at 10.0 frames 8-9."""
+    pacer, taken, events = paced([float(k) for k in range(10)], 2.5)
+    assert taken == [(0, 0.0), (2, 2.5), (5, 5.0), (7, 7.5), (9, 10.0)]
+    assert (pacer.taken, pacer.dropped) == (5, 5) and pacer.waited_s == 0
+    assert [e for e in events if e[0] == "load"] == [("load", i) for i, _ in taken]  # dropped: never loaded
+
+
+def test_pacer_drops_only_what_was_superseded_while_busy() -> None:
+    """One slow frame (a keyframe, 3.2 s) among fast ones: the frames that arrived during it are dropped except
+    the newest; the pacer then catches up without dropping more, and the last frame is taken."""
+    stamps = [0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0]
+    pacer, taken, _ = paced(stamps, lambda i: 3.2 if i == 1 else 0.5)
+    # frame 1 at 1.0 is tracked until 4.2: frames 2, 3, 4 have arrived; 4 is taken (4.2), 2 and 3 dropped
+    assert taken == [(0, 0.0), (1, 1.0), (4, 4.2), (5, 5.0), (6, 6.0)]
+    assert pacer.dropped == 2 and pacer.taken + pacer.dropped == len(stamps)
+
+
+def test_pacer_late_by_less_than_a_frame_drops_nothing() -> None:
+    """A frame that arrived while the previous one was tracked but was not superseded yet is taken late."""
+    pacer, taken, _ = paced([0.0, 0.1, 0.2, 5.0, 5.1], 0.15)
+    assert taken == [(0, 0.0), (1, 0.15), (2, 0.3), (3, 5.0), (4, 5.15)]
+    assert pacer.dropped == 0 and pacer.waited_s == pytest.approx(5.0 - 0.45)
+
+
+def test_pacer_loading_and_short_sleeps() -> None:
+    """Loading takes 0.3 s; an early frame is loaded during its wait, a late one after choosing it. The sleep
+    may return early (0.1 s naps): the pacer sleeps again until the arrival."""
+    pacer, taken, events = paced([0.0, 1.0, 2.0, 3.0, 4.0], lambda i: 1.9 if i == 1 else 0.4, load_s=0.3, nap=0.1)
+    # 0: load 0-0.3, track to 0.7; 1: early, load 0.7-1.0, track 1.0-2.9; at 2.9 frame 2 has arrived, 3 not:
+    # load 2.9-3.2, track to 3.6; 3 arrived at 3.0: load to 3.9, track to 4.3; 4 arrived at 4.0: load to 4.6
+    assert taken == [(0, 0.3), (1, 1.0), (2, 3.2), (3, 3.9), (4, 4.6)]
+    assert pacer.dropped == 0
+    assert [e[1] for e in events if e[0] == "load"] == [0, 1, 2, 3, 4]
+    assert all(e[1] <= 0.1 for e in events if e[0] == "sleep")
+
+
+def test_pacer_stops_during_a_wait() -> None:
+    from vslam.pacing import Pacer
+
+    clock = FakeClock()
+    stop = {"now": False}
+
+    def sleep(seconds: float) -> None:
+        clock.sleep(min(seconds, 0.05))
+        stop["now"] = clock.now > 100.2  # Ctrl-C 0.2 s into a 10 s gap
+
+    pacer = Pacer([0.0, 10.0, 20.0], stamp=float, load=lambda t: t, clock=clock, sleep=sleep,
+                  should_stop=lambda: stop["now"])
+    assert [t for t, _ in pacer] == [0.0]
+    assert clock.now < 100.3 and pacer.taken == 1
+
+
+def test_pacer_empty_and_single() -> None:
+    assert paced([], 1.0)[1] == []
+    pacer, taken, _ = paced([7.0], 1.0)
+    assert taken == [(0, 0.0)] and pacer.dropped == 0
+
+
+@pytest.mark.slow
+def test_realtime_run_on_the_sample(tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    proc = vslam_run(SAMPLE, "--out", out, "--no-viewer", "--realtime", "--seed", 0)
+    assert proc.returncode == 0, proc.stderr
+    assert "Traceback" not in proc.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert SUMMARY_KEYS <= summary.keys()
+    assert summary["realtime"] is True and summary["skipped_frames"] == 0 and not summary["interrupted"]
+    assert summary["frames"] + summary["frames_dropped"] == summary["frames_listed"] == 100
+    assert summary["frames_arrived"] == 100 and summary["frames"] >= 2
+    assert sum(summary["states"].values()) == summary["frames"]
+    assert summary["feed_fps"] == pytest.approx(summary["frames"] / summary["feed_s"])
+    # the last frame arrives (t_last - t_0) after the first and is never dropped: feeding lasts at least that
+    stamps = [float(ln.split()[0]) for ln in (SAMPLE / "rgb.txt").read_text().splitlines()
+              if ln.strip() and not ln.startswith("#")]
+    assert summary["feed_s"] >= stamps[-1] - stamps[0] - 0.1
+    assert summary["feed_fps"] <= 1.05 * (len(stamps) - 1) / (stamps[-1] - stamps[0])
+    trajectory = [ln for ln in (out / "trajectory.tum").read_text().splitlines() if not ln.startswith("#")]
+    assert len(trajectory) == summary["frames_tracked"] <= summary["frames"]
+    assert "dropped (live-camera pacing)" in proc.stdout and "feed " in proc.stdout
 
 
 # ------------------------------------------------------------------------------------------- bad input

@@ -18,12 +18,24 @@ written). The SIGINT handler is only installed while frames are fed, and only wh
 the main thread with Python's default handler. SIGINT is blocked while a frame is tracked (it takes effect
 after the frame), which also keeps it from the bundle adjustment worker process that the frame may start.
 
-``summary.json`` (:attr:`RunResult.summary`) holds at least ``frames`` (frames fed to the tracker),
-``frames_tracked`` (poses in ``trajectory.tum``), ``initialized_at_frame`` (0-based, counted in frames fed;
-``null`` when never initialized), ``keyframes``, ``landmarks``, ``lost_events``, ``wall_s``,
-``track_ms_median``, ``track_ms_p95``, ``mapping_ms_median``, ``peak_rss_mb``, ``skipped_frames``, ``states``
-(frames per tracking state) and, against ground truth, ``ate_rmse_m``, ``ate_matched`` and ``scale``
-(``null`` without ground truth).
+Live-camera mode (``realtime=True``, ``vslam run --realtime``): frames are fed at the sequence's rate, as a
+camera would deliver them (:class:`vslam.pacing.Pacer`): frame ``i`` arrives at wall time ``start + (t_i - t_0)``;
+when the tracker is free it takes the newest frame that has arrived, sleeping until the next arrival when none is
+waiting. A frame that arrived while the tracker was busy and was superseded by a newer one before the tracker
+became free is dropped: never decoded (image files; a video's frames are decoded and dropped), never given to
+``Slam.track``, and counted in ``frames_dropped``. An image that has not arrived yet is decoded while waiting for
+it. Without ``realtime`` every frame is fed as fast as the tracker takes it.
+
+``summary.json`` (:attr:`RunResult.summary`) holds at least ``frames`` (frames fed to the tracker, i.e. given
+to ``Slam.track``), ``frames_listed`` (frames of the sequence's list), ``frames_arrived`` (frames the run went
+through: fed, dropped or unreadable; ``frames_listed`` unless interrupted), ``frames_dropped`` (live-camera
+mode; 0 otherwise), ``realtime``, ``frames_tracked`` (poses in ``trajectory.tum``), ``initialized_at_frame``
+(0-based, counted in frames fed; ``null`` when never initialized), ``keyframes``, ``landmarks``,
+``lost_events``, ``wall_s`` (the whole run: opening, feeding, final refinement) and ``fps`` (frames / wall_s),
+``feed_s`` (wall time from the first frame fed to the return of the last track call) and ``feed_fps`` (frames /
+feed_s), ``finish_s`` (the final refinement, ``Slam.finish``), ``track_ms_median``, ``track_ms_p95``,
+``mapping_ms_median``, ``peak_rss_mb``, ``skipped_frames`` (unreadable images), ``states`` (frames per tracking
+state) and, against ground truth, ``ate_rmse_m``, ``ate_matched`` and ``scale`` (``null`` without ground truth).
 """
 
 from __future__ import annotations
@@ -34,7 +46,7 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -45,11 +57,14 @@ import numpy as np
 
 from vslam.camera import Camera
 from vslam.errors import InputError
+from vslam.pacing import Pacer
 from vslam.trajectory.io import Trajectory
 from vslam.transforms import invert_pose
 
 if TYPE_CHECKING:
     from vslam.slam.system import FrameResult
+    from vslam.sources import Frame, Sequence
+    from vslam.sources.base import FrameRef
     from vslam.trajectory.evaluate import Evaluation
 
 log = logging.getLogger(__name__)
@@ -81,6 +96,9 @@ class RunConfig:
     """Show a tqdm progress bar on stderr (it turns itself off when stderr is not a terminal)."""
     mode: str = "mono"
     """Sensor mode; only ``"mono"`` (monocular) so far."""
+    realtime: bool = False
+    """Live-camera mode: feed frames at the sequence's rate, dropping the ones that arrive while the tracker is
+    busy and are superseded before it is free (see the module docstring)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -127,6 +145,7 @@ def run(
     asynchronous: bool = True,
     progress: bool = False,
     mode: str = "mono",
+    realtime: bool = False,
 ) -> RunResult:
     """Run SLAM on a sequence; see the module docstring and :class:`RunConfig` for the arguments.
 
@@ -145,6 +164,7 @@ def run(
         asynchronous=asynchronous,
         progress=progress,
         mode=mode,
+        realtime=realtime,
     )
     return run_config(config)
 
@@ -234,6 +254,69 @@ def _evaluate(groundtruth: Trajectory, estimate: Trajectory, frames: int) -> Eva
         return None
 
 
+#: longest single sleep while waiting for a frame to arrive, seconds (a Ctrl-C is noticed within it)
+_NAP_S = 0.05
+
+
+class _Feed:
+    """The frames to feed: all of them in order, or, in live-camera mode, paced by a :class:`Pacer`.
+
+    Iterating yields the frames to give to the tracker. ``skipped`` counts unreadable images, ``dropped`` the
+    frames the pacer dropped (0 without pacing)."""
+
+    def __init__(self, sequence: Sequence, realtime: bool, should_stop: Callable[[], bool]) -> None:
+        self._sequence = sequence
+        self._realtime = realtime
+        self._should_stop = should_stop
+        self._pacer: Pacer[Any, Any] | None = None
+        self._skipped = 0
+
+    @property
+    def dropped(self) -> int:
+        return 0 if self._pacer is None else self._pacer.dropped
+
+    @property
+    def skipped(self) -> int:
+        from vslam.sources import FileSequence
+
+        own = self._realtime and isinstance(self._sequence, FileSequence)
+        return self._skipped if own else self._sequence.skipped
+
+    def _decode(self, ref: FrameRef) -> Frame | None:
+        """One listed image file as a frame (as :meth:`FileSequence.frames` reads it); ``None`` if unreadable."""
+        from vslam.sources import Frame
+        from vslam.sources.base import check_size, decode_gray
+
+        image, reason = decode_gray(ref.path)
+        if image is None:
+            self._skipped += 1
+            log.warning("skipping frame %d: %s: %s", ref.index, ref.path, reason)
+            return None
+        check_size(self._sequence.camera, image.shape[1], image.shape[0], ref.path)
+        return Frame(ref.index, ref.timestamp, image, str(ref.path))
+
+    def __iter__(self) -> Iterator[Frame]:
+        from vslam.sources import FileSequence
+
+        if not self._realtime:
+            yield from self._sequence
+            return
+        sequence = self._sequence
+        if isinstance(sequence, FileSequence):  # timestamps known up front: superseded images are never read
+            self._pacer = Pacer(sequence.refs, lambda r: r.timestamp, self._decode, sleep=_nap,
+                                should_stop=self._should_stop)
+        else:  # a video: decoded in order, the superseded frames dropped after decoding
+            self._pacer = Pacer(iter(sequence), lambda f: f.timestamp, lambda f: f, sleep=_nap,
+                                should_stop=self._should_stop)
+        for _, frame in self._pacer:
+            if frame is not None:
+                yield frame
+
+
+def _nap(seconds: float) -> None:
+    time.sleep(min(seconds, _NAP_S))
+
+
 class _Progress:
     """A tqdm bar on stderr with the state, keyframes and landmarks; a no-op when disabled."""
 
@@ -288,13 +371,19 @@ def run_config(config: RunConfig) -> RunResult:
     fed_stamps: list[float] = []
     stop = _StopRequest()
     interrupted = False
+    feed = _Feed(sequence, config.realtime, lambda: stop.requested)
+    feed_start: float | None = None
+    feed_end: float | None = None
+    finish_s: float | None = None
     slam = Slam(camera, slam_config, asynchronous=config.asynchronous)
     try:
         bar = _Progress(config.progress, len(sequence), sequence.name)
         previous: float | None = None
         try:
             with _sigint_stops(stop):
-                for frame in sequence:
+                for frame in feed:
+                    if stop.requested:  # Ctrl-C while waiting for the frame
+                        break
                     if previous is not None and not frame.timestamp > previous:
                         raise InputError(
                             f"timestamp {frame.timestamp!r} of frame {frame.index} does not increase "
@@ -304,8 +393,11 @@ def run_config(config: RunConfig) -> RunResult:
                     previous = frame.timestamp
                     dataset_index.append(frame.index)  # before track: its index counts even if it fails
                     fed_stamps.append(frame.timestamp)
+                    if feed_start is None:
+                        feed_start = time.perf_counter()
                     with _sigint_deferred():
                         result = slam.track(frame.image, frame.timestamp)
+                    feed_end = time.perf_counter()
                     results.append(result)
                     bar.update(frame.index, result.state.value, len(slam.map.keyframes), slam.map.n_landmarks)
                     if stop.requested:
@@ -323,8 +415,10 @@ def run_config(config: RunConfig) -> RunResult:
         interrupted = stop.requested
         if interrupted:
             log.warning("interrupted after %d frames: finishing the map, writing the outputs", len(results))
+        finish_start = time.perf_counter()
         try:
             slam.finish()
+            finish_s = time.perf_counter() - finish_start
         except (Exception, KeyboardInterrupt) as exc:  # Ctrl-C reached the BA worker: keep the poses
             if not interrupted:
                 raise
@@ -350,6 +444,7 @@ def run_config(config: RunConfig) -> RunResult:
         evaluation = _evaluate(groundtruth, trajectory, slam.n_frames)
 
     n_fed = slam.n_frames  # frames given to the tracker (a second Ctrl-C may lose the last FrameResult)
+    feed_s = None if feed_start is None or feed_end is None else feed_end - feed_start
     track_ms = [r.track_ms for r in results]
     mapping_ms = [r.mapping_ms for r in results]
     frame_ms = [r.track_ms + r.mapping_ms for r in results]
@@ -364,7 +459,10 @@ def run_config(config: RunConfig) -> RunResult:
         "asynchronous": config.asynchronous,
         "frames": n_fed,
         "frames_listed": len(sequence),
-        "skipped_frames": sequence.skipped,
+        "frames_arrived": n_fed + feed.dropped + feed.skipped,
+        "frames_dropped": feed.dropped,
+        "realtime": config.realtime,
+        "skipped_frames": feed.skipped,
         "frames_tracked": len(trajectory),
         "frames_tracked_after_init": None if slam.initialized_at_frame is None else int(
             sum(1 for r in results if r.index >= slam.initialized_at_frame and r.state == TrackingState.OK)),
@@ -377,6 +475,9 @@ def run_config(config: RunConfig) -> RunResult:
         "interrupted": interrupted,
         "wall_s": wall,
         "fps": n_fed / wall if wall > 0 else None,
+        "feed_s": feed_s,
+        "feed_fps": n_fed / feed_s if feed_s else None,
+        "finish_s": finish_s,
         "track_ms_median": _percentile(track_ms, 50),
         "track_ms_p95": _percentile(track_ms, 95),
         "track_ms_max": max(track_ms, default=None),

@@ -2,8 +2,10 @@
 
 Writes ``trajectory.tum``, ``keyframes.tum``, ``points.ply``, ``summary.json`` and (with ground truth)
 ``groundtruth.tum`` into ``--out`` (default ``out/<sequence folder name>``), prints a summary and, when the
-sequence has ground truth, ends with its ATE. Exit codes: 0 done, 2 bad input (one line on stderr), 130
-interrupted by Ctrl-C (the outputs of the frames done so far are written).
+sequence has ground truth, ends with its ATE. ``--realtime`` feeds the frames at the sequence's rate, as a live
+camera would, and drops (and counts) the frames that the tracker is too busy to take (see
+:mod:`vslam.pipeline`). Exit codes: 0 done, 2 bad input (one line on stderr), 130 interrupted by Ctrl-C (the
+outputs of the frames done so far are written).
 """
 
 from __future__ import annotations
@@ -37,6 +39,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="local bundle adjustment in line instead of in a worker process (slower, deterministic)",
     )
+    parser.add_argument(
+        "--realtime",
+        action="store_true",
+        help="live-camera mode: frame i becomes available at start + (t_i - t_0), the sequence's own rate; when "
+        "the tracker is free it takes the newest frame that has arrived (waiting for the next one if none has), "
+        "and frames superseded while it was busy are dropped, never tracked, and counted as frames_dropped in "
+        "summary.json (default: every frame, fed as fast as the tracker takes it)",
+    )
     parser.add_argument("--no-viewer", action="store_true", help="do not open the browser viewer")
     parser.add_argument("--quiet", action="store_true", help="no progress bar; print only the last line")
 
@@ -55,6 +65,7 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
         asynchronous=not args.sync,
         progress=not args.quiet,
         mode=args.mode,
+        realtime=args.realtime,
     )
 
 
@@ -67,11 +78,15 @@ def summary_lines(result: RunResult) -> list[str]:
     s = result.summary
     init = s["initialized_at_frame"]
     skipped = f", {s['skipped_frames']} skipped" if s["skipped_frames"] else ""
+    if s.get("realtime"):
+        skipped += f", {s['frames_dropped']} of {s['frames_arrived']} dropped (live-camera pacing)"
+    finish = "" if s.get("finish_s") is None else f", final refinement {s['finish_s']:.1f} s"
     lines = [
         f"{s['sequence']}: tracked {s['frames_tracked']} of {s['frames']} frames{skipped}, "
         + ("never initialized" if init is None else f"initialized at frame {init}")
         + f", {s['lost_events']} lost event{'s' if s['lost_events'] != 1 else ''}",
         f"{s['keyframes']} keyframes, {s['landmarks']} landmarks",
+        f"feed {_num(s.get('feed_fps'), '.1f')} frames/s{finish}; "
         f"wall {s['wall_s']:.1f} s ({_num(s['fps'], '.1f')} frames/s), track ms median "
         f"{_num(s['track_ms_median'], '.1f')} p95 {_num(s['track_ms_p95'], '.1f')}, mapping ms median "
         f"{_num(s['mapping_ms_median'], '.1f')}, peak RSS {s['peak_rss_mb']:.0f} MB",

@@ -1,0 +1,119 @@
+"""Live-camera pacing: hand out the frames of a recorded sequence as a camera would deliver them.
+
+Frame ``i`` (timestamp ``t_i``) *arrives* at wall time ``start + (t_i - t_0)``, where ``start`` is the moment the
+first frame is asked for. Each time the consumer (the tracker) asks for a frame, :class:`Pacer` gives it the
+newest frame that has arrived; when none is waiting it sleeps until the next one arrives. The frames that arrived
+while the consumer was busy and were superseded by a newer one before it asked again are *dropped*: counted in
+:attr:`Pacer.dropped` and never loaded. The last frame of the sequence is never dropped.
+
+Loading (reading and decoding an image) happens on the consumer's thread, so it is placed where it costs least:
+a frame that has not arrived yet is loaded *before* the sleep until its arrival (the wait hides the decoding);
+when the consumer is late, the pacer first skips over the frames that have already been superseded, looking only
+at their timestamps (``stamp``), and then loads only the one it hands out. When the items cannot be looked at
+without decoding (a video), the items are the decoded frames themselves and the superseded ones are decoded and
+dropped.
+
+The clock and the sleep are injected, so that the schedule can be tested with made-up timings::
+
+    pacer = Pacer(refs, stamp=lambda r: r.timestamp, load=decode)
+    for ref, frame in pacer:
+        slam.track(frame.image, frame.timestamp)
+    print(pacer.taken, pacer.dropped)
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterable, Iterator
+from typing import Generic, TypeVar
+
+T = TypeVar("T")
+R = TypeVar("R")
+
+_END = object()
+
+
+class Pacer(Generic[T, R]):
+    """Iterate ``(item, load(item))`` over ``items`` at the pace of their timestamps, dropping the superseded.
+
+    Args:
+        items: the frames (or cheap references to them), in time order.
+        stamp: the timestamp of an item, seconds, without loading it.
+        load: loads an item (reads its image); called once for every item handed out, never for a dropped one.
+        clock: monotonic wall clock, seconds (default :func:`time.perf_counter`).
+        sleep: sleeps about the given seconds (default :func:`time.sleep`); it may return early, the pacer
+            sleeps again until the arrival time.
+        should_stop: polled while waiting; when it returns true the iteration ends (Ctrl-C during a long gap).
+    """
+
+    def __init__(
+        self,
+        items: Iterable[T],
+        stamp: Callable[[T], float],
+        load: Callable[[T], R],
+        clock: Callable[[], float] = time.perf_counter,
+        sleep: Callable[[float], None] = time.sleep,
+        should_stop: Callable[[], bool] | None = None,
+    ) -> None:
+        self._items = items
+        self._stamp = stamp
+        self._load = load
+        self._clock = clock
+        self._sleep = sleep
+        self._should_stop = should_stop
+        self.taken: int = 0
+        """Items handed out so far."""
+        self.dropped: int = 0
+        """Items superseded by a newer arrived one before the consumer asked: never handed out or loaded."""
+        self.waited_s: float = 0.0
+        """Total time slept waiting for frames to arrive, seconds."""
+        self.start: float | None = None
+        """Clock time of the first frame's arrival (``None`` before the first one)."""
+        self._t0 = 0.0
+
+    def arrival(self, item: T) -> float:
+        """Clock time at which ``item`` arrives (after the first item was asked for)."""
+        assert self.start is not None
+        return self.start + (self._stamp(item) - self._t0)
+
+    def _wait_until(self, when: float) -> bool:
+        """Sleep until clock time ``when``; False when ``should_stop`` cut the wait short."""
+        while True:
+            if self._should_stop is not None and self._should_stop():
+                return False
+            now = self._clock()
+            if now >= when:
+                return True
+            self._sleep(when - now)
+            self.waited_s += max(0.0, min(self._clock(), when) - now)
+
+    def __iter__(self) -> Iterator[tuple[T, R]]:
+        it = iter(self._items)
+        held: object = next(it, _END)  # the oldest item not handed out or dropped yet
+        while held is not _END:
+            pending: T = held  # type: ignore[assignment]
+            held = _END
+            if self.start is None:
+                self.start, self._t0 = self._clock(), self._stamp(pending)
+            arrival = self.arrival(pending)
+            if arrival > self._clock():  # early: load it while waiting for it
+                chosen, loaded = pending, self._load(pending)
+                if not self._wait_until(arrival):
+                    return
+            else:  # late: skip to the newest arrived item, looking only at timestamps
+                chosen = pending
+                while True:
+                    candidate = next(it, _END)
+                    if candidate is _END:
+                        break
+                    if self.arrival(candidate) <= self._clock():  # type: ignore[arg-type]
+                        self.dropped += 1
+                        chosen = candidate  # type: ignore[assignment]
+                    else:
+                        held = candidate
+                        break
+                loaded = self._load(chosen)
+            self.taken += 1
+            yield chosen, loaded
+            if held is _END:
+                held = next(it, _END)
