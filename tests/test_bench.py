@@ -129,6 +129,11 @@ def test_aggregation_of_run_folders(tmp_path: Path) -> None:
             "frame_ms_median": 30.0,
             "frame_ms_p95": 90.0,
             "fps": 26.6,
+            "feed_fps": 30.1,
+            "finish_s": 2.0,
+            "realtime": True,
+            "frames_dropped": 8,
+            "frames_arrived": 806,
             "peak_rss_mb": 900.0,
         },
         {
@@ -144,6 +149,11 @@ def test_aggregation_of_run_folders(tmp_path: Path) -> None:
             "frame_ms_median": 36.0,
             "frame_ms_p95": 120.0,
             "fps": 25.7,
+            "feed_fps": 29.0,
+            "finish_s": 2.4,
+            "realtime": True,
+            "frames_dropped": 16,
+            "frames_arrived": 814,
             "peak_rss_mb": 950.0,
         },
         {
@@ -159,6 +169,11 @@ def test_aggregation_of_run_folders(tmp_path: Path) -> None:
             "frame_ms_median": 31.0,
             "frame_ms_p95": 100.0,
             "fps": 27.5,
+            "feed_fps": 31.2,
+            "finish_s": 1.9,
+            "realtime": True,
+            "frames_dropped": 0,
+            "frames_arrived": 798,
             "peak_rss_mb": 920.0,
         },
     ]
@@ -190,7 +205,11 @@ def test_aggregation_of_run_folders(tmp_path: Path) -> None:
     cells = _row_cells(markdown_table([row], "abc1234"), "fr1")
     assert cells[5] == f"{np.median(want_ate):.4f} [{min(want_ate):.4f}-{max(want_ate):.4f}]"
     assert (row.frame_ms_median, row.frame_ms_p95, row.fps) == (31.0, 100.0, 26.6)
-    assert cells[7:13] == ["22.0", "39.0", "31.0 / 100.0", "26.6", "950", "3 (0)"]
+    assert (row.feed_fps, row.finish_s) == (30.1, 2.0)
+    assert row.dropped_pct == pytest.approx(100 * 8 / 806)
+    assert cells[1] == "mono, paced"  # the runs were vslam run --realtime
+    assert cells[7:16] == ["22.0", "39.0", "31.0 / 100.0", "30.1", f"{100 * 8 / 806:.1f}", "2.0", "950", "3 (0)",
+                           "abc1234"]
 
 
 def test_failed_runs_are_counted(tmp_path: Path) -> None:
@@ -480,7 +499,8 @@ def test_recorded_peer_output_is_evaluated_with_our_evaluator_and_tabled(tmp_pat
     cells = _row_cells(table, PEER_NAME)
     assert cells[1:4] == ["mono, unpaced", "sim3", "798"]
     assert cells[5] == f"{rec.metrics['ate_rmse_m']:.4f}"
-    assert cells[7:12] == ["14.6", "31.2", "14.6 / 31.2", "-", "290"]
+    # feed fps: frames / its frame loop's wall time (wall_s_loop); it drops no frame and has no final refinement
+    assert cells[7:14] == ["14.6", "31.2", "14.6 / 31.2", f"{798 / 5.0:.1f}", "-", "-", "290"]
     assert cells[-2:] == [f"{q['ate']:.2f}, 2.00", "pyorbslam3 0.1.1"]
     assert _row_cells(table, "fr1")[-2:] == ["", "abc1234"]
     doc = benchmarks_markdown(table, "abc1234", TRAJ_SUITE, [ours_row, peer_row])
@@ -590,6 +610,58 @@ def test_runs_are_interleaved_with_the_peer(tmp_path: Path, monkeypatch: pytest.
     assert order == [("ours", "a", 1), ("peer", "a", 1), ("ours", "b", 1),
                      ("ours", "a", 2), ("peer", "a", 2), ("ours", "b", 2)]
     assert list(peer_records) == ["a"] and [r.ok for r in peer_records["a"]] == [True, False]
+
+
+def test_paced_mode_reaches_our_runs_and_the_peer(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """`vslam bench --realtime`: our runs get `vslam run --realtime`, the peer its paced mode (no --no-realtime)."""
+    entry = SuiteEntry(name="s", path=tmp_path / "seq", max_frames=5)
+    assert "--realtime" not in run_command(entry, 1, tmp_path / "o")
+    assert run_command(entry, 1, tmp_path / "o", realtime=True)[-1] == "--realtime"
+    peer, data = _peer_tree(tmp_path)
+    args = argparse.Namespace(peer_python=sys.executable, peer_script=str(peer.script), peer_realtime=False,
+                              peer_vocab=None, realtime=True)
+    paced = peer_config(args, tmp_path)
+    assert paced is not None and paced.realtime and paced.pacing == "paced"
+    assert "--no-realtime" not in peer_command(entry, "tum_fr3_teddy", tmp_path / "p", paced)
+    args.realtime = False
+    unpaced = peer_config(args, tmp_path)
+    assert unpaced is not None and not unpaced.realtime
+
+    seen: list[bool] = []
+
+    def ours(e: SuiteEntry, k: int, out_root: Path, cwd: Path | None = None, realtime: bool = False) -> RunRecord:
+        seen.append(realtime)
+        return RunRecord(e.name, k, True)
+
+    monkeypatch.setattr(bench_runner, "execute_run", ours)
+    suite = tmp_path / "suite.yaml"
+    suite.write_text("- {name: a, path: .}\n")
+    main(["bench", str(suite), "--runs", "1", "--no-table", "--out", str(tmp_path / "o1"), "--realtime"])
+    main(["bench", str(suite), "--runs", "1", "--no-table", "--out", str(tmp_path / "o2")])
+    assert seen == [True, False]
+    assert json.loads((tmp_path / "o1" / "results.json").read_text())["realtime"] is True
+
+
+def test_paced_table_columns() -> None:
+    """dropped % is frames_dropped / frames_arrived; runs without the key (older summaries, the peer) show `-`."""
+    entry = SuiteEntry(name="p", path=Path("."))
+    recs = [RunRecord("p", k, True, summary={"frames": f, "frames_tracked": f, "frames_dropped": d,
+                                             "frames_arrived": f + d, "realtime": True, "feed_fps": 29.0 + k,
+                                             "finish_s": 1.0 * k})
+            for k, (f, d) in enumerate([(90, 10), (95, 5), (99, 1)], start=1)]
+    row = aggregate(entry, recs)
+    assert row.mode == "mono, paced" and row.dropped_pct == pytest.approx(5.0)
+    assert (row.feed_fps, row.finish_s) == (31.0, 2.0)
+    old = aggregate(entry, [RunRecord("p", 1, True, summary={"frames": 10, "frames_tracked": 10, "fps": 9.0})])
+    assert old.mode == "mono" and old.dropped_pct is None and old.feed_fps is None
+    table = markdown_table([row, old], "abc1234")
+    header = [c.strip() for c in table.splitlines()[0].strip("|").split("|")]
+    cells = _row_cells(table, "p")
+    assert [cells[header.index(c)] for c in ("feed fps", "dropped %", "finish s")] == ["31.0", "5.0", "2.0"]
+    old_cells = [c.strip() for c in table.splitlines()[3].strip("|").split("|")]
+    assert [old_cells[header.index(c)] for c in ("feed fps", "dropped %", "finish s")] == ["-", "-", "-"]
+    doc = benchmarks_markdown(table, "abc1234", TRAJ_SUITE, [row, old])
+    assert "final refinement excluded" in doc and "frames dropped / frames arrived" in doc
 
 
 def test_bad_peer_options_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -17,9 +17,10 @@ separate GPL tool: it is only ever run as a command, never imported. Its full tr
 ground truth over the fed frames, read by our own readers), with the entry's alignment and association window,
 like our runs (a KITTI poses file as ``groundtruth`` gets the timestamps of the sequence's ``times.txt``, for
 ours and the peer alike); its row in the table is ``ORB-SLAM3 (peer)`` under ours, with the our/peer ratios of
-the ATE median and the track ms median. Frames are fed flat out to both by default (``vslam run`` does not
-pace); ``--peer-realtime`` paces the peer at the dataset rate instead. A peer run that fails is counted in its
-row's failures and never stops the bench.
+the ATE median and the track ms median. Frames are fed flat out to both by default; ``--realtime`` is the
+paced mode: our runs get ``vslam run --realtime`` (live camera: frames at the dataset rate, the ones the busy
+tracker misses are dropped and counted, the table's ``dropped %``) and the peer its paced mode; ``--peer-realtime``
+paces only the peer. A peer run that fails is counted in its row's failures and never stops the bench.
 
 Where things are looked up: the root is the repository checkout the bench is run from (the working directory,
 or ``--root DIR``); see :mod:`vslam.bench.cli`.

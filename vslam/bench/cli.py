@@ -5,6 +5,10 @@ DIR``. The default suite is ``ROOT/tools/suites/default.yaml`` (without it and w
 one-line error, exit code 2), the default table ``ROOT/docs/benchmarks.md``, the default ``--peer-script``
 ``ROOT/../shared/peer/run_peer.py``; suite paths that do not exist beside the suite file are taken from the root,
 and our runs run in it. Nothing is looked up relative to where the package is installed.
+
+``--realtime`` is the paced mode: our runs are ``vslam run --realtime`` (live camera: frames at the dataset
+rate, the busy tracker's superseded frames dropped and counted), and the peer is paced as with
+``--peer-realtime``, side by side.
 """
 
 from __future__ import annotations
@@ -51,6 +55,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--no-table", action="store_true", help="only print the table")
     parser.add_argument("--only", nargs="+", metavar="NAME", help="only these entries")
+    parser.add_argument(
+        "--realtime",
+        action="store_true",
+        help="paced mode: our runs are live-camera runs (vslam run --realtime: frames at the dataset rate, "
+        "dropped when the tracker is busy) and the peer is paced too (--peer-realtime); default: flat out",
+    )
     peer = parser.add_argument_group("ORB-SLAM3 peer comparison (a separate tool, run as a command)")
     peer.add_argument(
         "--peer-python",
@@ -67,7 +77,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     peer.add_argument(
         "--peer-realtime",
         action="store_true",
-        help="feed the peer at the dataset rate (default: flat out, --no-realtime, as vslam run is fed)",
+        help="feed the peer at the dataset rate (default: flat out, --no-realtime, as vslam run is fed; "
+        "implied by --realtime)",
     )
     peer.add_argument("--peer-vocab", metavar="FILE", help="run_peer.py --vocab (default: its own default)")
 
@@ -101,7 +112,8 @@ def peer_config(args: argparse.Namespace, root: Path | None = None) -> PeerConfi
     if not script.is_file():
         raise InputError("--peer-script: no such file", path=script)
     vocab = None if args.peer_vocab is None else Path(args.peer_vocab).expanduser().resolve()
-    return PeerConfig(python=python, script=script.resolve(), realtime=args.peer_realtime, vocab=vocab)
+    realtime = bool(args.peer_realtime or getattr(args, "realtime", False))
+    return PeerConfig(python=python, script=script.resolve(), realtime=realtime, vocab=vocab)
 
 
 def main(args: argparse.Namespace) -> int:
@@ -121,7 +133,7 @@ def main(args: argparse.Namespace) -> int:
             log.warning("no peer run for %s: run_peer.py does not know the sequence (it knows %s under %s)",
                         ", ".join(unknown), ", ".join(PEER_SEQUENCES), peer.data)
     peer_records: dict[str, list[RunRecord]] = {}
-    records = run_suite(entries, args.runs, out_root, peer, peer_records, cwd=root)
+    records = run_suite(entries, args.runs, out_root, peer, peer_records, cwd=root, realtime=args.realtime)
     rows = []
     for e in entries:
         rows.append(aggregate(e, records[e.name]))
@@ -135,6 +147,7 @@ def main(args: argparse.Namespace) -> int:
         "commit": commit,
         "suite": str(suite),
         "root": str(root),
+        "realtime": args.realtime,
         "rows": [r.__dict__ for r in rows],
         "runs": {name: [r.__dict__ for r in recs] for name, recs in records.items()},
     }

@@ -47,8 +47,9 @@ class PeerConfig:
         python: the python of the peer's own virtual environment.
         script: ``run_peer.py`` (the command line resolves it against the root; a relative path here is taken
             from the working directory).
-        realtime: feed the peer at the dataset rate (``run_peer.py`` without ``--no-realtime``); by default it
-            is fed flat out, as ``vslam run`` is.
+        realtime: feed the peer at the dataset rate (``run_peer.py`` without ``--no-realtime``: after each
+            frame it waits for the next frame's time, it never drops one); by default it is fed flat out, as
+            ``vslam run`` is without ``--realtime``.
         vocab: ``run_peer.py --vocab`` (``None``: its default, the vocabulary of ``train_vocab.py``).
     """
 
@@ -204,7 +205,8 @@ def collect_peer_run(
     ``vocab_md5`` and the runs' ``log_counts``) and ``run1/`` with ``summary.json`` (``frames``, ``frames_ok``,
     ``init_frame``, ``track_ms_median``, ``track_ms_p95``, ...), ``traj_full_tum.txt`` and ``ate.json`` (the
     peer's own evo figures, kept for reference). The record's summary uses our keys (``frames_tracked`` =
-    frames in state OK, ``initialized_at_frame`` = the first OK frame) so that :func:`aggregate` applies."""
+    frames in state OK, ``initialized_at_frame`` = the first OK frame, ``feed_s`` = ``wall_s_loop``, its frame
+    loop) so that :func:`aggregate` applies."""
 
     def failed(error: str, summary: dict[str, Any] | None = None) -> RunRecord:
         return RunRecord(
@@ -235,6 +237,10 @@ def collect_peer_run(
         "track_ms_p95": raw.get("track_ms_p95"),
         "peak_rss_mb": peak_rss_mb,
     }
+    loop_s = raw.get("wall_s_loop")  # its frame loop, image reading included, shutdown excluded
+    if isinstance(loop_s, (int, float)) and loop_s > 0:
+        summary["feed_s"] = float(loop_s)
+        summary["feed_fps"] = frames / float(loop_s)
     try:
         config = _read_json(config_dir / "summary.json")
         summary.update({k: config[k] for k in ("pyorbslam3", "realtime", "vocab_md5") if k in config})

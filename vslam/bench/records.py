@@ -69,7 +69,12 @@ class BenchRow:
         frame_ms_median: median over runs of the per-frame median of tracking plus the mapping work done in
             line (keyframe insertion, triangulation, fusion): the time the tracking thread spends on a frame, ms.
         frame_ms_p95: the same for the 95th percentile, ms.
-        fps: median over runs of frames / wall time of the run.
+        fps: median over runs of frames / wall time of the whole run.
+        feed_fps: median over runs of frames / feed time (first frame fed to the return of the last track
+            call: the final refinement excluded).
+        dropped_pct: median over runs of frames_dropped / frames_arrived in live-camera mode (``vslam run
+            --realtime``), percent; ``None`` for runs that do not report dropped frames (the peer).
+        finish_s: median over runs of the final refinement's time (``Slam.finish``), seconds.
         peak_rss_mb: largest peak resident memory over runs, MB.
         errors: distinct failure messages.
         system: ``vslam`` (ours) or ``peer`` (ORB-SLAM3).
@@ -96,6 +101,9 @@ class BenchRow:
     frame_ms_median: float | None = None
     frame_ms_p95: float | None = None
     fps: float | None = None
+    feed_fps: float | None = None
+    dropped_pct: float | None = None
+    finish_s: float | None = None
     system: str = "vslam"
     peer_of: str | None = None
     version: str | None = None
@@ -241,9 +249,19 @@ def aggregate(entry: SuiteEntry, records: list[RunRecord]) -> BenchRow:
         after = d.get("frames_tracked_after_init", d["frames_tracked"])  # older summaries lack the key
         return 100.0 * after / (d["frames"] - d["initialized_at_frame"])
 
+    def dropped(r: RunRecord) -> float | None:
+        d = r.summary
+        if d.get("frames_dropped") is None:
+            return None
+        arrived = d.get("frames_arrived", d["frames"] + d["frames_dropped"])
+        return 100.0 * d["frames_dropped"] / arrived
+
+    mode = "eval" if entry.estimate_only else entry.mode
+    if any(r.summary.get("realtime") for r in ok):
+        mode += ", paced"
     return BenchRow(
         name=entry.name,
-        mode="eval" if entry.estimate_only else entry.mode,
+        mode=mode,
         align=entry.align,
         runs=len(records),
         failed=len(records) - len(ok),
@@ -261,4 +279,7 @@ def aggregate(entry: SuiteEntry, records: list[RunRecord]) -> BenchRow:
         frame_ms_median=_med(_values(ok, lambda r: r.summary.get("frame_ms_median"))),
         frame_ms_p95=_med(_values(ok, lambda r: r.summary.get("frame_ms_p95"))),
         fps=_med(_values(ok, lambda r: r.summary.get("fps"))),
+        feed_fps=_med(_values(ok, lambda r: r.summary.get("feed_fps"))),
+        dropped_pct=_med(_values(ok, dropped)),
+        finish_s=_med(_values(ok, lambda r: r.summary.get("finish_s"))),
     )

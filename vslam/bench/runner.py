@@ -20,8 +20,8 @@ log = logging.getLogger(__name__)
 DEFAULT_RUNS = 3
 
 
-def run_command(entry: SuiteEntry, run: int, out_dir: Path) -> list[str]:
-    """The ``vslam run`` command line of one run."""
+def run_command(entry: SuiteEntry, run: int, out_dir: Path, realtime: bool = False) -> list[str]:
+    """The ``vslam run`` command line of one run (``realtime``: with ``--realtime``, the live-camera mode)."""
     assert entry.path is not None
     cmd = [
         sys.executable,
@@ -41,6 +41,8 @@ def run_command(entry: SuiteEntry, run: int, out_dir: Path) -> list[str]:
         cmd += ["--camera", str(entry.camera)]
     if entry.max_frames is not None:
         cmd += ["--max-frames", str(entry.max_frames)]
+    if realtime:
+        cmd.append("--realtime")
     return cmd + list(entry.extra_args)
 
 
@@ -53,12 +55,14 @@ def _run_env() -> dict[str, str]:
     return {**os.environ, "PYTHONPATH": here if not old else here + os.pathsep + old}
 
 
-def execute_run(entry: SuiteEntry, run: int, out_root: Path, cwd: Path | None = None) -> RunRecord:
-    """Run ``vslam run`` once in its own process (in ``cwd``, default the working directory) and evaluate its
-    output."""
+def execute_run(
+    entry: SuiteEntry, run: int, out_root: Path, cwd: Path | None = None, realtime: bool = False
+) -> RunRecord:
+    """Run ``vslam run`` once in its own process (in ``cwd``, default the working directory; ``realtime``: in
+    live-camera mode) and evaluate its output."""
     out_dir = (out_root / entry.name / f"run{run}").resolve()
     out_dir.mkdir(parents=True, exist_ok=True)
-    cmd = run_command(entry, run, out_dir)
+    cmd = run_command(entry, run, out_dir, realtime)
     log.info("run %d of %s: %s", run, entry.name, " ".join(cmd))
     start = time.perf_counter()
     try:
@@ -112,10 +116,12 @@ def run_suite(
     peer: PeerConfig | None = None,
     peer_records: dict[str, list[RunRecord]] | None = None,
     cwd: Path | None = None,
+    realtime: bool = False,
 ) -> dict[str, list[RunRecord]]:
     """All runs of all entries, interleaved; estimate-only entries are evaluated once. With ``peer``, the
     entries that the peer knows also run the peer right after each of our runs (its records go to
-    ``peer_records``, by entry name). Our runs run in ``cwd`` (default: the working directory)."""
+    ``peer_records``, by entry name). Our runs run in ``cwd`` (default: the working directory), with
+    ``vslam run --realtime`` when ``realtime``."""
     records: dict[str, list[RunRecord]] = {e.name: [] for e in entries}
     with_peer = [] if peer is None else [e for e in entries if peer_sequence(e, peer) is not None]
     if peer_records is not None:
@@ -128,7 +134,7 @@ def run_suite(
     for k in range(1, most + 1):
         for e in to_run:
             if k <= (runs or e.runs or DEFAULT_RUNS):
-                rec = execute_run(e, k, out_root, cwd=cwd)
+                rec = execute_run(e, k, out_root, cwd=cwd, realtime=realtime)
                 if not rec.ok:
                     log.warning("%s run %d: %s", e.name, k, rec.error)
                 records[e.name].append(rec)

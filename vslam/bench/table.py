@@ -25,8 +25,8 @@ def _range(values: list[float] | None, digits: int) -> str:
 
 TABLE_HEADER = (
     "| sequence | mode | align | frames | tracked % (after init) | ATE rmse m, median [min-max] "
-    "| RPE trans m / rot deg | track ms median | track ms p95 | frame ms median / p95 | fps | peak MB "
-    "| runs (failed) | commit |"
+    "| RPE trans m / rot deg | track ms median | track ms p95 | frame ms median / p95 | feed fps | dropped % "
+    "| finish s | peak MB | runs (failed) | commit |"
 )
 
 
@@ -65,8 +65,8 @@ def markdown_table(rows: list[BenchRow], commit: str) -> str:
         frames = "-" if r.frames is None else f"{r.frames:.0f}"
         lines.append(
             f"| {r.name} | {r.mode} | {r.align} | {frames} | {tracked} | {_range(r.ate_m, 4)} | {rpe} "
-            f"| {_f(r.track_ms_median, 1)} | {_f(r.track_ms_p95, 1)} | {_frame_ms(r)} | {_f(r.fps, 1)} "
-            f"| {_f(r.peak_rss_mb, 0)} "
+            f"| {_f(r.track_ms_median, 1)} | {_f(r.track_ms_p95, 1)} | {_frame_ms(r)} | {_f(r.feed_fps, 1)} "
+            f"| {_f(r.dropped_pct, 1)} | {_f(r.finish_s, 1)} | {_f(r.peak_rss_mb, 0)} "
             f"| {r.runs} ({r.failed}) |{f' {_ratio_cell(rows, i)} |' if with_peer else ''} "
             f"{r.version if r.system == 'peer' and r.version else commit} |"
         )
@@ -120,8 +120,13 @@ def benchmarks_markdown(
         "(in parentheses: after initialization); track ms: per-frame tracking time (median over runs of each "
         "run's median and p95); frame ms: tracking plus the mapping work done in line on the tracking thread "
         "(keyframe insertion, triangulation, fusion; bundle adjustment runs in a worker process), i.e. the "
-        "time the tracking thread spends per frame; fps: frames / wall time of the whole run (median over "
-        "runs); peak MB: largest peak resident memory. Mode `eval`: a given estimate, evaluated only.",
+        "time the tracking thread spends per frame; feed fps: frames fed / feed time, the wall time from the "
+        "first frame fed to the return of the last track call (image reading included, the final refinement "
+        "excluded; median over runs); dropped %: frames dropped / frames arrived in paced mode (`vslam run "
+        "--realtime`: frames arrive at the dataset rate and the tracker takes the newest one when it is free), "
+        "`-` where not measured; finish s: the final refinement (bundle adjustment after the last frame), "
+        "median over runs; peak MB: largest peak resident memory. Mode `eval`: a given estimate, evaluated "
+        "only; `paced`: `vslam bench --realtime`, fed at the dataset rate.",
         "",
     ]
     peer_rows = [r for r in rows if r.system == "peer"]
@@ -130,9 +135,12 @@ def benchmarks_markdown(
             f"{PEER_NAME}: ORB-SLAM3 ({peer_rows[0].version}, run by `../shared/peer/run_peer.py` in its own "
             "environment, never imported) on the same frames, each run interleaved with ours; its full "
             "trajectory is evaluated by our evaluator with the same ground truth, alignment and association. "
-            f"Mode `unpaced`: frames fed as fast as possible, as `vslam run` does (`--no-realtime`); `paced`: at "
-            "the dataset rate. Tracked: frames in ORB-SLAM3's state OK; track ms: its track call (ORB extraction "
-            "included, image decoding not); peak MB: the peer's process tree. "
+            "Mode `unpaced`: frames fed as fast as possible, as `vslam run` does without `--realtime` "
+            "(`--no-realtime`); `paced`: at the dataset rate (after each frame it waits for the next frame's "
+            "time; it never drops a frame, so its dropped % is `-`). Tracked: frames in ORB-SLAM3's state OK; "
+            "track ms: its track call (ORB extraction included, image decoding not); feed fps: frames / the wall "
+            "time of its frame loop (image reading included, shutdown excluded); peak MB: the peer's process "
+            "tree. "
             f"`{PEER_COLUMN}`: our median ATE and median track ms divided by the peer's (below 1: ours is "
             "better / faster). Timings vary by about 30 % between runs.",
             "",
