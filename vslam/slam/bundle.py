@@ -46,6 +46,9 @@ class BundleProblem:
     """Levenberg-Marquardt iterations of the second solve (the first takes half as many)."""
     remove_outliers: bool = True
     """Whether to drop failing observations between the two solves."""
+    epoch: int = 0
+    """The map's :attr:`~vslam.slam.map.Map.epoch` when the problem was made (a later correction makes the
+    result stale)."""
 
 
 @dataclass(frozen=True)
@@ -68,19 +71,20 @@ class BundleResult:
     """Graph error after optimization."""
 
 
-def _graph(problem: BundleProblem, use: np.ndarray, k: gtsam.Cal3_S2) -> gtsam.NonlinearFactorGraph:
+def _graph(problem: BundleProblem, k: gtsam.Cal3_S2) -> gtsam.NonlinearFactorGraph:
+    """The factor graph: observation ``m`` is factor ``m``, then the priors of the fixed keyframes."""
     graph = gtsam.NonlinearFactorGraph()
     huber = gtsam.noiseModel.mEstimator.Huber.Create(float(np.sqrt(CHI2_2DOF)))
     models: dict[float, gtsam.noiseModel.Base] = {}
     X, L = gtsam.symbol_shorthand.X, gtsam.symbol_shorthand.L  # noqa: N806
-    for m in np.flatnonzero(use):
-        s = float(problem.obs_sigma[m])
+    factor = gtsam.GenericProjectionFactorCal3_S2
+    for uv, s, i, j in zip(problem.obs_uv, problem.obs_sigma.tolist(), problem.obs_kf.tolist(),
+                           problem.obs_point.tolist(), strict=True):
         model = models.get(s)
         if model is None:
             model = gtsam.noiseModel.Robust.Create(huber, gtsam.noiseModel.Isotropic.Sigma(2, s))
             models[s] = model
-        graph.add(gtsam.GenericProjectionFactorCal3_S2(
-            gtsam.Point2(*problem.obs_uv[m]), model, X(int(problem.obs_kf[m])), L(int(problem.obs_point[m])), k))
+        graph.add(factor(uv, model, X(i), L(j), k))
     # a tight prior rather than a hard equality: gtsam eliminates it several times faster
     fixed_model = gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)
     for i in np.flatnonzero(problem.fixed):
@@ -122,8 +126,8 @@ def solve(problem: BundleProblem) -> BundleResult:
     passes = [(max(1, problem.iterations // 2), True), (problem.iterations, False)]
     if not problem.remove_outliers:
         passes = [(problem.iterations, False)]
+    graph = _graph(problem, k)
     for iterations, then_filter in passes:
-        graph = _graph(problem, use, k)
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(iterations)
         params.setRelativeErrorTol(1e-5)
@@ -141,7 +145,10 @@ def solve(problem: BundleProblem) -> BundleResult:
         for j in np.flatnonzero(seen_pt):
             points[j] = values.atPoint3(L(int(j)))
         if then_filter and problem.remove_outliers:
-            use &= _residual_test(problem, poses, points)
+            drop = use & ~_residual_test(problem, poses, points)
+            for m in np.flatnonzero(drop).tolist():
+                graph.remove(m)
+            use &= ~drop
     inlier = _residual_test(problem, poses, points)
     return BundleResult(problem.kf_ids, poses, problem.point_ids, points, inlier, initial_error, final_error)
 

@@ -58,6 +58,9 @@ class SlamConfig:
     """Fewest pose inliers for the frame to count as tracked."""
     covisible_keyframes: int = 10
     """Neighbour keyframes used for local mapping triangulation and fusion."""
+    covisibility_min_weight: int = 15
+    """Shared landmarks from which a covisibility edge is strong: local mapping takes its neighbours among the
+    strong edges (the strongest edge when there is none)."""
     local_keyframes: int = 20
     """Keyframes of the local map used by tracking."""
     keyframe_min_interval: int = 0

@@ -1,24 +1,37 @@
-"""The map: keyframes, landmarks and the covisibility graph, with one owner (the :class:`vslam.slam.system.Slam`).
+"""The map: keyframes, landmarks, their observations, the covisibility graph and the spanning tree.
 
-Landmark attributes live in growable arrays indexed by landmark id so that tracking can project thousands of them
-at once; observations are per-landmark dicts ``{keyframe id: keypoint index}`` mirrored by each keyframe's
-``point_ids`` array.
+:class:`Map` is the one writer of this state. Tracking, local mapping and the back end read it (on the owner's
+thread) or receive frozen copies (jobs, :class:`~vslam.slam.snapshot.MapSnapshot`); every change goes through a
+method here, which keeps the indexes consistent and bumps :attr:`Map.version`:
+
+* observations both ways: ``observations[pid] = {kf_id: keypoint}`` and each keyframe's ``point_ids[keypoint]``;
+* the covisibility graph, updated incrementally with each observation: ``kf.covisibility[other]`` is the number
+  of live landmarks both keyframes observe (always equal to a count from scratch);
+* a spanning tree over the keyframes (each keyframe's parent is its strongest covisible keyframe when it is
+  inserted), re-parented when a keyframe is removed.
+
+Landmark attributes live in growable arrays indexed by landmark id (structure of arrays) so that tracking can
+project thousands of them at once.
 """
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from vslam.slam.bundle import BundleProblem, BundleResult
 from vslam.slam.features import Features
 from vslam.slam.geometry import camera_center
-from vslam.slam.matching import hamming_matrix
+from vslam.slam.landmarks import LandmarkArrays, representative_descriptors
+from vslam.slam.snapshot import MapSnapshot
+from vslam.transforms import invert_pose, orthonormalize_pose
 
 
 @dataclass
 class KeyFrame:
-    """A keyframe: its features, pose and the landmark seen at each keypoint (mutable, owned by the map)."""
+    """A keyframe: its features, pose and the landmark seen at each keypoint (mutable, written by the map only)."""
 
     id: int
     """Keyframe id, increasing with time."""
@@ -27,13 +40,15 @@ class KeyFrame:
     timestamp: float
     """Time of the frame, seconds."""
     features: Features
-    """ORB features of the frame."""
+    """ORB features of the frame (never changed)."""
     cam_from_world: np.ndarray
     """``(4, 4)`` pose."""
     point_ids: np.ndarray
     """``(N,)`` int64 landmark id per keypoint, -1 where none."""
+    colors: np.ndarray
+    """``(N, 3)`` uint8 RGB image colour at each keypoint."""
     covisibility: dict[int, int] = field(default_factory=dict)
-    """Other keyframe id -> number of landmarks seen by both."""
+    """Other keyframe id -> number of live landmarks seen by both (no zero entries)."""
 
     @property
     def center(self) -> np.ndarray:
@@ -41,234 +56,494 @@ class KeyFrame:
         return camera_center(self.cam_from_world)
 
     def best_covisible(self, n: int, min_weight: int = 1) -> list[int]:
-        """Ids of the ``n`` keyframes sharing most landmarks with this one (at least ``min_weight``)."""
+        """Ids of the ``n`` keyframes sharing most landmarks with this one (at least ``min_weight``; ties: the
+        newer keyframe first)."""
         items = [(w, k) for k, w in self.covisibility.items() if w >= min_weight]
         items.sort(reverse=True)
         return [k for _, k in items[:n]]
 
 
 class Map:
-    """Keyframes and landmarks."""
+    """Keyframes and landmarks, with one writer (see the module docstring)."""
 
-    def __init__(self, scale_factor: float, n_levels: int) -> None:
-        self.keyframes: dict[int, KeyFrame] = {}
+    def __init__(self, scale_factor: float, n_levels: int, covisibility_min_weight: int = 15) -> None:
         self.scale_factor = scale_factor
         self.n_levels = n_levels
-        cap = 4096
-        self.positions = np.zeros((cap, 3))
-        """``(capacity, 3)`` landmark positions in the world frame."""
-        self.descriptors = np.zeros((cap, 32), dtype=np.uint8)
-        """``(capacity, 32)`` representative descriptor of each landmark."""
-        self.normals = np.zeros((cap, 3))
-        """``(capacity, 3)`` mean unit viewing direction (from the cameras to the landmark)."""
-        self.min_distance = np.zeros(cap)
-        """``(capacity,)`` smallest distance at which the landmark's descriptor stays valid, metres."""
-        self.max_distance = np.zeros(cap)
-        """``(capacity,)`` largest such distance."""
-        self.alive = np.zeros(cap, dtype=bool)
-        """``(capacity,)`` whether the id is a live landmark."""
-        self.visible = np.zeros(cap, dtype=np.int64)
-        """``(capacity,)`` frames in which the landmark was predicted visible."""
-        self.found = np.zeros(cap, dtype=np.int64)
-        """``(capacity,)`` frames in which it was matched."""
-        self.first_kf = np.zeros(cap, dtype=np.int64)
-        """``(capacity,)`` id of the keyframe that created it."""
+        self.covisibility_min_weight = covisibility_min_weight
+        """Weight from which a covisibility edge counts as strong (:meth:`neighbours`, snapshots)."""
+        self.keyframes: dict[int, KeyFrame] = {}
+        """Keyframe id -> keyframe (read only outside this class)."""
+        self.points = LandmarkArrays()
+        """Landmark attributes by id (read only outside this class)."""
         self.observations: dict[int, dict[int, int]] = {}
-        """Landmark id -> {keyframe id: keypoint index}."""
+        """Live landmark id -> {keyframe id: keypoint index} (read only outside this class)."""
         self.merged_into: dict[int, int] = {}
         """Landmark id -> id of the landmark it was fused into (see :meth:`resolve`)."""
-        self._n_points = 0
+        self.parent: dict[int, int | None] = {}
+        """Keyframe id -> its parent in the spanning tree (``None`` for the root)."""
+        self.children: dict[int, set[int]] = {}
+        """Keyframe id -> its children in the spanning tree."""
+        self.version = 0
+        """Bumped by every change."""
+        self.epoch = 0
+        """Bumped by every similarity correction: a bundle result computed on an older epoch is stale."""
         self._next_kf = 0
 
-    # ----------------------------------------------------------------- sizes
+    # ------------------------------------------------------------ properties
+    @property
+    def positions(self) -> np.ndarray:
+        """``(capacity, 3)`` landmark positions in the world frame (rows of dead ids are stale)."""
+        return self.points.positions
+
+    @property
+    def descriptors(self) -> np.ndarray:
+        """``(capacity, 32)`` representative descriptor of each landmark."""
+        return self.points.descriptors
+
+    @property
+    def normals(self) -> np.ndarray:
+        """``(capacity, 3)`` mean unit viewing direction (from the cameras to the landmark)."""
+        return self.points.normals
+
+    @property
+    def min_distance(self) -> np.ndarray:
+        """``(capacity,)`` smallest distance at which the landmark's descriptor stays valid."""
+        return self.points.min_distance
+
+    @property
+    def max_distance(self) -> np.ndarray:
+        """``(capacity,)`` largest such distance."""
+        return self.points.max_distance
+
+    @property
+    def alive(self) -> np.ndarray:
+        """``(capacity,)`` bool, whether the id is a live landmark."""
+        return self.points.alive
+
     @property
     def n_landmarks(self) -> int:
         """Number of live landmarks."""
-        return int(self.alive[: self._n_points].sum())
+        return self.points.n_alive
 
     def live_ids(self) -> np.ndarray:
         """Ids ``(P,)`` of the live landmarks."""
-        return np.flatnonzero(self.alive[: self._n_points])
-
-    def _grow(self, extra: int) -> None:
-        need = self._n_points + extra
-        if need <= len(self.alive):
-            return
-        cap = max(need, 2 * len(self.alive))
-        for name in ("positions", "descriptors", "normals", "min_distance", "max_distance", "alive", "visible",
-                     "found", "first_kf"):
-            old = getattr(self, name)
-            new = np.zeros((cap,) + old.shape[1:], dtype=old.dtype)
-            new[: len(old)] = old
-            setattr(self, name, new)
+        return self.points.live_ids()
 
     # ------------------------------------------------------------- keyframes
-    def add_keyframe(self, frame_index: int, timestamp: float, features: Features,
-                     cam_from_world: np.ndarray, point_ids: np.ndarray) -> KeyFrame:
-        """Insert a keyframe; observations of its matched landmarks are added and the covisibility updated."""
-        kf = KeyFrame(self._next_kf, frame_index, timestamp, features, cam_from_world.copy(),
-                      np.full(len(features), -1, dtype=np.int64))
+    def insert_keyframe(self, frame_index: int, timestamp: float, features: Features, cam_from_world: np.ndarray,
+                        point_ids: np.ndarray, colors: np.ndarray | None = None) -> KeyFrame:
+        """Insert a keyframe with the landmark matched at each keypoint (``point_ids`` ``(N,)``, -1 for none).
+
+        Observations of the live matched landmarks are added, their normals and descriptors updated, and the
+        keyframe joins the spanning tree under its strongest covisible keyframe (the previous keyframe when it
+        shares nothing).
+        """
+        n = len(features)
+        kf = KeyFrame(self._next_kf, frame_index, timestamp, features, np.array(cam_from_world, dtype=float),
+                      np.full(n, -1, dtype=np.int64),
+                      np.zeros((n, 3), np.uint8) if colors is None else np.asarray(colors, np.uint8))
         self._next_kf += 1
+        previous = max(self.keyframes) if self.keyframes else None
         self.keyframes[kf.id] = kf
-        for kp, pid in enumerate(point_ids):
-            if pid >= 0 and self.alive[pid] and kf.id not in self.observations[int(pid)]:
-                self.add_observation(int(pid), kf.id, kp)
-        self.update_covisibility(kf.id)
+        self.children[kf.id] = set()
+        kps = np.flatnonzero(point_ids >= 0)
+        for kp, pid in zip(kps.tolist(), point_ids[kps].tolist(), strict=True):
+            if self.points.alive[pid] and kf.id not in self.observations[pid]:
+                self._observe(pid, kf.id, kp)
+        best = kf.best_covisible(1)
+        self._attach(kf.id, best[0] if best else previous)
         ids = kf.point_ids[kf.point_ids >= 0]
         if len(ids):
             self.update_landmarks(np.unique(ids))
+        self.version += 1
         return kf
 
     def remove_keyframe(self, kf_id: int) -> None:
-        """Remove a keyframe and its observations; landmarks left with fewer than 2 observations are removed."""
-        kf = self.keyframes.pop(kf_id)
-        for pid in kf.point_ids[kf.point_ids >= 0]:
-            obs = self.observations.get(int(pid))
-            if obs is not None:
-                obs.pop(kf_id, None)
-                if len(obs) < 2:
-                    self.remove_landmark(int(pid))
-        for other in kf.covisibility:
-            if other in self.keyframes:
-                self.keyframes[other].covisibility.pop(kf_id, None)
-
-    def update_covisibility(self, kf_id: int) -> None:
-        """Recompute the covisibility edges of one keyframe (and the mirrored edges)."""
+        """Remove a keyframe and its observations; landmarks left with fewer than 2 observations are removed.
+        Its children in the spanning tree are re-parented (see :meth:`_reparent_children`)."""
         kf = self.keyframes[kf_id]
-        counts: dict[int, int] = {}
-        for pid in kf.point_ids[kf.point_ids >= 0]:
-            for other in self.observations[int(pid)]:
-                if other != kf_id:
-                    counts[other] = counts.get(other, 0) + 1
-        for other in list(kf.covisibility):
-            if other not in counts and other in self.keyframes:
-                self.keyframes[other].covisibility.pop(kf_id, None)
-        kf.covisibility = counts
-        for other, w in counts.items():
-            self.keyframes[other].covisibility[kf_id] = w
+        for kp in np.flatnonzero(kf.point_ids >= 0).tolist():
+            pid = int(kf.point_ids[kp])
+            self._unobserve(pid, kf_id)
+            if len(self.observations[pid]) < 2:
+                self._remove_landmark(pid)
+        assert not kf.covisibility, "covisibility of a keyframe without observations"
+        self._reparent_children(kf_id)
+        del self.keyframes[kf_id]
+        self.version += 1
+
+    def set_pose(self, kf_id: int, cam_from_world: np.ndarray) -> None:
+        """Move one keyframe."""
+        self.keyframes[kf_id].cam_from_world = np.array(cam_from_world, dtype=float)
+        self.version += 1
 
     # ------------------------------------------------------------- landmarks
-    def add_landmarks(self, positions: np.ndarray, descriptors: np.ndarray, first_kf: int) -> np.ndarray:
-        """Create landmarks from positions ``(P, 3)`` and descriptors ``(P, 32)``; returns their ids ``(P,)``."""
-        n = len(positions)
-        self._grow(n)
-        ids = np.arange(self._n_points, self._n_points + n)
-        self._n_points += n
-        self.positions[ids] = positions
-        self.descriptors[ids] = descriptors
-        self.alive[ids] = True
-        self.visible[ids] = 1
-        self.found[ids] = 1
-        self.first_kf[ids] = first_kf
-        for pid in ids:
-            self.observations[int(pid)] = {}
+    def add_landmarks(self, positions: np.ndarray, descriptors: np.ndarray, first_kf: int,
+                      colors: np.ndarray | None = None) -> np.ndarray:
+        """Create landmarks (without observations) from positions ``(P, 3)``, descriptors ``(P, 32)`` and
+        colours ``(P, 3)``; returns their ids ``(P,)``. Observe them (:meth:`add_observation`) right after."""
+        ids = self.points.add(positions, descriptors, first_kf, colors)
+        for pid in ids.tolist():
+            self.observations[pid] = {}
+        self.version += 1
         return ids
 
     def add_observation(self, pid: int, kf_id: int, kp: int) -> None:
-        """Record that keyframe ``kf_id`` sees landmark ``pid`` at keypoint ``kp``."""
+        """Record that keyframe ``kf_id`` sees landmark ``pid`` at keypoint ``kp`` (replacing what the keypoint
+        saw before; a landmark already seen by the keyframe moves to this keypoint)."""
         kf = self.keyframes[kf_id]
         old = int(kf.point_ids[kp])
-        if old >= 0 and old != pid and old in self.observations:
-            self.observations[old].pop(kf_id, None)
-        kf.point_ids[kp] = pid
-        self.observations[pid][kf_id] = kp
+        if old == pid:
+            return
+        if old >= 0:
+            self._unobserve(old, kf_id)  # the old landmark stays, even with one observation left
+        if kf_id in self.observations[pid]:
+            self._unobserve(pid, kf_id)
+        self._observe(pid, kf_id, kp)
+        self.version += 1
 
     def remove_observation(self, pid: int, kf_id: int) -> None:
         """Drop one observation; a landmark left with fewer than 2 is removed."""
         obs = self.observations.get(pid)
         if obs is None or kf_id not in obs:
             return
-        kp = obs.pop(kf_id)
-        kf = self.keyframes.get(kf_id)
-        if kf is not None and kf.point_ids[kp] == pid:
-            kf.point_ids[kp] = -1
+        self._unobserve(pid, kf_id)
         if len(obs) < 2:
-            self.remove_landmark(pid)
+            self._remove_landmark(pid)
+        self.version += 1
 
     def remove_landmark(self, pid: int) -> None:
-        """Remove a landmark and all its observations."""
-        obs = self.observations.pop(pid, None)
-        self.alive[pid] = False
-        if obs is None:
-            return
-        for kf_id, kp in obs.items():
-            kf = self.keyframes.get(kf_id)
-            if kf is not None and kf.point_ids[kp] == pid:
-                kf.point_ids[kp] = -1
+        """Remove a live landmark and all its observations."""
+        if pid in self.observations:
+            self._remove_landmark(pid)
+            self.version += 1
 
-    def replace_landmark(self, old: int, new: int) -> None:
-        """Merge landmark ``old`` into ``new`` (fusion of duplicates)."""
-        if old == new or not (self.alive[old] and self.alive[new]):
+    def merge_landmarks(self, old: int, new: int) -> None:
+        """Fuse landmark ``old`` into ``new``: ``new`` takes every observation of ``old`` in keyframes that do not
+        see ``new`` yet (the others are dropped), and its tracking counters."""
+        if old == new or old not in self.observations or new not in self.observations:
             return
         obs_new = self.observations[new]
         for kf_id, kp in list(self.observations[old].items()):
-            kf = self.keyframes.get(kf_id)
-            if kf is None:
-                continue
-            if kf_id in obs_new:
-                kf.point_ids[kp] = -1
-            else:
-                kf.point_ids[kp] = new
-                obs_new[kf_id] = kp
-        self.visible[new] += self.visible[old]
-        self.found[new] += self.found[old]
-        self.observations.pop(old)
-        self.alive[old] = False
+            self._unobserve(old, kf_id)
+            if kf_id not in obs_new:
+                self._observe(new, kf_id, kp)
+        self.points.visible[new] += self.points.visible[old]
+        self.points.found[new] += self.points.found[old]
+        del self.observations[old]
+        self.points.alive[old] = False
         self.merged_into[old] = new
         self.update_landmarks(np.array([new]))
+        self.version += 1
+
+    def count_tracking(self, visible: np.ndarray, found: np.ndarray) -> None:
+        """Count that landmarks ``visible`` ``(V,)`` were predicted in view of a frame and ``found`` ``(F,)``
+        matched in it (ids may repeat; counted once per occurrence)."""
+        np.add.at(self.points.visible, visible, 1)
+        np.add.at(self.points.found, found, 1)
+        self.version += 1
+
+    def set_positions(self, ids: np.ndarray, positions: np.ndarray) -> None:
+        """Move live landmarks ``ids`` ``(P,)`` to ``positions`` ``(P, 3)`` (dead ids are skipped)."""
+        ids = np.asarray(ids, dtype=np.int64)
+        live = self.points.alive[ids]
+        self.points.positions[ids[live]] = positions[live]
+        self.version += 1
 
     def resolve(self, ids: np.ndarray) -> np.ndarray:
         """Current ids ``(N,)`` of landmarks ``ids`` after fusions; -1 for removed ones (and for -1 inputs)."""
         out = np.asarray(ids, dtype=np.int64).copy()
-        for i, pid in enumerate(out):
-            pid = int(pid)
-            while pid >= 0 and not self.alive[pid]:
+        dead = np.flatnonzero((out >= 0) & ~self.points.alive[np.maximum(out, 0)])
+        for i in dead.tolist():
+            pid = int(out[i])
+            while pid >= 0 and not self.points.alive[pid]:
                 pid = self.merged_into.get(pid, -1)
             out[i] = pid
         return out
 
     def update_landmarks(self, ids: np.ndarray) -> None:
-        """Recompute normal, distance range and representative descriptor of landmarks ``ids``.
+        """Recompute normal, distance range and representative descriptor of live landmarks ``ids`` ``(P,)``.
 
         The representative descriptor is the observation with the smallest median Hamming distance to the
         others; the distance range comes from the first keyframe's observation and its pyramid level.
         """
-        centers: dict[int, np.ndarray] = {}
-        for pid in ids:
-            pid = int(pid)
+        ids = np.asarray(ids, dtype=np.int64)
+        ids = ids[self.points.alive[ids]] if len(ids) else ids
+        if len(ids) == 0:
+            return
+        row_a, kf_a, kp_a = self.observation_arrays(ids)
+        if len(row_a) == 0:
+            return
+        uniq, kf_pos = np.unique(kf_a, return_inverse=True)
+        frames = [self.keyframes[int(k)] for k in uniq]
+        centers = np.array([camera_center(f.cam_from_world) for f in frames])
+        octave_of = [f.features.octaves for f in frames]
+        desc_of = [f.features.descriptors for f in frames]
+        octaves = np.empty(len(kp_a), dtype=np.int64)
+        descs = np.empty((len(kp_a), 32), dtype=np.uint8)
+        for j in range(len(uniq)):
+            sel = np.flatnonzero(kf_pos == j)
+            octaves[sel] = octave_of[j][kp_a[sel]]
+            descs[sel] = desc_of[j][kp_a[sel]]
+        rays = self.points.positions[ids[row_a]] - centers[kf_pos]
+        dists = np.sqrt((rays**2).sum(1))
+        unit = rays / np.maximum(dists, 1e-12)[:, None]
+        normal = np.zeros((len(ids), 3))
+        np.add.at(normal, row_a, unit)
+        counts = np.bincount(row_a, minlength=len(ids))
+        normal /= np.maximum(counts, 1)[:, None]
+        norm = np.sqrt((normal**2).sum(1))
+        self.points.normals[ids] = normal / np.maximum(norm, 1e-12)[:, None]
+        # distance range from the creating keyframe's observation, else the first listed one
+        is_first = kf_a == self.points.first_kf[ids[row_a]]
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        ref = starts.copy()
+        first_hit = np.flatnonzero(is_first)
+        ref[row_a[first_hit[::-1]]] = first_hit[::-1]  # the earliest hit of each row wins
+        level = octaves[ref]
+        self.points.max_distance[ids] = dists[ref] * self.scale_factor**level
+        self.points.min_distance[ids] = self.points.max_distance[ids] / self.scale_factor ** (self.n_levels - 1)
+        self.points.descriptors[ids] = representative_descriptors(descs, starts, counts)
+        self.version += 1
+
+    # ------------------------------------------------------- bulk corrections
+    def transform_by_similarity(self, corrections: Mapping[int, np.ndarray]) -> None:
+        """Correct keyframes and their landmarks by similarity transforms (what loop closing calls).
+
+        ``corrections[kf_id]`` is a ``(4, 4)`` similarity ``new_world_from_old_world`` (``[s R | t]``) for each
+        keyframe to correct. A keyframe's pose becomes ``cam_from_world @ inv(S)`` with its camera frame scaled by
+        ``s`` (so it stays a rigid pose); each landmark observed by a corrected keyframe moves with the
+        correction of its creating keyframe when that one is corrected, else with the one of the lowest id among
+        its corrected observers. Bumps :attr:`epoch`: bundle results computed before are stale.
+        """
+        moved: dict[int, int] = {}
+        for kf_id in sorted(corrections):
+            kf = self.keyframes[kf_id]
+            for pid in kf.point_ids[kf.point_ids >= 0].tolist():
+                first = int(self.points.first_kf[pid])
+                if first in corrections:
+                    moved[pid] = first
+                else:
+                    moved.setdefault(pid, kf_id)
+        for kf_id, sim in corrections.items():
+            kf = self.keyframes[kf_id]
+            s = float(np.cbrt(np.linalg.det(sim[:3, :3])))
+            rot_t = sim[:3, :3] / s
+            pose = np.eye(4)
+            pose[:3, :3] = kf.cam_from_world[:3, :3] @ rot_t.T
+            pose[:3, 3] = s * kf.cam_from_world[:3, 3] - pose[:3, :3] @ sim[:3, 3]
+            kf.cam_from_world = pose
+        if moved:
+            pids = np.fromiter(moved.keys(), dtype=np.int64, count=len(moved))
+            by = np.fromiter(moved.values(), dtype=np.int64, count=len(moved))
+            for kf_id in np.unique(by).tolist():
+                sel = pids[by == kf_id]
+                sim = corrections[kf_id]
+                self.points.positions[sel] = self.points.positions[sel] @ sim[:3, :3].T + sim[:3, 3]
+            self.update_landmarks(pids)
+        self.epoch += 1
+        self.version += 1
+
+    def apply_bundle(self, problem: BundleProblem, result: BundleResult) -> None:
+        """Write a bundle adjustment's poses and positions back (for what still exists) and drop its outlier
+        observations.
+
+        A result that comes back from the worker finds keyframes and landmarks made while it ran; they were
+        placed relative to the newest free keyframe of the problem, and move with it (rigidly) so that the map
+        stays consistent.
+        """
+        self._carry_newer(problem, result)
+        for i, kf_id in enumerate(result.kf_ids.tolist()):
+            kf = self.keyframes.get(kf_id)
+            if kf is not None and not problem.fixed[i]:
+                kf.cam_from_world = result.cam_from_world[i].copy()
+        alive = self.points.alive[result.point_ids]
+        self.points.positions[result.point_ids[alive]] = result.points[alive]
+        touched: list[int] = []
+        for o in np.flatnonzero(~result.obs_inlier).tolist():
+            kf_id = int(result.kf_ids[problem.obs_kf[o]])
+            pid = int(result.point_ids[problem.obs_point[o]])
             obs = self.observations.get(pid)
-            if not obs:
-                continue
-            kf_ids = list(obs)
-            for k in kf_ids:
-                if k not in centers:
-                    centers[k] = self.keyframes[k].center
-            rays = self.positions[pid] - np.array([centers[k] for k in kf_ids])
-            dists = np.sqrt((rays**2).sum(1))
-            normal = (rays / np.maximum(dists, 1e-12)[:, None]).mean(0)
-            self.normals[pid] = normal / max(float(np.sqrt(normal @ normal)), 1e-12)
-            first = kf_ids.index(int(self.first_kf[pid])) if int(self.first_kf[pid]) in obs else 0
-            ref_kf = self.keyframes[kf_ids[first]]
-            ref_level = int(ref_kf.features.octaves[obs[kf_ids[first]]])
-            self.max_distance[pid] = dists[first] * self.scale_factor**ref_level
-            self.min_distance[pid] = self.max_distance[pid] / self.scale_factor ** (self.n_levels - 1)
-            if len(kf_ids) > 2:
-                descs = np.array([self.keyframes[k].features.descriptors[obs[k]] for k in kf_ids])
-                d = hamming_matrix(descs, descs)
-                self.descriptors[pid] = descs[int(np.argmin(np.median(d, axis=1)))]
-            else:
-                self.descriptors[pid] = self.keyframes[kf_ids[0]].features.descriptors[obs[kf_ids[0]]]
+            if obs is not None and kf_id in obs:
+                self._unobserve(pid, kf_id)
+                if len(obs) < 2:
+                    self._remove_landmark(pid)
+                else:
+                    touched.append(pid)
+        self.update_landmarks(np.unique(np.array(touched, dtype=np.int64)))
+        self.version += 1
+
+    def _carry_newer(self, problem: BundleProblem, result: BundleResult) -> None:
+        """Move the keyframes newer than ``problem``'s newest free keyframe, and the landmarks they created, by
+        that keyframe's correction."""
+        free = ~problem.fixed
+        if not free.any():
+            return
+        i = int(np.argmax(np.where(free, problem.kf_ids, -1)))
+        newest = int(problem.kf_ids[i])
+        later = [k for k in self.keyframes if k > newest]
+        if not later:
+            return
+        old, new = problem.cam_from_world[i], result.cam_from_world[i]
+        kf_correction = invert_pose(old) @ new  # cam_from_world <- cam_from_world @ correction
+        for k in later:
+            kf = self.keyframes[k]
+            kf.cam_from_world = orthonormalize_pose(kf.cam_from_world @ kf_correction)
+        ids = self.live_ids()
+        in_problem = np.zeros(len(self.points.alive), dtype=bool)
+        in_problem[problem.point_ids] = True
+        ids = ids[(self.points.first_kf[ids] > newest) & ~in_problem[ids]]
+        if len(ids):
+            world_correction = invert_pose(new) @ old  # new_world_from_old_world
+            moved = self.points.positions[ids] @ world_correction[:3, :3].T + world_correction[:3, 3]
+            self.points.positions[ids] = moved
+
+    # ---------------------------------------------------------------- queries
+    def neighbours(self, kf_id: int, n: int) -> list[int]:
+        """The ``n`` strongest covisible keyframes of ``kf_id`` with at least the strong-edge weight; when none
+        reaches it, the strongest one (as ORB-SLAM's covisibility graph keeps at least one edge)."""
+        kf = self.keyframes[kf_id]
+        strong = kf.best_covisible(n, self.covisibility_min_weight)
+        return strong if strong else kf.best_covisible(1)
+
+    def landmarks_of(self, kf_ids: Iterable[int]) -> np.ndarray:
+        """Unique live landmark ids ``(P,)`` seen by the given keyframes."""
+        arrays = [self.keyframes[k].point_ids for k in kf_ids]
+        if not arrays:
+            return np.zeros(0, dtype=np.int64)
+        ids = np.concatenate(arrays)
+        return np.unique(ids[ids >= 0])
+
+    def observation_arrays(self, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Every observation of landmarks ``ids`` ``(P,)`` as ``(row in ids, keyframe id, keypoint)`` arrays
+        ``(M,)``, grouped by landmark in the order of ``ids`` (dead ids have none)."""
+        rows: list[int] = []
+        kfs: list[int] = []
+        kps: list[int] = []
+        empty: dict[int, int] = {}
+        for row, pid in enumerate(np.asarray(ids).tolist()):
+            obs = self.observations.get(pid, empty)
+            rows.extend([row] * len(obs))
+            kfs.extend(obs.keys())
+            kps.extend(obs.values())
+        return np.array(rows, dtype=np.int64), np.array(kfs, dtype=np.int64), np.array(kps, dtype=np.int64)
+
+    def observer_counts(self, point_ids: np.ndarray) -> dict[int, int]:
+        """Keyframe id -> how many of the landmarks ``point_ids`` ``(M,)`` (-1 entries ignored) it observes."""
+        counts: dict[int, int] = {}
+        for pid in point_ids[point_ids >= 0].tolist():
+            for kf_id in self.observations.get(pid, ()):
+                counts[kf_id] = counts.get(kf_id, 0) + 1
+        return counts
+
+    def n_observations(self, ids: np.ndarray) -> np.ndarray:
+        """Number of observations ``(P,)`` of landmarks ``ids`` (0 for dead ones)."""
+        return np.array([len(self.observations.get(int(p), ())) for p in ids], dtype=np.int64)
 
     def predict_levels(self, ids: np.ndarray, distances: np.ndarray) -> np.ndarray:
         """Predicted pyramid level ``(P,)`` of landmarks ``ids`` seen from ``distances`` ``(P,)``."""
-        ratio = self.max_distance[ids] / np.maximum(distances, 1e-9)
+        ratio = self.points.max_distance[ids] / np.maximum(distances, 1e-9)
         level = np.ceil(np.log(np.maximum(ratio, 1e-9)) / np.log(self.scale_factor))
         return np.clip(level, 0, self.n_levels - 1).astype(int)
 
-    def landmarks_of(self, kf_ids: list[int]) -> np.ndarray:
-        """Unique live landmark ids ``(P,)`` seen by the given keyframes."""
-        if not kf_ids:
-            return np.zeros(0, dtype=np.int64)
-        ids = np.concatenate([self.keyframes[k].point_ids for k in kf_ids])
-        ids = np.unique(ids[ids >= 0])
-        return ids[self.alive[ids]]
+    def snapshot(self, current_cam_from_world: np.ndarray | None = None) -> MapSnapshot:
+        """A frozen, consistent copy of what readers need (taken by the owner between changes)."""
+        kf_ids = np.array(sorted(self.keyframes), dtype=np.int64)
+        poses = np.stack([self.keyframes[int(k)].cam_from_world for k in kf_ids]) if len(kf_ids) else \
+            np.zeros((0, 4, 4))
+        stamps = np.array([self.keyframes[int(k)].timestamp for k in kf_ids], dtype=float)
+        live = self.live_ids()
+        edges = [(a, b, w) for a in kf_ids.tolist() for b, w in self.keyframes[a].covisibility.items() if a < b]
+        tree = [(p, k) for k, p in sorted(self.parent.items()) if p is not None]
+        cov = np.array([(a, b) for a, b, _ in edges], dtype=np.int64).reshape(-1, 2)
+        return MapSnapshot(
+            version=self.version,
+            kf_ids=kf_ids,
+            kf_timestamps=stamps,
+            kf_cam_from_world=poses.copy(),
+            point_ids=live,
+            point_positions=self.points.positions[live].copy(),
+            point_colors=self.points.colors[live].copy(),
+            covisibility_edges=cov,
+            covisibility_weights=np.array([w for _, _, w in edges], dtype=np.int64),
+            tree_edges=np.array(tree, dtype=np.int64).reshape(-1, 2),
+            current_cam_from_world=None if current_cam_from_world is None else current_cam_from_world.copy(),
+        )
+
+    # --------------------------------------------------------------- helpers
+    def _observe(self, pid: int, kf_id: int, kp: int) -> None:
+        obs = self.observations[pid]
+        kf = self.keyframes[kf_id]
+        cov = kf.covisibility
+        for other in obs:
+            cov[other] = cov.get(other, 0) + 1
+            oc = self.keyframes[other].covisibility
+            oc[kf_id] = oc.get(kf_id, 0) + 1
+        obs[kf_id] = kp
+        kf.point_ids[kp] = pid
+
+    def _unobserve(self, pid: int, kf_id: int) -> None:
+        obs = self.observations[pid]
+        kp = obs.pop(kf_id)
+        kf = self.keyframes[kf_id]
+        if kf.point_ids[kp] == pid:
+            kf.point_ids[kp] = -1
+        cov = kf.covisibility
+        for other in obs:
+            _decrement(cov, other)
+            _decrement(self.keyframes[other].covisibility, kf_id)
+
+    def _remove_landmark(self, pid: int) -> None:
+        for kf_id in list(self.observations[pid]):
+            self._unobserve(pid, kf_id)
+        del self.observations[pid]
+        self.points.alive[pid] = False
+
+    def _attach(self, kf_id: int, parent: int | None) -> None:
+        self.parent[kf_id] = parent
+        if parent is not None:
+            self.children[parent].add(kf_id)
+
+    def _reparent_children(self, kf_id: int) -> None:
+        """Detach ``kf_id`` from the tree, giving each of its children a new parent.
+
+        Starting from ``kf_id``'s parent, the orphan with the strongest covisibility edge to a keyframe already
+        re-attached (or to that parent) is attached there, and becomes a candidate parent for the others; orphans
+        with no edge to any candidate go to ``kf_id``'s parent. A root's orphans first elect the oldest of them
+        as the new root.
+        """
+        parent = self.parent.pop(kf_id)
+        orphans = set(self.children.pop(kf_id))
+        if parent is not None:
+            self.children[parent].discard(kf_id)
+        elif orphans:
+            parent = min(orphans)
+            orphans.discard(parent)
+            self.parent[parent] = None
+        if parent is None:
+            return
+        candidates = [parent]
+        while orphans:
+            best: tuple[int, int, int] | None = None  # weight, child, candidate
+            for child in sorted(orphans):
+                cov = self.keyframes[child].covisibility
+                for cand in candidates:
+                    w = cov.get(cand, 0)
+                    if w > 0 and (best is None or w > best[0]):
+                        best = (w, child, cand)
+            if best is None:
+                break
+            _, child, cand = best
+            self._attach(child, cand)
+            orphans.discard(child)
+            candidates.append(child)
+        for child in sorted(orphans):
+            self._attach(child, parent)
+
+
+def _decrement(weights: dict[int, int], key: int) -> None:
+    w = weights[key] - 1
+    if w:
+        weights[key] = w
+    else:
+        del weights[key]

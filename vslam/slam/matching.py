@@ -12,7 +12,7 @@ import numpy as np
 _POPCOUNT = np.array([bin(i).count("1") for i in range(256)], dtype=np.uint8)
 
 
-def _words(desc: np.ndarray) -> np.ndarray | None:
+def words(desc: np.ndarray) -> np.ndarray | None:
     """Descriptors ``(N, B)`` uint8 viewed as ``(N, B / 8)`` uint64 words, or None when B is not a multiple of 8
     (popcounts of 64-bit words are several times faster than a byte lookup table)."""
     if desc.shape[-1] % 8:
@@ -22,7 +22,7 @@ def _words(desc: np.ndarray) -> np.ndarray | None:
 
 def hamming(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Row-wise Hamming distances ``(N,)`` between uint8 descriptor arrays ``(N, 32)`` and ``(N, 32)``."""
-    words_a, words_b = _words(a), _words(b)
+    words_a, words_b = words(a), words(b)
     if words_a is None or words_b is None or len(a) == 0:
         return _POPCOUNT[np.bitwise_xor(a, b)].sum(axis=1, dtype=np.int32)
     return np.bitwise_count(np.bitwise_xor(words_a, words_b)).sum(axis=1, dtype=np.int32)
@@ -31,7 +31,7 @@ def hamming(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def hamming_pairs(a: np.ndarray, b: np.ndarray, ia: np.ndarray, ib: np.ndarray) -> np.ndarray:
     """Hamming distances ``(C,)`` of the pairs ``(a[ia], b[ib])`` of descriptors ``(N, 32)`` and ``(M, 32)``
     (gathered as 64-bit words, which is faster than gathering bytes)."""
-    words_a, words_b = _words(a), _words(b)
+    words_a, words_b = words(a), words(b)
     if words_a is None or words_b is None:
         return hamming(a[ia], b[ib])
     return np.bitwise_count(words_a[ia] ^ words_b[ib]).sum(axis=1, dtype=np.int32)
@@ -41,7 +41,7 @@ def hamming_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """All Hamming distances ``(N, M)`` between descriptors ``(N, 32)`` and ``(M, 32)``."""
     if len(a) == 0 or len(b) == 0:
         return np.zeros((len(a), len(b)), dtype=np.int32)
-    words_a, words_b = _words(a), _words(b)
+    words_a, words_b = words(a), words(b)
     if len(a) * len(b) <= 4096 and words_a is not None and words_b is not None:  # small sets: word popcounts
         return np.bitwise_count(words_a[:, None, :] ^ words_b[None, :, :]).sum(axis=2, dtype=np.int32)
     bits_a = np.unpackbits(a, axis=1).astype(np.float32)

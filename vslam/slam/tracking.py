@@ -156,15 +156,10 @@ class FrameTracker:
             return None
         return TrackResult(est.cam_from_world, point_ids, est.n_inliers)
 
-    def local_keyframes(self, the_map: Map, point_ids: np.ndarray, reference: int) -> list[int]:
-        """Keyframes sharing landmarks with the frame, best first, plus their best neighbours."""
-        counts: dict[int, int] = {}
-        for pid in point_ids[point_ids >= 0]:
-            for kf_id in the_map.observations.get(int(pid), {}):
-                counts[kf_id] = counts.get(kf_id, 0) + 1
-        if not counts and reference in the_map.keyframes:
-            counts[reference] = 1
-        ranked = sorted(counts, key=lambda k: -counts[k])[: self.config.local_keyframes]
+    def local_keyframes(self, the_map: Map, counts: dict[int, int]) -> list[int]:
+        """The local map's keyframes: those sharing landmarks with the frame (``counts``: keyframe id -> shared
+        landmarks), best first, then for each of them its best covisible keyframe not chosen yet."""
+        ranked = sorted(counts, key=lambda k: (-counts[k], -k))[: self.config.local_keyframes]
         chosen = list(ranked)
         seen = set(chosen)
         for kf_id in ranked:

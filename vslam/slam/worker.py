@@ -1,18 +1,49 @@
-"""Start-up of the bundle-adjustment worker process (kept free of heavy imports: it runs before gtsam loads)."""
+"""The back-end worker loop (kept free of heavy imports: in a spawned process it runs before gtsam loads)."""
 
 from __future__ import annotations
 
 import os
 import signal
+from typing import Any
 
 
-def init_worker() -> None:
-    """Prepare a freshly spawned worker.
+def serve(jobs: Any, results: Any, in_process: bool) -> None:
+    """Run the jobs of queue ``jobs`` until ``None`` arrives, putting each result on ``results``; an exception is
+    put there instead and ends the loop (the owner raises it)."""
+    if in_process:
+        _prepare_process()
+    from vslam.slam.backend import run_job
+    from vslam.slam.keyframe_mapping import KeyframeView, MappingJob
 
-    Ctrl-C belongs to the main process, which finishes the run and writes the outputs; the worker ignores it.
-    The worker is pinned to one CPU (the last one the process may use) so that gtsam's thread pool, which sizes
-    itself from the CPU affinity when it first loads, leaves the other cores to tracking.
-    """
+    features: dict[int, Any] = {}
+
+    def restore(view: KeyframeView) -> KeyframeView:
+        if view.features is None:
+            return KeyframeView(view.id, view.cam_from_world, view.point_ids, features[view.id])
+        features[view.id] = view.features
+        return view
+
+    while True:
+        envelope = jobs.get()
+        if envelope is None:
+            return
+        try:
+            for kf_id in envelope.forget:
+                features.pop(kf_id, None)
+            job = envelope.job
+            if in_process and isinstance(job, MappingJob):
+                job = job.with_views(restore(job.kf), tuple(restore(v) for v in job.views))
+            results.put(run_job(job))
+        except BaseException as exc:  # noqa: BLE001 - reported to the owner, which raises it
+            results.put(exc)
+            return
+
+
+def _prepare_process() -> None:
+    """A freshly spawned worker: Ctrl-C belongs to the main process (which finishes the run and writes the
+    outputs); one thread for the maths libraries; pinned to the last CPU it may use, so that gtsam's thread pool
+    (sized from the affinity when it loads) leaves the other cores to tracking. Then gtsam is loaded, before the
+    first job."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ[name] = "1"
@@ -20,3 +51,4 @@ def init_worker() -> None:
         cpus = sorted(os.sched_getaffinity(0))
         if len(cpus) > 1:
             os.sched_setaffinity(0, {cpus[-1]})
+    import gtsam  # noqa: F401

@@ -1,0 +1,142 @@
+"""The back end: frozen jobs run in line, in a thread or in a worker process, results handed back in order.
+
+A job is a frozen message (:class:`~vslam.slam.keyframe_mapping.MappingJob`,
+:class:`~vslam.slam.bundle.BundleProblem`); :func:`run_job` is a pure function of it. Every backend returns the
+results in submission order, so the map's owner applies them in the order it asked for them. ``inline`` runs each
+job when it is submitted (deterministic, what ``--sync`` uses); ``thread`` and ``process`` run them one at a time
+beside tracking. Measured on the two-core machine in ``docs/backend.md``: gtsam and the Python parts of mapping
+hold the GIL, so a thread slows tracking; the process is the default.
+
+The process worker keeps the features of the keyframes it has seen (they never change), so a job carries the
+features of a keyframe only the first time; :meth:`Backend.forget` drops them when the keyframe is removed.
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing
+import queue
+import threading
+from collections import deque
+from dataclasses import dataclass
+from typing import Any
+
+from vslam.slam.bundle import BundleProblem, BundleResult, solve
+from vslam.slam.keyframe_mapping import KeyframeView, MappingJob, MappingResult, map_keyframe
+from vslam.slam.worker import serve
+
+log = logging.getLogger(__name__)
+
+Job = MappingJob | BundleProblem
+Result = MappingResult | BundleResult
+BACKENDS: tuple[str, ...] = ("inline", "thread", "process")
+
+
+def run_job(job: Job) -> Result:
+    """Run one job."""
+    if isinstance(job, MappingJob):
+        return map_keyframe(job)
+    return solve(job)
+
+
+@dataclass(frozen=True)
+class _Envelope:
+    seq: int
+    job: Job
+    forget: tuple[int, ...]
+
+
+class Backend:
+    """Runs jobs one at a time in submission order; see the module docstring for the kinds."""
+
+    def __init__(self, kind: str = "inline") -> None:
+        if kind not in BACKENDS:
+            raise ValueError(f"backend '{kind}' is not one of {', '.join(BACKENDS)}")
+        self.kind = kind
+        self._pending: deque[Job] = deque()
+        self._done: deque[Result] = deque()
+        self._seq = 0
+        self._forget: list[int] = []
+        self._sent: set[int] = set()
+        self._jobs: Any = None
+        self._results: Any = None
+        self._worker: Any = None
+        if kind == "thread":
+            self._jobs, self._results = queue.Queue(), queue.Queue()
+            self._worker = threading.Thread(target=serve, args=(self._jobs, self._results, False), daemon=True,
+                                            name="vslam-backend")
+            self._worker.start()
+        elif kind == "process":
+            ctx = multiprocessing.get_context("spawn")
+            self._jobs, self._results = ctx.Queue(), ctx.Queue()
+            self._worker = ctx.Process(target=serve, args=(self._jobs, self._results, True), daemon=True,
+                                       name="vslam-backend")
+            self._worker.start()
+
+    # ------------------------------------------------------------------- API
+    @property
+    def pending(self) -> tuple[Job, ...]:
+        """Jobs submitted whose results have not been collected yet, oldest first."""
+        return tuple(self._pending)
+
+    def submit(self, job: Job) -> None:
+        """Queue a job (``inline``: run it now)."""
+        self._pending.append(job)
+        if self.kind == "inline":
+            self._done.append(run_job(job))
+            return
+        send = job
+        if self.kind == "process" and isinstance(job, MappingJob):
+            send = job.with_views(self._strip(job.kf), tuple(self._strip(v) for v in job.views))
+        self._jobs.put(_Envelope(self._seq, send, tuple(self._forget)))
+        self._seq += 1
+        self._forget.clear()
+
+    def poll(self, wait: bool = False) -> list[tuple[Job, Result]]:
+        """Finished ``(job, result)`` pairs in submission order; with ``wait``, the next one at least (when any
+        job is pending)."""
+        if self.kind != "inline":
+            block = wait and bool(self._pending) and not self._done
+            while True:
+                try:
+                    item = self._results.get(block=block, timeout=None if block else 0)
+                except queue.Empty:
+                    break
+                if isinstance(item, BaseException):
+                    raise RuntimeError("the back-end worker failed") from item
+                self._done.append(item)
+                block = False
+        out = []
+        while self._done:
+            out.append((self._pending.popleft(), self._done.popleft()))
+        return out
+
+    def drain(self) -> list[tuple[Job, Result]]:
+        """Wait for every pending job."""
+        out = []
+        while self._pending:
+            out += self.poll(wait=True)
+        return out
+
+    def forget(self, kf_id: int) -> None:
+        """The keyframe was removed: the worker may drop its features."""
+        if kf_id in self._sent:
+            self._sent.discard(kf_id)
+            self._forget.append(kf_id)
+
+    def close(self) -> None:
+        """Stop the worker (pending jobs are abandoned)."""
+        if self._worker is None:
+            return
+        self._jobs.put(None)
+        self._worker.join(timeout=5.0)
+        if self.kind == "process" and self._worker.is_alive():
+            self._worker.terminate()
+        self._worker = None
+
+    # --------------------------------------------------------------- helpers
+    def _strip(self, view: KeyframeView) -> KeyframeView:
+        if view.id in self._sent:
+            return KeyframeView(view.id, view.cam_from_world, view.point_ids, None)
+        self._sent.add(view.id)
+        return view

@@ -1,0 +1,335 @@
+"""Triangulation and fusion around a new keyframe, as a pure function of a frozen :class:`MappingJob`.
+
+The map's owner packs the keyframe, its neighbours and their landmarks into a job; :func:`map_keyframe` (in line,
+in a thread or in a worker process) works on a private copy and returns a :class:`MappingResult`: the new
+landmarks with their two observations, and the fusion decisions as a list of operations, which the owner applies
+with checks against the map as it is by then (:meth:`vslam.slam.local_mapper.LocalMapper.apply_mapping`).
+
+Landmark ids in a result: ids >= 0 are existing landmarks; ``-1 - i`` is the ``i``-th new landmark.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from vslam.camera import Camera
+from vslam.slam.config import SlamConfig
+from vslam.slam.features import Features, scale_sigma2
+from vslam.slam.geometry import CHI2_2DOF, camera_center, parallax_cos, project, triangulate
+from vslam.slam.matching import PixelGrid, hamming_pairs, match_by_radius, mutual_best_pairs
+from vslam.transforms import skew
+
+CHI2_1DOF = 3.841
+"""95 % quantile of the chi-square distribution with 1 degree of freedom (epipolar distance test)."""
+
+OBSERVE, MERGE = 0, 1
+"""Kinds of fusion operation: landmark ``a`` observed by keyframe ``b`` at keypoint ``c``; landmark ``a`` merged
+into landmark ``b``."""
+
+
+@dataclass(frozen=True, eq=False)
+class KeyframeView:
+    """A keyframe as a job sees it."""
+
+    id: int
+    """Keyframe id."""
+    cam_from_world: np.ndarray
+    """``(4, 4)`` pose."""
+    point_ids: np.ndarray
+    """``(N,)`` landmark id per keypoint (-1: none), a copy."""
+    features: Features | None
+    """Its features; ``None`` in transit when the worker already holds them (see :mod:`vslam.slam.backend`)."""
+
+
+@dataclass(frozen=True, eq=False)
+class LandmarkTable:
+    """Attributes of the landmarks a job needs, ``ids`` increasing."""
+
+    ids: np.ndarray
+    """``(P,)`` landmark ids."""
+    positions: np.ndarray
+    """``(P, 3)`` world positions."""
+    descriptors: np.ndarray
+    """``(P, 32)`` representative descriptors."""
+    normals: np.ndarray
+    """``(P, 3)`` mean viewing directions."""
+    min_distance: np.ndarray
+    """``(P,)`` scale-invariance range, lower end."""
+    max_distance: np.ndarray
+    """``(P,)`` upper end."""
+    n_obs: np.ndarray
+    """``(P,)`` number of observations."""
+
+
+@dataclass(frozen=True, eq=False)
+class MappingJob:
+    """Triangulate and fuse around keyframe ``kf``."""
+
+    kf: KeyframeView
+    """The new keyframe."""
+    views: tuple[KeyframeView, ...]
+    """Every other keyframe the job reads."""
+    partners: tuple[int, ...]
+    """Ids of the views to triangulate with, best first."""
+    targets: tuple[int, ...]
+    """Ids of the views to fuse with."""
+    landmarks: LandmarkTable
+    """The landmarks seen by ``kf`` and the views."""
+    camera: Camera
+    """The camera (ideal pinhole pixels with its K)."""
+    config: SlamConfig
+    """The run's settings."""
+    map_version: int
+    """The map's version when the job was made."""
+
+    def with_views(self, kf: KeyframeView, views: tuple[KeyframeView, ...]) -> MappingJob:
+        """The same job with other views (features stripped or restored in transit)."""
+        return MappingJob(kf, views, self.partners, self.targets, self.landmarks, self.camera, self.config,
+                          self.map_version)
+
+
+@dataclass(frozen=True, eq=False)
+class MappingResult:
+    """New landmarks and fusion operations of one :class:`MappingJob`."""
+
+    kf_id: int
+    """The keyframe of the job."""
+    map_version: int
+    """The job's map version."""
+    positions: np.ndarray
+    """``(Q, 3)`` new landmark positions."""
+    descriptors: np.ndarray
+    """``(Q, 32)`` their descriptors (the new keyframe's)."""
+    kf_keypoints: np.ndarray
+    """``(Q,)`` keypoint of each new landmark in the new keyframe."""
+    partner_ids: np.ndarray
+    """``(Q,)`` keyframe it was triangulated with."""
+    partner_keypoints: np.ndarray
+    """``(Q,)`` its keypoint there."""
+    ops: np.ndarray
+    """``(F, 4)`` fusion operations ``(kind, a, b, c)`` in order (see :data:`OBSERVE`, :data:`MERGE`)."""
+
+
+class _Work:
+    """The job's private, mutable copy: views' point ids and the landmark table, growing with new landmarks."""
+
+    def __init__(self, job: MappingJob) -> None:
+        self.job = job
+        self.cfg = job.config
+        self.K = job.camera.K
+        self.views = {v.id: v for v in (job.kf, *job.views)}
+        self.point_ids = {v.id: v.point_ids.copy() for v in self.views.values()}
+        lm = job.landmarks
+        self.real_ids = lm.ids
+        self.positions = lm.positions.copy()
+        self.descriptors = lm.descriptors.copy()
+        self.normals = lm.normals.copy()
+        self.min_distance = lm.min_distance.copy()
+        self.max_distance = lm.max_distance.copy()
+        self.n_obs = lm.n_obs.copy()
+        self.alive = np.ones(len(lm.ids), dtype=bool)
+        self.merged: dict[int, int] = {}
+        self.n_new = 0
+        self.ops: list[tuple[int, int, int, int]] = []
+
+    def features(self, kf_id: int) -> Features:
+        f = self.views[kf_id].features
+        assert f is not None, f"features of keyframe {kf_id} missing from the job"
+        return f
+
+    def rows(self, ids: np.ndarray) -> np.ndarray:
+        """Table rows ``(N,)`` of landmark ids (existing ids must be in the table)."""
+        ids = np.asarray(ids, dtype=np.int64)
+        rows = np.searchsorted(self.real_ids, ids)
+        new = ids < 0
+        rows[new] = len(self.real_ids) + (-1 - ids[new])
+        return rows
+
+    def ids_of_rows(self, rows: np.ndarray) -> np.ndarray:
+        n = len(self.real_ids)
+        return np.where(rows < n, self.real_ids[np.minimum(rows, n - 1)] if n else -1, -1 - (rows - n))
+
+    def append(self, positions: np.ndarray, descriptors: np.ndarray, normals: np.ndarray, min_d: np.ndarray,
+               max_d: np.ndarray) -> np.ndarray:
+        """Add new landmarks; returns their (negative) ids."""
+        q = len(positions)
+        ids = -1 - np.arange(self.n_new, self.n_new + q, dtype=np.int64)
+        self.n_new += q
+        self.positions = np.concatenate([self.positions, positions])
+        self.descriptors = np.concatenate([self.descriptors, descriptors])
+        self.normals = np.concatenate([self.normals, normals])
+        self.min_distance = np.concatenate([self.min_distance, min_d])
+        self.max_distance = np.concatenate([self.max_distance, max_d])
+        self.n_obs = np.concatenate([self.n_obs, np.full(q, 2, dtype=np.int64)])
+        self.alive = np.concatenate([self.alive, np.ones(q, dtype=bool)])
+        return ids
+
+
+def map_keyframe(job: MappingJob) -> MappingResult:
+    """Triangulate new landmarks between the job's keyframe and its partners, then fuse duplicates."""
+    work = _Work(job)
+    new = _triangulate(work)
+    _fuse(work)
+    ops = np.array(work.ops, dtype=np.int64).reshape(-1, 4)
+    return MappingResult(job.kf.id, job.map_version, *new, ops)
+
+
+# ------------------------------------------------------------------------------------------ triangulation
+
+
+def _triangulate(work: _Work) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    cfg = work.cfg
+    K = work.K  # noqa: N806
+    kinv = np.linalg.inv(K)
+    kf = work.job.kf
+    f1 = work.features(kf.id)
+    own = work.point_ids[kf.id]
+    sig1 = scale_sigma2(cfg, f1.octaves)
+    c1 = camera_center(kf.cam_from_world)
+    out_pos, out_desc, out_kp1, out_nid, out_kp2 = [], [], [], [], []
+    for nid in work.job.partners:
+        other = work.views[nid]
+        theirs = work.point_ids[nid]
+        c2 = camera_center(other.cam_from_world)
+        free1 = np.flatnonzero(own < 0)
+        free2 = np.flatnonzero(theirs < 0)
+        if len(free1) == 0 or len(free2) < 2:
+            continue
+        ids = theirs[theirs >= 0]
+        if len(ids):
+            depths = project(K, other.cam_from_world, work.positions[work.rows(ids)])[1]
+            if np.linalg.norm(c2 - c1) / max(float(np.median(depths)), 1e-9) < 0.01:
+                continue
+        f2 = work.features(nid)
+        # fundamental matrix mapping kf pixels to epipolar lines in the other keyframe
+        rel = other.cam_from_world @ np.linalg.inv(kf.cam_from_world)
+        fmat = kinv.T @ (skew(rel[:3, 3]) @ rel[:3, :3]) @ kinv
+        x1 = np.c_[f1.undistorted[free1], np.ones(len(free1))]
+        x2 = np.c_[f2.undistorted[free2], np.ones(len(free2))]
+        lines = x1 @ fmat.T  # (n1, 3) lines in image 2, scaled so that line . x2 is a distance in pixels
+        lines /= np.maximum(np.hypot(lines[:, 0], lines[:, 1]), 1e-12)[:, None]
+        band = np.sqrt(CHI2_1DOF * scale_sigma2(cfg, f2.octaves[free2]))
+        # candidate pairs near the epipolar line (float32: a distance of a few pixels needs no more)
+        dist_px = lines.astype(np.float32) @ x2.T.astype(np.float32)
+        near = np.less(np.abs(dist_px, out=dist_px), band.astype(np.float32)[None, :]).ravel()
+        qa, qb = np.divmod(np.flatnonzero(near), len(free2))  # (np.nonzero of the 2-D mask is slower)
+        dist = hamming_pairs(f1.descriptors[free1], f2.descriptors[free2], qa, qb)
+        a, b = mutual_best_pairs(qa, qb, dist, cfg.match_threshold_low, 0.6)
+        i1, i2 = free1[a], free2[b]
+        if len(i1) == 0:
+            continue
+        pts = triangulate(K, kf.cam_from_world, other.cam_from_world, f1.undistorted[i1], f2.undistorted[i2])
+        good = np.isfinite(pts).all(1)
+        pts = np.where(good[:, None], pts, 0.0)
+        p1, z1 = project(K, kf.cam_from_world, pts)
+        p2, z2 = project(K, other.cam_from_world, pts)
+        e1 = ((p1 - f1.undistorted[i1]) ** 2).sum(1) / sig1[i1]
+        e2 = ((p2 - f2.undistorted[i2]) ** 2).sum(1) / scale_sigma2(cfg, f2.octaves[i2])
+        cos_par = parallax_cos(c1, c2, pts)
+        dist1 = np.linalg.norm(pts - c1, axis=1)
+        dist2 = np.linalg.norm(pts - c2, axis=1)
+        ratio_dist = dist2 / np.maximum(dist1, 1e-12)
+        ratio_oct = cfg.scale_factor ** (f1.octaves[i1] - f2.octaves[i2]).astype(float)
+        good &= (z1 > 0) & (z2 > 0) & (e1 < CHI2_2DOF) & (e2 < CHI2_2DOF) & (cos_par < 0.9998)
+        good &= (ratio_dist * 1.5 > ratio_oct) & (ratio_dist < ratio_oct * 1.5)
+        if not good.any():
+            continue
+        i1, i2, pts = i1[good], i2[good], pts[good]
+        d1, d2 = dist1[good], dist2[good]
+        normal = (pts - c1) / np.maximum(d1, 1e-12)[:, None] + (pts - c2) / np.maximum(d2, 1e-12)[:, None]
+        normal /= np.maximum(np.linalg.norm(normal, axis=1), 1e-12)[:, None]
+        max_d = d1 * cfg.scale_factor ** f1.octaves[i1].astype(float)
+        ids = work.append(pts, f1.descriptors[i1], normal, max_d / cfg.scale_factor ** (cfg.n_levels - 1), max_d)
+        own[i1] = ids
+        theirs[i2] = ids
+        out_pos.append(pts)
+        out_desc.append(f1.descriptors[i1])
+        out_kp1.append(i1)
+        out_nid.append(np.full(len(i1), nid, dtype=np.int64))
+        out_kp2.append(i2)
+    if not out_pos:
+        e = np.zeros(0, np.int64)
+        return np.zeros((0, 3)), np.zeros((0, 32), np.uint8), e, e, e
+    return (np.concatenate(out_pos), np.concatenate(out_desc), np.concatenate(out_kp1), np.concatenate(out_nid),
+            np.concatenate(out_kp2))
+
+
+# ------------------------------------------------------------------------------------------------- fusion
+
+
+def _fuse(work: _Work) -> None:
+    kf_id = work.job.kf.id
+    for t in work.job.targets:
+        own = work.point_ids[kf_id]
+        _fuse_into(work, t, own[own >= 0])
+    cand = [work.point_ids[t] for t in work.job.targets]
+    if cand:
+        ids = np.concatenate(cand)
+        _fuse_into(work, kf_id, np.unique(ids[ids >= 0]))
+
+
+def _fuse_into(work: _Work, view_id: int, ids: np.ndarray) -> None:
+    """Project landmarks ``ids`` into a view; merge with the landmark a matched keypoint has, else observe."""
+    cfg = work.cfg
+    rows = work.rows(ids)
+    rows = rows[work.alive[rows]]
+    pids = work.point_ids[view_id]
+    taken_rows = work.rows(pids[pids >= 0])
+    rows = np.setdiff1d(rows, taken_rows)
+    if len(rows) == 0:
+        return
+    view = work.views[view_id]
+    feats = work.features(view_id)
+    center = camera_center(view.cam_from_world)
+    pos = work.positions[rows]
+    uv, z = project(work.K, view.cam_from_world, pos)
+    dist = np.linalg.norm(pos - center, axis=1)
+    ray_cos = ((pos - center) * work.normals[rows]).sum(1) / np.maximum(dist, 1e-12)
+    ok = (z > 0) & work.job.camera.in_image(np.nan_to_num(uv, nan=-1.0))
+    ok &= (dist >= 0.8 * work.min_distance[rows]) & (dist <= 1.2 * work.max_distance[rows])
+    ok &= ray_cos > 0.5
+    rows, uv, dist = rows[ok], uv[ok], dist[ok]
+    if len(rows) == 0:
+        return
+    ratio = work.max_distance[rows] / np.maximum(dist, 1e-9)
+    level = np.clip(np.ceil(np.log(np.maximum(ratio, 1e-9)) / np.log(cfg.scale_factor)), 0, cfg.n_levels - 1)
+    level = level.astype(int)
+    radius = 3.0 * cfg.scale_factor**level
+    grid = PixelGrid(feats.undistorted, float(radius.max()))
+    qi, pi, _ = match_by_radius(uv, work.descriptors[rows], radius, grid, feats.descriptors,
+                                cfg.match_threshold_low, None, query_level=level, point_level=feats.octaves,
+                                level_window=1)
+    err = ((uv[qi] - feats.undistorted[pi]) ** 2).sum(1) / scale_sigma2(cfg, feats.octaves[pi])
+    keep = err < CHI2_2DOF
+    ids_of = work.ids_of_rows(rows)
+    for q, p in zip(qi[keep].tolist(), pi[keep].tolist(), strict=True):
+        row = int(rows[q])
+        if not work.alive[row]:
+            continue
+        pid = int(ids_of[q])
+        if np.any(pids == pid):
+            continue
+        existing = int(pids[p])
+        if existing >= 0 and work.alive[work.rows(np.array([existing]))[0]]:
+            if work.n_obs[work.rows(np.array([existing]))[0]] >= work.n_obs[row]:
+                _merge(work, pid, existing)
+            else:
+                _merge(work, existing, pid)
+        else:
+            pids[p] = pid
+            work.n_obs[row] += 1
+            work.ops.append((OBSERVE, pid, view_id, p))
+
+
+def _merge(work: _Work, old: int, new: int) -> None:
+    """Merge landmark ``old`` into ``new`` in the job's copy, and record it."""
+    r_old, r_new = work.rows(np.array([old, new]))
+    work.alive[r_old] = False
+    work.n_obs[r_new] += work.n_obs[r_old]
+    for pids in work.point_ids.values():
+        at = np.flatnonzero(pids == old)
+        if len(at):
+            pids[at] = -1 if np.any(pids == new) else new
+    work.ops.append((MERGE, old, new, 0))

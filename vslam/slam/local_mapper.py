@@ -1,0 +1,307 @@
+"""Local mapping around each new keyframe, fed by the tracker and run beside it.
+
+For each keyframe the :class:`LocalMapper` (on the map owner's thread) packs a
+:class:`~vslam.slam.keyframe_mapping.MappingJob` for the back end; when its result comes back it applies the new
+landmarks and fusions, culls recent landmarks that tracking rarely finds, and submits a local bundle adjustment;
+when that comes back it applies it and culls keyframes. Only the packing and the applying run on the owner's
+thread; triangulation, fusion and bundle adjustment run in the back end (in line with ``--sync``).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+
+import numpy as np
+
+from vslam.camera import Camera
+from vslam.slam.backend import Backend
+from vslam.slam.bundle import BundleProblem, BundleResult
+from vslam.slam.config import SlamConfig
+from vslam.slam.features import scale_sigma2
+from vslam.slam.keyframe_mapping import MERGE, OBSERVE, KeyframeView, LandmarkTable, MappingJob, MappingResult
+from vslam.slam.map import KeyFrame, Map
+
+log = logging.getLogger(__name__)
+
+
+class LocalMapper:
+    """Schedules and applies the mapping and local bundle-adjustment jobs of new keyframes."""
+
+    def __init__(self, camera: Camera, config: SlamConfig, the_map: Map, backend: Backend,
+                 remove_keyframe: Callable[[int], None]) -> None:
+        """``remove_keyframe(kf_id)`` removes a culled keyframe (the owner re-anchors what refers to it)."""
+        self.camera = camera
+        self.config = config
+        self.map = the_map
+        self.backend = backend
+        self._remove_keyframe = remove_keyframe
+        self._recent = np.zeros(0, dtype=np.int64)
+        self.applied_stale = 0
+        """Bundle results dropped because a similarity correction came after their problem."""
+
+    # ------------------------------------------------------------------ state
+    @property
+    def mapping_pending(self) -> int:
+        """Keyframes whose mapping job has not come back yet."""
+        return sum(isinstance(j, MappingJob) for j in self.backend.pending)
+
+    @property
+    def idle(self) -> bool:
+        """Nothing queued or running in the back end."""
+        return not self.backend.pending
+
+    # ------------------------------------------------------------ keyframes
+    def add_keyframe(self, kf: KeyFrame) -> None:
+        """Queue the mapping of a keyframe just inserted into the map."""
+        self.backend.submit(self._mapping_job(kf))
+
+    def step(self, protected: set[int], wait: bool = False) -> int:
+        """Apply finished jobs, and the jobs they lead to when those finish at once (``inline``); with
+        ``wait``, everything queued. ``protected`` keyframes are not culled. Returns the jobs applied."""
+        applied = 0
+        while True:
+            done = self.backend.drain() if wait else self.backend.poll()
+            if not done:
+                return applied
+            for job, result in done:
+                if isinstance(job, MappingJob):
+                    assert isinstance(result, MappingResult)
+                    self._after_mapping(result)
+                else:
+                    assert isinstance(result, BundleResult)
+                    self._after_bundle(job, result, protected)
+            applied += len(done)
+            if not wait and self.backend.kind != "inline":
+                return applied
+
+    # ----------------------------------------------------------------- jobs
+    def _mapping_job(self, kf: KeyFrame) -> MappingJob:
+        m = self.map
+        cfg = self.config
+        partners = m.neighbours(kf.id, cfg.covisible_keyframes)
+        second: list[int] = []
+        for n in partners:
+            second += m.neighbours(n, 5)
+        targets = list(dict.fromkeys(partners + [k for k in second if k != kf.id]))
+        view_ids = list(dict.fromkeys(partners + targets))
+        views = tuple(_view(m.keyframes[k]) for k in view_ids)
+        table = self._table(m.landmarks_of([kf.id, *view_ids]))
+        return MappingJob(_view(kf), views, tuple(partners), tuple(targets), table, self.camera, cfg, m.version)
+
+    def _table(self, ids: np.ndarray) -> LandmarkTable:
+        p = self.map.points
+        return LandmarkTable(ids, p.positions[ids], p.descriptors[ids], p.normals[ids], p.min_distance[ids],
+                             p.max_distance[ids], self.map.n_observations(ids))
+
+    def _after_mapping(self, result: MappingResult) -> None:
+        m = self.map
+        kf = m.keyframes.get(result.kf_id)
+        if kf is None:
+            return
+        touched = self._apply_mapping(kf, result)
+        self._cull_recent(kf.id)
+        if self.mapping_pending:
+            return  # a newer keyframe's bundle adjustment will cover this one
+        problem = self.local_problem(kf)
+        if problem is not None:
+            self.backend.submit(problem)
+        if len(touched):
+            log.debug("keyframe %d: %d landmarks touched by mapping", kf.id, len(touched))
+
+    def _apply_mapping(self, kf: KeyFrame, result: MappingResult) -> np.ndarray:
+        """Create the new landmarks whose keypoints are still free, then the fusion operations that still make
+        sense in the map as it is now. Returns the ids of the landmarks touched."""
+        m = self.map
+        q = len(result.positions)
+        new_ids = np.full(q, -1, dtype=np.int64)
+        if q:
+            partners = [m.keyframes.get(int(k)) for k in result.partner_ids]
+            ok = np.array([p is not None and p.point_ids[kp2] < 0 for p, kp2 in
+                           zip(partners, result.partner_keypoints.tolist(), strict=True)], dtype=bool)
+            ok &= kf.point_ids[result.kf_keypoints] < 0
+            sel = np.flatnonzero(ok)
+            ids = m.add_landmarks(result.positions[sel], result.descriptors[sel], kf.id,
+                                  kf.colors[result.kf_keypoints[sel]])
+            new_ids[sel] = ids
+            for pid, kp1, nid, kp2 in zip(ids.tolist(), result.kf_keypoints[sel].tolist(),
+                                          result.partner_ids[sel].tolist(), result.partner_keypoints[sel].tolist(),
+                                          strict=True):
+                m.add_observation(pid, kf.id, kp1)
+                m.add_observation(pid, nid, kp2)
+            self._recent = np.concatenate([self._recent, ids])
+        touched: list[int] = new_ids[new_ids >= 0].tolist()
+
+        def resolve(pid: int) -> int:
+            if pid < 0:
+                pid = int(new_ids[-1 - pid])
+                if pid < 0:
+                    return -1
+            return int(m.resolve(np.array([pid]))[0])
+
+        for kind, a, b, c in result.ops.tolist():
+            if kind == OBSERVE:
+                pid = resolve(a)
+                view = m.keyframes.get(b)
+                if pid < 0 or view is None or b in m.observations[pid] or view.point_ids[c] >= 0:
+                    continue
+                m.add_observation(pid, b, c)
+                touched.append(pid)
+            elif kind == MERGE:
+                old, new = resolve(a), resolve(b)
+                if old >= 0 and new >= 0 and old != new:
+                    m.merge_landmarks(old, new)
+                    touched.append(new)
+        ids = np.unique(np.array(touched, dtype=np.int64))
+        m.update_landmarks(ids)
+        return ids
+
+    def _cull_recent(self, current_kf: int) -> None:
+        """Remove recently created landmarks that tracking rarely finds or that too few keyframes see."""
+        m = self.map
+        ids = self._recent[m.alive[self._recent]]
+        p = m.points
+        age = current_kf - p.first_kf[ids]
+        ratio = p.found[ids] / np.maximum(p.visible[ids], 1)
+        n_obs = m.n_observations(ids)
+        bad = (ratio < 0.25) | ((age >= 2) & (n_obs <= 2))
+        for pid in ids[bad].tolist():
+            m.remove_landmark(pid)
+        self._recent = ids[~bad & (age < 3)]
+
+    # ------------------------------------------------------------------- BA
+    def local_problem(self, kf: KeyFrame, max_fixed: int = 20) -> BundleProblem | None:
+        """The local BA problem: ``kf`` and its covisible keyframes free, their other observers fixed."""
+        m = self.map
+        local = [kf.id] + kf.best_covisible(self.config.ba_keyframes)
+        point_ids = m.landmarks_of(local)
+        if len(point_ids) == 0:
+            return None
+        rows, kfs, kps = m.observation_arrays(point_ids)
+        local_arr = np.array(local, dtype=np.int64)
+        outside = ~np.isin(kfs, local_arr)
+        counts = np.bincount(kfs[outside]) if outside.any() else np.zeros(0, np.int64)
+        order = np.argsort(-counts, kind="stable")
+        fixed = [int(k) for k in order[counts[order] > 0][:max_fixed]]
+        if len(fixed) < 2:
+            # gauge of a monocular map: position, orientation and scale; two fixed keyframes hold all three
+            # (with one, the solver is free to shrink a low-parallax map towards it)
+            oldest = sorted(local)[: 2 - len(fixed)]
+            fixed += oldest
+            local = [k for k in local if k not in oldest]
+        if not local:
+            return None
+        return self.build_problem(local, fixed, point_ids, self.config.ba_iterations, (rows, kfs, kps))
+
+    def build_problem(self, free: list[int], fixed: list[int], point_ids: np.ndarray, iterations: int,
+                      observations: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+                      remove_outliers: bool = True) -> BundleProblem:
+        """A :class:`BundleProblem` over the given keyframes and landmarks (their observations in those
+        keyframes); ``observations`` are :meth:`Map.observation_arrays` of ``point_ids`` when known."""
+        m = self.map
+        rows, kfs, kps = observations if observations is not None else m.observation_arrays(point_ids)
+        kf_ids = np.array(free + fixed, dtype=np.int64)
+        index_of = np.full(int(max(kf_ids.max(), kfs.max(initial=0))) + 1, -1, dtype=np.int64)
+        index_of[kf_ids] = np.arange(len(kf_ids))
+        obs_kf = index_of[kfs]
+        keep = obs_kf >= 0
+        obs_kf, obs_pt, obs_kp = obs_kf[keep], rows[keep], kps[keep]
+        uv = np.zeros((len(obs_kf), 2))
+        octaves = np.zeros(len(obs_kf), dtype=np.int64)
+        for i, k in enumerate(kf_ids.tolist()):
+            sel = np.flatnonzero(obs_kf == i)
+            f = m.keyframes[k].features
+            uv[sel] = f.undistorted[obs_kp[sel]]
+            octaves[sel] = f.octaves[obs_kp[sel]]
+        fixed_mask = np.zeros(len(kf_ids), dtype=bool)
+        fixed_mask[len(free):] = True
+        K = self.camera.K  # noqa: N806
+        return BundleProblem(
+            intrinsics=(K[0, 0], K[1, 1], K[0, 2], K[1, 2]),
+            kf_ids=kf_ids,
+            cam_from_world=np.stack([m.keyframes[k].cam_from_world for k in kf_ids.tolist()]),
+            fixed=fixed_mask,
+            point_ids=np.asarray(point_ids, dtype=np.int64),
+            points=m.positions[point_ids].copy(),
+            obs_kf=obs_kf,
+            obs_point=obs_pt,
+            obs_uv=uv,
+            obs_sigma=np.sqrt(scale_sigma2(self.config, octaves)),
+            iterations=iterations,
+            remove_outliers=remove_outliers,
+            epoch=m.epoch,
+        )
+
+    def _after_bundle(self, problem: BundleProblem, result: BundleResult, protected: set[int]) -> None:
+        if problem.epoch != self.map.epoch:
+            self.applied_stale += 1
+            log.info("bundle result dropped: the map was corrected since its problem was made")
+            return
+        self.map.apply_bundle(problem, result)
+        self._cull_keyframes(problem, protected)
+
+    # ------------------------------------------------------ keyframe culling
+    def _cull_keyframes(self, problem: BundleProblem, protected: set[int]) -> None:
+        """After a bundle adjustment: remove the free keyframes it left with too few observations, and the
+        redundant neighbours of the newest keyframe. The first keyframe and the newest are never removed."""
+        m = self.map
+        if len(m.keyframes) <= 2:
+            return
+        newest = max(m.keyframes)
+        protected = protected | {min(m.keyframes), newest}
+        doomed = []
+        for i, kf_id in enumerate(problem.kf_ids.tolist()):
+            kf = m.keyframes.get(kf_id)
+            if kf is None or problem.fixed[i] or kf_id in protected:
+                continue
+            if int((kf.point_ids >= 0).sum()) < self.config.keyframe_min_observations:
+                doomed.append(kf_id)
+        if newest == int(problem.kf_ids[0]):
+            # young keyframes still gather the observations of their new landmarks: never culled as redundant
+            young = set(sorted(m.keyframes)[-self.config.keyframe_cull_age:])
+            doomed += [k for k in self.redundant_keyframes(m.keyframes[newest], protected | young)
+                       if k not in doomed]
+        for kf_id in doomed:
+            self._remove_keyframe(kf_id)
+            self.backend.forget(kf_id)
+        if doomed:
+            log.debug("culled keyframes %s", doomed)
+
+    def redundant_keyframes(self, kf: KeyFrame, protected: set[int]) -> list[int]:
+        """Covisible keyframes of ``kf`` whose landmarks are nearly all seen well by other keyframes.
+
+        A landmark counts as redundant for a keyframe when at least three other keyframes observe it at the
+        same or a finer pyramid level (one level of slack); a keyframe with more than
+        ``config.keyframe_redundancy`` of its landmarks redundant adds little and is culled, unless one of its
+        landmarks has only two observations (culling never destroys a landmark). Keyframes in ``protected``
+        are kept.
+        """
+        m = self.map
+        out = []
+        for k in kf.best_covisible(self.config.covisible_keyframes):
+            if k in protected:
+                continue
+            cand = m.keyframes[k]
+            kps = np.flatnonzero(cand.point_ids >= 0)
+            if len(kps) == 0:
+                continue
+            pids = cand.point_ids[kps]
+            rows, kfs, okps = m.observation_arrays(pids)
+            n_obs = np.bincount(rows, minlength=len(pids))
+            if (n_obs <= 2).any():
+                continue  # removing the keyframe would destroy a landmark
+            octaves = np.empty(len(kfs), dtype=np.int64)
+            for other in np.unique(kfs).tolist():
+                sel = np.flatnonzero(kfs == other)
+                octaves[sel] = m.keyframes[other].features.octaves[okps[sel]]
+            level = cand.features.octaves[kps][rows]
+            good = (kfs != k) & (octaves <= level + 1)
+            seen = np.bincount(rows[good], minlength=len(pids))
+            redundant = int(((seen >= 3) & (n_obs > 3)).sum())
+            if redundant > self.config.keyframe_redundancy * len(kps):
+                out.append(k)
+        return out
+
+
+def _view(kf: KeyFrame) -> KeyframeView:
+    return KeyframeView(kf.id, kf.cam_from_world.copy(), kf.point_ids.copy(), kf.features)

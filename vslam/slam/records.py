@@ -1,0 +1,127 @@
+"""Per-frame records: each tracked frame's pose relative to a reference keyframe, and its landmark matches.
+
+A frame's pose is stored relative to its reference keyframe, so the trajectory follows every later correction
+of the keyframes; when a keyframe is removed its frames move to a neighbour. At the end each frame's pose is
+re-optimized on its own matches in the final map.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from vslam.camera import Camera
+from vslam.slam.config import SlamConfig
+from vslam.slam.features import Features, scale_sigma2
+from vslam.slam.geometry import optimize_pose
+from vslam.slam.map import Map
+from vslam.transforms import invert_pose
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class FrameRecord:
+    """A tracked frame (its matches are None for a keyframe's own frame until the keyframe is removed)."""
+
+    index: int
+    """Index of the frame in the order it was fed."""
+    timestamp: float
+    """Time of the frame, seconds."""
+    ref_kf: int
+    """Reference keyframe id."""
+    cam_from_ref: np.ndarray
+    """``(4, 4)`` pose relative to the reference keyframe."""
+    point_ids: np.ndarray | None = None
+    """``(M,)`` matched landmark ids."""
+    uv: np.ndarray | None = None
+    """``(M, 2)`` their keypoints, ideal pixels."""
+    sigma2: np.ndarray | None = None
+    """``(M,)`` keypoint variances, pixels^2."""
+
+
+class FrameRecords:
+    """The records of all tracked frames, indexed by reference keyframe."""
+
+    def __init__(self, camera: Camera, config: SlamConfig) -> None:
+        self.camera = camera
+        self.config = config
+        self.records: list[FrameRecord] = []
+        self._by_kf: dict[int, list[int]] = {}
+
+    def add(self, index: int, timestamp: float, ref_kf: int, cam_from_ref: np.ndarray,
+            matches: tuple[Features, np.ndarray] | None = None) -> int:
+        """Append a record (``matches``: the frame's features and landmark id per keypoint); returns its index."""
+        rec = FrameRecord(index, timestamp, ref_kf, cam_from_ref)
+        if matches is not None:
+            self._set_matches(rec, *matches)
+        self._by_kf.setdefault(ref_kf, []).append(len(self.records))
+        self.records.append(rec)
+        return len(self.records) - 1
+
+    def pose(self, the_map: Map, i: int) -> tuple[np.ndarray, int] | None:
+        """``(cam_from_ref, ref_kf)`` of record ``i`` when its keyframe exists."""
+        rec = self.records[i]
+        return (rec.cam_from_ref, rec.ref_kf) if rec.ref_kf in the_map.keyframes else None
+
+    def reanchor(self, the_map: Map, kf_id: int) -> int:
+        """Move the records of keyframe ``kf_id`` (about to be removed) to its best covisible keyframe (else the
+        nearest in id); returns that keyframe's id."""
+        kf = the_map.keyframes[kf_id]
+        others = [k for k in kf.best_covisible(5) if k in the_map.keyframes]
+        if not others:
+            others = [min((k for k in the_map.keyframes if k != kf_id), key=lambda k: abs(k - kf_id))]
+        new_ref = the_map.keyframes[others[0]]
+        ref_from_new = kf.cam_from_world @ invert_pose(new_ref.cam_from_world)
+        moved = self._by_kf.pop(kf_id, [])
+        for i in moved:
+            rec = self.records[i]
+            if rec.point_ids is None:  # the keyframe's own frame: keep its matches for the final refinement
+                self._set_matches(rec, kf.features, kf.point_ids)
+            rec.cam_from_ref = rec.cam_from_ref @ ref_from_new
+            rec.ref_kf = new_ref.id
+        self._by_kf.setdefault(new_ref.id, []).extend(moved)
+        return new_ref.id
+
+    def trajectory(self, the_map: Map) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Every tracked frame: ``(frame indices (T,), timestamps (T,), cam_from_world (T, 4, 4))``."""
+        idx, ts, poses = [], [], []
+        for r in self.records:
+            kf = the_map.keyframes.get(r.ref_kf)
+            if kf is None:
+                continue
+            idx.append(r.index)
+            ts.append(r.timestamp)
+            poses.append(r.cam_from_ref @ kf.cam_from_world)
+        if not poses:
+            return np.zeros(0, int), np.zeros(0), np.zeros((0, 4, 4))
+        return np.array(idx), np.array(ts), np.stack(poses)
+
+    def refine(self, the_map: Map) -> int:
+        """Re-optimize the pose of every frame that is not a keyframe on its own matches in the final map;
+        returns how many were refined."""
+        refined = 0
+        for rec in self.records:
+            kf = the_map.keyframes.get(rec.ref_kf)
+            if rec.point_ids is None or kf is None:
+                continue
+            ids = the_map.resolve(rec.point_ids)
+            ok = ids >= 0
+            if ok.sum() < self.config.min_tracked:
+                continue
+            assert rec.uv is not None and rec.sigma2 is not None
+            start = rec.cam_from_ref @ kf.cam_from_world
+            est = optimize_pose(self.camera.K, start, the_map.positions[ids[ok]], rec.uv[ok], rec.sigma2[ok])
+            if est.n_inliers >= self.config.min_tracked:
+                rec.cam_from_ref = est.cam_from_world @ invert_pose(kf.cam_from_world)
+                refined += 1
+        log.debug("refined %d frame poses on the final map", refined)
+        return refined
+
+    def _set_matches(self, rec: FrameRecord, features: Features, point_ids: np.ndarray) -> None:
+        kp = np.flatnonzero(point_ids >= 0)
+        rec.point_ids = point_ids[kp].copy()
+        rec.uv = features.undistorted[kp]
+        rec.sigma2 = scale_sigma2(self.config, features.octaves[kp])

@@ -1,0 +1,265 @@
+"""The tracker: the tracking state machine, the motion model, initialization and the keyframe decision.
+
+It reads the map (on the owner's thread) and decides; the facade (:class:`vslam.slam.system.Slam`) makes the
+changes through the map and the local mapper. The matching stages it chains are in :mod:`vslam.slam.tracking`.
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from vslam.camera import Camera
+from vslam.slam import bundle
+from vslam.slam.config import SlamConfig
+from vslam.slam.features import Features, scale_sigma2
+from vslam.slam.initializer import Initializer
+from vslam.slam.map import Map
+from vslam.slam.matching import PixelGrid
+from vslam.slam.tracking import FrameTracker, TrackResult
+from vslam.transforms import interpolate_poses, invert_pose, orthonormalize_pose
+
+log = logging.getLogger(__name__)
+
+
+class TrackingState(enum.Enum):
+    """State of the tracker after a frame."""
+
+    NOT_INITIALIZED = "NOT_INITIALIZED"
+    OK = "OK"
+    LOST = "LOST"
+
+
+@dataclass(frozen=True, eq=False)
+class InitialMap:
+    """A verified two-frame initialization, ready to be written into an empty map."""
+
+    frames: tuple[tuple[int, float, Features], tuple[int, float, Features]]
+    """``(frame index, timestamp, features)`` of the first and the second frame."""
+    cam_from_world: tuple[np.ndarray, np.ndarray]
+    """``(4, 4)`` poses of the two frames (the first is the identity; median depth 1 there)."""
+    points: np.ndarray
+    """``(P, 3)`` landmark positions, world frame."""
+    keypoints: tuple[np.ndarray, np.ndarray]
+    """``(P,)`` keypoint of each landmark in the first and the second frame."""
+
+
+@dataclass(frozen=True, eq=False)
+class Tracked:
+    """A frame tracked against the map."""
+
+    result: TrackResult
+    """Pose and landmark matches."""
+    reference: int
+    """The keyframe sharing most landmarks with the frame."""
+    visible: np.ndarray
+    """``(V,)`` landmark ids predicted in view (for the visibility counters)."""
+    weak: bool
+    """Tracked with few inliers: its pose is output but it does not drive the motion model."""
+    wants_keyframe: bool
+    """Whether the frame should become a keyframe (when the mapper can take one)."""
+
+
+@dataclass
+class _LastFrame:
+    features: Features
+    cam_from_world: np.ndarray
+    point_ids: np.ndarray
+    ref_kf: int
+    is_keyframe: bool = False
+    """The frame became keyframe ``ref_kf``: its matches grow with the keyframe's new landmarks."""
+
+
+class Tracker:
+    """Tracks frames against the map; see the module docstring."""
+
+    def __init__(self, camera: Camera, config: SlamConfig) -> None:
+        self.camera = camera
+        self.config = config
+        self.initializer = Initializer(camera, config)
+        self.stages = FrameTracker(camera, config)
+        self.state = TrackingState.NOT_INITIALIZED
+        self.initialized_at_frame: int | None = None
+        self.lost_events = 0
+        self._init_ref: tuple[int, float, Features] | None = None
+        self._last: _LastFrame | None = None
+        self._velocity: np.ndarray | None = None
+        self._weak = 0
+        self._last_kf_frame = 0
+
+    @property
+    def reference_keyframe(self) -> int | None:
+        """The keyframe the last frame is anchored to."""
+        return None if self._last is None else self._last.ref_kf
+
+    # -------------------------------------------------------- initialization
+    def initialize(self, index: int, timestamp: float, features: Features) -> InitialMap | None:
+        """Try to initialize against the reference frame; the two-view map is bundle-adjusted in line."""
+        cfg = self.config
+        if self._init_ref is None or len(self._init_ref[2]) < cfg.init_min_matches:
+            self._init_ref = (index, timestamp, features)
+            return None
+        ref_index, ref_ts, ref_features = self._init_ref
+        patient = timestamp - ref_ts < cfg.init_patience_s
+        matches = self.initializer.match(ref_features, features)
+        init = self.initializer.try_initialize(
+            ref_features, features, cfg.init_good_parallax_deg if patient else cfg.init_min_parallax_deg, matches)
+        if init is None:
+            if len(matches[0]) < cfg.init_min_matches or index - ref_index > cfg.init_max_frames_apart:
+                self._init_ref = (index, timestamp, features)
+            return None
+        initial = self._refine_initial(init.points, init.idx1, init.idx2, ref_features, features,
+                                       init.cam2_from_cam1)
+        if initial is None:
+            log.info("initialization rejected after bundle adjustment")
+            self._init_ref = (index, timestamp, features)
+            return None
+        points, kp1, kp2, pose2 = initial
+        return InitialMap(((ref_index, ref_ts, ref_features), (index, timestamp, features)), (np.eye(4), pose2),
+                          points, (kp1, kp2))
+
+    def _refine_initial(self, points: np.ndarray, kp1: np.ndarray, kp2: np.ndarray, f1: Features, f2: Features,
+                        pose2: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+        """Bundle-adjust the two-view map with the first frame fixed; drop points with an outlier observation;
+        rescale to median depth 1. None when too few points are left or the depth is not positive."""
+        n = len(points)
+        K = self.camera.K  # noqa: N806
+        problem = bundle.BundleProblem(
+            intrinsics=(K[0, 0], K[1, 1], K[0, 2], K[1, 2]),
+            kf_ids=np.array([1, 0]),
+            cam_from_world=np.stack([pose2, np.eye(4)]),
+            fixed=np.array([False, True]),
+            point_ids=np.arange(n),
+            points=points,
+            obs_kf=np.r_[np.zeros(n, np.int64), np.ones(n, np.int64)],  # index 0: the second frame
+            obs_point=np.r_[np.arange(n), np.arange(n)],
+            obs_uv=np.r_[f2.undistorted[kp2], f1.undistorted[kp1]],
+            obs_sigma=np.sqrt(scale_sigma2(self.config, np.r_[f2.octaves[kp2], f1.octaves[kp1]])),
+            iterations=20,
+        )
+        result = bundle.solve(problem)
+        keep = result.obs_inlier[:n] & result.obs_inlier[n:]
+        pts = result.points[keep]
+        depth = pts[:, 2]
+        median = float(np.median(depth)) if len(depth) else 0.0
+        if median <= 0 or len(pts) < self.config.init_min_triangulated // 2:
+            return None
+        pose = result.cam_from_world[0].copy()
+        pose[:3, 3] /= median
+        return pts / median, kp1[keep], kp2[keep], pose
+
+    def initialized(self, index: int, ref_index: int, features: Features, kf1_id: int,
+                    cam_from_world: np.ndarray, point_ids: np.ndarray) -> None:
+        """The initial map was written: the second keyframe is the last frame."""
+        self.state = TrackingState.OK
+        self.initialized_at_frame = index
+        self._last = _LastFrame(features, cam_from_world.copy(), point_ids.copy(), kf1_id, True)
+        # the motion between the two frames, per frame, predicts the next one
+        self._velocity = orthonormalize_pose(interpolate_poses(np.eye(4), cam_from_world,
+                                                               1.0 / max(1, index - ref_index)))
+        self._last_kf_frame = index
+
+    # ------------------------------------------------------------- tracking
+    def track(self, the_map: Map, index: int, features: Features) -> Tracked | None:
+        """Track a frame: the motion model (or the reference keyframe, or relocalization when lost), then the
+        local map. None when lost."""
+        last = self._last
+        assert last is not None
+        coarse = PixelGrid(features.undistorted, 48.0)
+        result: TrackResult | None = None
+        if self.state == TrackingState.OK:
+            predicted = last.cam_from_world
+            if self._velocity is not None:
+                predicted = np.linalg.matrix_power(self._velocity, self._weak + 1) @ last.cam_from_world
+            result = self.stages.track_motion_model(the_map, features, coarse, predicted, last.point_ids,
+                                                    last.features.angles)
+            if result is None and last.ref_kf in the_map.keyframes:
+                result = self.stages.track_keyframe(the_map, features, the_map.keyframes[last.ref_kf])
+        else:
+            # relocalization: every keyframe, newest first (a place-recognition index would rank them instead)
+            for kf_id in sorted(the_map.keyframes, reverse=True):
+                result = self.stages.track_keyframe(the_map, features, the_map.keyframes[kf_id])
+                if result is not None:
+                    log.info("relocalized against keyframe %d", kf_id)
+                    break
+        if result is None:
+            self._set_lost(index)
+            return None
+        counts = the_map.observer_counts(result.point_ids)
+        if not counts and last.ref_kf in the_map.keyframes:
+            counts[last.ref_kf] = 1
+        local = self.stages.local_keyframes(the_map, counts)
+        fine = PixelGrid(features.undistorted, 16.0)
+        result, visible = self.stages.track_local_map(the_map, features, fine, result, local)
+        if result.n_inliers < self.config.min_tracked:
+            self._set_lost(index)
+            return None
+        self.state = TrackingState.OK
+        ref = max(counts, key=lambda k: (counts[k], k)) if counts else last.ref_kf
+        cfg = self.config
+        streak = self._weak
+        weak = result.n_inliers < cfg.weak_inliers and streak < cfg.max_weak_frames
+        if weak:
+            self._weak += 1
+        else:
+            if streak == 0:
+                self._velocity = orthonormalize_pose(result.cam_from_world @ invert_pose(last.cam_from_world))
+            self._weak = 0
+        # after a run of weak frames the matches are dwindling, not blurred away for a frame: a keyframe with
+        # as few as min_tracked inliers brings new landmarks before tracking is lost
+        floor = cfg.min_tracked if streak >= cfg.max_weak_frames else cfg.keyframe_min_inliers
+        wants = not weak and self._need_keyframe(the_map, index, result, ref, floor)
+        return Tracked(result, ref, visible, weak, wants)
+
+    def _set_lost(self, index: int) -> None:
+        if self.state == TrackingState.OK:
+            self.lost_events += 1
+            log.info("tracking lost at frame %d", index)
+        self.state = TrackingState.LOST
+        self._velocity = None
+        self._weak = 0
+
+    def _need_keyframe(self, the_map: Map, index: int, result: TrackResult, ref: int, min_inliers: int) -> bool:
+        cfg = self.config
+        kf = the_map.keyframes[ref]
+        min_obs = 3 if len(the_map.keyframes) > 2 else 2
+        ids = kf.point_ids[kf.point_ids >= 0]
+        ref_tracked = int((the_map.n_observations(ids) >= min_obs).sum())
+        since = index - self._last_kf_frame
+        c1 = since >= self._min_interval()
+        c2 = min_inliers <= result.n_inliers < cfg.keyframe_tracked_ratio * ref_tracked
+        return bool(c1 and c2)
+
+    def _min_interval(self) -> int:
+        if self.config.keyframe_min_interval > 0:
+            return self.config.keyframe_min_interval
+        fps = self.camera.fps or 30.0
+        return max(1, int(round(fps / 10.0)))
+
+    # ------------------------------------------------------ after a decision
+    def keyframe_made(self, index: int, features: Features, kf_id: int, cam_from_world: np.ndarray,
+                      point_ids: np.ndarray) -> None:
+        """The frame became keyframe ``kf_id``: it is the last frame, anchored to itself."""
+        self._last_kf_frame = index
+        self._last = _LastFrame(features, cam_from_world.copy(), point_ids.copy(), kf_id, True)
+
+    def frame_done(self, features: Features, tracked: Tracked) -> None:
+        """A tracked frame that is no keyframe: a strong one becomes the last frame."""
+        if not tracked.weak:
+            r = tracked.result
+            self._last = _LastFrame(features, r.cam_from_world, r.point_ids.copy(), tracked.reference)
+
+    def reanchor_last(self, the_map: Map, cam_from_ref: np.ndarray, ref_kf: int) -> None:
+        """The keyframes moved: the last frame keeps its pose relative to keyframe ``ref_kf``, and its matches
+        follow fusions (a removed reference keyframe is replaced by ``ref_kf``)."""
+        last = self._last
+        if last is None or ref_kf not in the_map.keyframes:
+            return
+        kf = the_map.keyframes[ref_kf]
+        last.is_keyframe = last.is_keyframe and last.ref_kf == ref_kf
+        last.ref_kf = ref_kf
+        last.cam_from_world = cam_from_ref @ kf.cam_from_world
+        last.point_ids = kf.point_ids.copy() if last.is_keyframe else the_map.resolve(last.point_ids)
