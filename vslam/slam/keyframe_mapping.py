@@ -5,7 +5,8 @@ in a thread or in a worker process) works on a private copy and returns a :class
 landmarks with their two observations, and the fusion decisions as a list of operations, which the owner applies
 with checks against the map as it is by then (:meth:`vslam.slam.local_mapper.LocalMapper.apply_mapping`).
 
-Landmark ids in a result: ids >= 0 are existing landmarks; ``-1 - i`` is the ``i``-th new landmark.
+Landmark ids in a result: ids below :data:`NEW_ID_BASE` are existing landmarks; ``NEW_ID_BASE + i`` is the
+``i``-th new landmark (-1 keeps meaning "no landmark" in point-id arrays).
 """
 
 from __future__ import annotations
@@ -23,6 +24,9 @@ from vslam.transforms import skew
 
 CHI2_1DOF = 3.841
 """95 % quantile of the chi-square distribution with 1 degree of freedom (epipolar distance test)."""
+
+NEW_ID_BASE = 1 << 48
+"""First id of the landmarks a job creates (far above any real id)."""
 
 OBSERVE, MERGE = 0, 1
 """Kinds of fusion operation: landmark ``a`` observed by keyframe ``b`` at keypoint ``c``; landmark ``a`` merged
@@ -143,19 +147,19 @@ class _Work:
         """Table rows ``(N,)`` of landmark ids (existing ids must be in the table)."""
         ids = np.asarray(ids, dtype=np.int64)
         rows = np.searchsorted(self.real_ids, ids)
-        new = ids < 0
-        rows[new] = len(self.real_ids) + (-1 - ids[new])
+        new = ids >= NEW_ID_BASE
+        rows[new] = len(self.real_ids) + (ids[new] - NEW_ID_BASE)
         return rows
 
     def ids_of_rows(self, rows: np.ndarray) -> np.ndarray:
         n = len(self.real_ids)
-        return np.where(rows < n, self.real_ids[np.minimum(rows, n - 1)] if n else -1, -1 - (rows - n))
+        return np.where(rows < n, self.real_ids[np.minimum(rows, n - 1)] if n else -1, NEW_ID_BASE + (rows - n))
 
     def append(self, positions: np.ndarray, descriptors: np.ndarray, normals: np.ndarray, min_d: np.ndarray,
                max_d: np.ndarray) -> np.ndarray:
-        """Add new landmarks; returns their (negative) ids."""
+        """Add new landmarks; returns their ids (from :data:`NEW_ID_BASE` on)."""
         q = len(positions)
-        ids = -1 - np.arange(self.n_new, self.n_new + q, dtype=np.int64)
+        ids = NEW_ID_BASE + np.arange(self.n_new, self.n_new + q, dtype=np.int64)
         self.n_new += q
         self.positions = np.concatenate([self.positions, positions])
         self.descriptors = np.concatenate([self.descriptors, descriptors])

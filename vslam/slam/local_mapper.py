@@ -19,7 +19,7 @@ from vslam.slam.backend import Backend
 from vslam.slam.bundle import BundleProblem, BundleResult
 from vslam.slam.config import SlamConfig
 from vslam.slam.features import scale_sigma2
-from vslam.slam.keyframe_mapping import MERGE, OBSERVE, KeyframeView, LandmarkTable, MappingJob, MappingResult
+from vslam.slam.keyframe_mapping import MERGE, NEW_ID_BASE, OBSERVE, KeyframeView, LandmarkTable, MappingJob, MappingResult
 from vslam.slam.map import KeyFrame, Map
 
 log = logging.getLogger(__name__)
@@ -133,8 +133,8 @@ class LocalMapper:
         touched: list[int] = new_ids[new_ids >= 0].tolist()
 
         def resolve(pid: int) -> int:
-            if pid < 0:
-                pid = int(new_ids[-1 - pid])
+            if pid >= NEW_ID_BASE:
+                pid = int(new_ids[pid - NEW_ID_BASE])
                 if pid < 0:
                     return -1
             return int(m.resolve(np.array([pid]))[0])

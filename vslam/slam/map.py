@@ -272,7 +272,12 @@ class Map:
         if len(ids) == 0:
             return
         row_a, kf_a, kp_a = self.observation_arrays(ids)
-        if len(row_a) == 0:
+        counts = np.bincount(row_a, minlength=len(ids))
+        if not counts.all():  # a landmark whose keypoints were all taken over: nothing to compute from
+            ids = ids[counts > 0]
+            row_a, kf_a, kp_a = self.observation_arrays(ids)
+            counts = counts[counts > 0]
+        if len(ids) == 0:
             return
         uniq, kf_pos = np.unique(kf_a, return_inverse=True)
         frames = [self.keyframes[int(k)] for k in uniq]
@@ -290,7 +295,6 @@ class Map:
         unit = rays / np.maximum(dists, 1e-12)[:, None]
         normal = np.zeros((len(ids), 3))
         np.add.at(normal, row_a, unit)
-        counts = np.bincount(row_a, minlength=len(ids))
         normal /= np.maximum(counts, 1)[:, None]
         norm = np.sqrt((normal**2).sum(1))
         self.points.normals[ids] = normal / np.maximum(norm, 1e-12)[:, None]
