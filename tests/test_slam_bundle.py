@@ -1,8 +1,8 @@
 """Local bundle adjustment on an exact synthetic map: convergence back to the truth, and outlier observations.
 
 Six keyframes on an arc look at 400 points; the map is built with the :class:`Map` API, the problem with
-:meth:`LocalMapper.build_problem`, solved by :func:`vslam.slam.bundle.solve` and written back with
-:func:`apply_bundle_result`. The first two keyframes are fixed, which holds the gauge of a monocular map
+:func:`vslam.slam.local_mapper.build_problem`, solved by :func:`vslam.slam.bundle.solve` and written back with
+:meth:`Map.apply_bundle`. The first two keyframes are fixed, which holds the gauge of a monocular map
 (position, orientation and scale), so the unique optimum of exact observations is the truth itself.
 """
 
@@ -15,7 +15,7 @@ from vslam.slam import bundle
 from vslam.slam.config import SlamConfig
 from vslam.slam.features import Features
 from vslam.slam.geometry import project
-from vslam.slam.local_mapping import LocalMapper, apply_bundle_result
+from vslam.slam.local_mapper import build_problem
 from vslam.slam.map import Map
 from vslam.transforms import make_pose, so3_exp
 
@@ -72,7 +72,7 @@ def _build_map(poses: np.ndarray, pts: np.ndarray, rng: np.random.Generator,
         order = rng.permutation(len(pts))
         features = Features(uv[order], uv[order].copy(), rng.integers(0, 3, len(pts)),
                             np.zeros(len(pts), dtype=np.float32), descriptors[order])
-        kf = the_map.add_keyframe(k, float(k), features, pose, ids[order])
+        kf = the_map.insert_keyframe(k, float(k), features, pose, ids[order])
         assert kf.id == k
     return the_map, ids
 
@@ -88,9 +88,9 @@ def _perturb(the_map: Map, ids: np.ndarray, rng: np.random.Generator) -> None:
 
 def _solve(the_map: Map, ids: np.ndarray) -> tuple[bundle.BundleProblem, bundle.BundleResult]:
     free, fixed = list(range(N_FIXED, N_KF)), list(range(N_FIXED))
-    problem = LocalMapper(CAMERA, CONFIG).build_problem(the_map, free, fixed, ids, CONFIG.ba_iterations)
+    problem = build_problem(the_map, CAMERA, CONFIG, free, fixed, ids, CONFIG.ba_iterations)
     result = bundle.solve(problem)
-    apply_bundle_result(the_map, problem, result)
+    the_map.apply_bundle(problem, result)
     return problem, result
 
 
@@ -147,7 +147,7 @@ def test_local_bundle_adjustment_rejects_gross_outlier_observations() -> None:
     for k in range(N_KF):
         np.testing.assert_allclose(the_map.keyframes[k].cam_from_world, poses[k], rtol=0, atol=TOL)
     np.testing.assert_allclose(the_map.positions[ids], pts, rtol=0, atol=TOL)
-    # apply_bundle_result removed the flagged observations from the map; the landmarks keep their other five
+    # apply_bundle removed the flagged observations from the map; the landmarks keep their other five
     for (k, i), kp in before.items():
         pid = int(ids[i])
         assert the_map.alive[pid]

@@ -120,7 +120,7 @@ def test_orthonormalize_pose_keeps_rigid_poses_and_repairs_drifted_ones() -> Non
 def test_map_resolve_follows_fusions() -> None:
     m = Map(1.2, 8)
     ids = m.add_landmarks(np.zeros((4, 3)), np.zeros((4, 32), np.uint8), 0)
-    m.replace_landmark(int(ids[0]), int(ids[1]))  # 0 fused into 1
-    m.replace_landmark(int(ids[1]), int(ids[2]))  # 1 fused into 2
+    m.merge_landmarks(int(ids[0]), int(ids[1]))  # 0 fused into 1
+    m.merge_landmarks(int(ids[1]), int(ids[2]))  # 1 fused into 2
     m.remove_landmark(int(ids[3]))
     np.testing.assert_array_equal(m.resolve(np.array([ids[0], ids[1], ids[2], ids[3], -1])), [2, 2, 2, -1, -1])

@@ -52,7 +52,7 @@ def _map_with_keyframe(pts: np.ndarray, kf_pose: np.ndarray, rng: np.random.Gene
     ids = the_map.add_landmarks(pts, descriptors, 0)
     uv, _ = project(CAMERA.K, kf_pose, pts)
     order = rng.permutation(len(pts))
-    kf = the_map.add_keyframe(0, 0.0, _features(uv[order], descriptors[order]), kf_pose, ids[order])
+    kf = the_map.insert_keyframe(0, 0.0, _features(uv[order], descriptors[order]), kf_pose, ids[order])
     return the_map, kf, ids
 
 

@@ -19,7 +19,15 @@ from vslam.slam.backend import Backend
 from vslam.slam.bundle import BundleProblem, BundleResult
 from vslam.slam.config import SlamConfig
 from vslam.slam.features import scale_sigma2
-from vslam.slam.keyframe_mapping import MERGE, NEW_ID_BASE, OBSERVE, KeyframeView, LandmarkTable, MappingJob, MappingResult
+from vslam.slam.keyframe_mapping import (
+    MERGE,
+    NEW_ID_BASE,
+    OBSERVE,
+    KeyframeView,
+    LandmarkTable,
+    MappingJob,
+    MappingResult,
+)
 from vslam.slam.map import KeyFrame, Map
 
 log = logging.getLogger(__name__)
@@ -191,46 +199,8 @@ class LocalMapper:
             local = [k for k in local if k not in oldest]
         if not local:
             return None
-        return self.build_problem(local, fixed, point_ids, self.config.ba_iterations, (rows, kfs, kps))
-
-    def build_problem(self, free: list[int], fixed: list[int], point_ids: np.ndarray, iterations: int,
-                      observations: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
-                      remove_outliers: bool = True) -> BundleProblem:
-        """A :class:`BundleProblem` over the given keyframes and landmarks (their observations in those
-        keyframes); ``observations`` are :meth:`Map.observation_arrays` of ``point_ids`` when known."""
-        m = self.map
-        rows, kfs, kps = observations if observations is not None else m.observation_arrays(point_ids)
-        kf_ids = np.array(free + fixed, dtype=np.int64)
-        index_of = np.full(int(max(kf_ids.max(), kfs.max(initial=0))) + 1, -1, dtype=np.int64)
-        index_of[kf_ids] = np.arange(len(kf_ids))
-        obs_kf = index_of[kfs]
-        keep = obs_kf >= 0
-        obs_kf, obs_pt, obs_kp = obs_kf[keep], rows[keep], kps[keep]
-        uv = np.zeros((len(obs_kf), 2))
-        octaves = np.zeros(len(obs_kf), dtype=np.int64)
-        for i, k in enumerate(kf_ids.tolist()):
-            sel = np.flatnonzero(obs_kf == i)
-            f = m.keyframes[k].features
-            uv[sel] = f.undistorted[obs_kp[sel]]
-            octaves[sel] = f.octaves[obs_kp[sel]]
-        fixed_mask = np.zeros(len(kf_ids), dtype=bool)
-        fixed_mask[len(free):] = True
-        K = self.camera.K  # noqa: N806
-        return BundleProblem(
-            intrinsics=(K[0, 0], K[1, 1], K[0, 2], K[1, 2]),
-            kf_ids=kf_ids,
-            cam_from_world=np.stack([m.keyframes[k].cam_from_world for k in kf_ids.tolist()]),
-            fixed=fixed_mask,
-            point_ids=np.asarray(point_ids, dtype=np.int64),
-            points=m.positions[point_ids].copy(),
-            obs_kf=obs_kf,
-            obs_point=obs_pt,
-            obs_uv=uv,
-            obs_sigma=np.sqrt(scale_sigma2(self.config, octaves)),
-            iterations=iterations,
-            remove_outliers=remove_outliers,
-            epoch=m.epoch,
-        )
+        return build_problem(m, self.camera, self.config, local, fixed, point_ids, self.config.ba_iterations,
+                             (rows, kfs, kps))
 
     def _after_bundle(self, problem: BundleProblem, result: BundleResult, protected: set[int]) -> None:
         if problem.epoch != self.map.epoch:
@@ -301,6 +271,47 @@ class LocalMapper:
             if redundant > self.config.keyframe_redundancy * len(kps):
                 out.append(k)
         return out
+
+
+def build_problem(the_map: Map, camera: Camera, config: SlamConfig, free: list[int], fixed: list[int],
+                  point_ids: np.ndarray, iterations: int,
+                  observations: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+                  remove_outliers: bool = True) -> BundleProblem:
+    """A :class:`BundleProblem` over the given keyframes and landmarks (their observations in those keyframes);
+    ``observations`` are :meth:`Map.observation_arrays` of ``point_ids`` when the caller has them."""
+    m = the_map
+    rows, kfs, kps = observations if observations is not None else m.observation_arrays(point_ids)
+    kf_ids = np.array(free + fixed, dtype=np.int64)
+    index_of = np.full(int(max(kf_ids.max(), kfs.max(initial=0))) + 1, -1, dtype=np.int64)
+    index_of[kf_ids] = np.arange(len(kf_ids))
+    obs_kf = index_of[kfs]
+    keep = obs_kf >= 0
+    obs_kf, obs_pt, obs_kp = obs_kf[keep], rows[keep], kps[keep]
+    uv = np.zeros((len(obs_kf), 2))
+    octaves = np.zeros(len(obs_kf), dtype=np.int64)
+    for i, k in enumerate(kf_ids.tolist()):
+        sel = np.flatnonzero(obs_kf == i)
+        f = m.keyframes[k].features
+        uv[sel] = f.undistorted[obs_kp[sel]]
+        octaves[sel] = f.octaves[obs_kp[sel]]
+    fixed_mask = np.zeros(len(kf_ids), dtype=bool)
+    fixed_mask[len(free):] = True
+    K = camera.K  # noqa: N806
+    return BundleProblem(
+        intrinsics=(K[0, 0], K[1, 1], K[0, 2], K[1, 2]),
+        kf_ids=kf_ids,
+        cam_from_world=np.stack([m.keyframes[k].cam_from_world for k in kf_ids.tolist()]),
+        fixed=fixed_mask,
+        point_ids=np.asarray(point_ids, dtype=np.int64),
+        points=m.positions[point_ids].copy(),
+        obs_kf=obs_kf,
+        obs_point=obs_pt,
+        obs_uv=uv,
+        obs_sigma=np.sqrt(scale_sigma2(config, octaves)),
+        iterations=iterations,
+        remove_outliers=remove_outliers,
+        epoch=m.epoch,
+    )
 
 
 def _view(kf: KeyFrame) -> KeyframeView:

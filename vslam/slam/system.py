@@ -21,7 +21,7 @@ from vslam.slam import bundle
 from vslam.slam.backend import Backend
 from vslam.slam.config import SlamConfig
 from vslam.slam.features import Features, OrbExtractor
-from vslam.slam.local_mapper import LocalMapper
+from vslam.slam.local_mapper import LocalMapper, build_problem
 from vslam.slam.map import Map
 from vslam.slam.records import FrameRecords
 from vslam.slam.snapshot import MapSnapshot
@@ -138,8 +138,8 @@ class Slam:
         kf_ids = sorted(self.map.keyframes)
         if final_ba and self.config.final_ba_iterations > 0 and len(kf_ids) >= 2:
             n_fixed = 2 if len(kf_ids) > 2 else 1  # two fix the scale of a monocular map too
-            problem = self.mapper.build_problem(kf_ids[n_fixed:], kf_ids[:n_fixed], self.map.live_ids(),
-                                                self.config.final_ba_iterations)
+            problem = build_problem(self.map, self.camera, self.config, kf_ids[n_fixed:], kf_ids[:n_fixed],
+                                    self.map.live_ids(), self.config.final_ba_iterations)
             self.map.apply_bundle(problem, bundle.solve(problem))
             self.records.refine(self.map)
         self._finished = True
