@@ -1,0 +1,219 @@
+"""Invariants of the map under random sequences of changes (hypothesis).
+
+After every change: observations agree both ways, covisibility is symmetric and equals a count from scratch, the
+spanning tree spans every keyframe with one root and no cycle, dead landmarks are seen nowhere, the version grows,
+and a snapshot is a consistent copy that later changes leave untouched.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from vslam.slam.bundle import BundleProblem, BundleResult
+from vslam.slam.features import Features
+from vslam.slam.map import Map
+from vslam.transforms import make_pose, so3_exp
+
+N_KP = 30
+OPS = ("insert", "insert", "landmarks", "observe", "unobserve", "remove_landmark", "merge", "remove_keyframe",
+       "similarity", "bundle", "update")
+
+
+def _features(rng: np.random.Generator) -> Features:
+    uv = rng.uniform(0, 640, (N_KP, 2))
+    return Features(uv, uv.copy(), rng.integers(0, 8, N_KP), np.zeros(N_KP, np.float32),
+                    rng.integers(0, 256, (N_KP, 32), dtype=np.uint8))
+
+
+def _pose(rng: np.random.Generator) -> np.ndarray:
+    return make_pose(so3_exp(rng.normal(0, 0.1, 3)), rng.normal(0, 1, 3))
+
+
+def _free_keypoints(m: Map, kf_id: int) -> np.ndarray:
+    return np.flatnonzero(m.keyframes[kf_id].point_ids < 0)
+
+
+def _apply(m: Map, op: str, rng: np.random.Generator) -> None:  # noqa: C901 - one branch per operation
+    kfs = sorted(m.keyframes)
+    live = m.live_ids()
+    if op == "insert" or not kfs:
+        point_ids = np.full(N_KP, -1, dtype=np.int64)
+        if len(live):
+            n = int(rng.integers(0, min(len(live), N_KP) + 1))
+            point_ids[rng.choice(N_KP, n, replace=False)] = rng.choice(live, n, replace=False)
+        m.insert_keyframe(len(kfs), float(len(kfs)), _features(rng), _pose(rng), point_ids)
+    elif op == "landmarks":
+        ids = m.add_landmarks(rng.normal(0, 5, (5, 3)), rng.integers(0, 256, (5, 32), dtype=np.uint8), kfs[-1])
+        for pid in ids.tolist():
+            for kf_id in rng.choice(kfs, min(len(kfs), 3), replace=False).tolist():
+                free = _free_keypoints(m, kf_id)
+                if len(free):
+                    m.add_observation(pid, kf_id, int(rng.choice(free)))
+    elif op == "observe" and len(live):
+        kf_id = int(rng.choice(kfs))
+        m.add_observation(int(rng.choice(live)), kf_id, int(rng.integers(0, N_KP)))
+    elif op == "unobserve" and len(live):
+        pid = int(rng.choice(live))
+        if m.observations[pid]:
+            m.remove_observation(pid, int(rng.choice(list(m.observations[pid]))))
+    elif op == "remove_landmark" and len(live):
+        m.remove_landmark(int(rng.choice(live)))
+    elif op == "merge" and len(live) >= 2:
+        a, b = rng.choice(live, 2, replace=False).tolist()
+        m.merge_landmarks(a, b)
+    elif op == "remove_keyframe" and len(kfs) >= 2:
+        m.remove_keyframe(int(rng.choice(kfs)))
+    elif op == "similarity":
+        chosen = rng.choice(kfs, int(rng.integers(1, len(kfs) + 1)), replace=False).tolist()
+        sims = {}
+        for k in chosen:
+            s = np.eye(4)
+            s[:3, :3] = float(rng.uniform(0.5, 2.0)) * so3_exp(rng.normal(0, 0.2, 3))
+            s[:3, 3] = rng.normal(0, 1, 3)
+            sims[int(k)] = s
+        m.transform_by_similarity(sims)
+    elif op == "bundle" and len(live):
+        _apply_bundle(m, rng)
+    elif op == "update" and len(live):
+        m.update_landmarks(live)
+
+
+def _apply_bundle(m: Map, rng: np.random.Generator) -> None:
+    """A bundle result with moved poses and points and random outlier observations (a result is plain data)."""
+    kf_ids = np.array(sorted(m.keyframes), dtype=np.int64)
+    point_ids = m.live_ids()
+    rows, kfs, kps = m.observation_arrays(point_ids)
+    index = {int(k): i for i, k in enumerate(kf_ids)}
+    obs_kf = np.array([index[int(k)] for k in kfs], dtype=np.int64)
+    poses = np.stack([m.keyframes[int(k)].cam_from_world for k in kf_ids])
+    problem = BundleProblem((500.0, 500.0, 320.0, 240.0), kf_ids, poses, rng.random(len(kf_ids)) < 0.3, point_ids,
+                            m.positions[point_ids].copy(), obs_kf, rows, np.zeros((len(rows), 2)),
+                            np.ones(len(rows)), epoch=m.epoch)
+    moved = np.stack([_pose(rng) @ p for p in poses])
+    result = BundleResult(kf_ids, moved, point_ids, problem.points + rng.normal(0, 0.1, problem.points.shape),
+                          rng.random(len(rows)) > 0.2, 1.0, 0.5)
+    m.apply_bundle(problem, result)
+
+
+def _check(m: Map) -> None:
+    live = set(m.live_ids().tolist())
+    assert set(m.observations) == live
+    # observations both ways
+    for pid, obs in m.observations.items():
+        for kf_id, kp in obs.items():
+            assert m.keyframes[kf_id].point_ids[kp] == pid
+    seen_by: dict[int, set[int]] = {}
+    for kf_id, kf in m.keyframes.items():
+        ids = kf.point_ids[kf.point_ids >= 0].tolist()
+        assert len(ids) == len(set(ids)), "a landmark at two keypoints of one keyframe"
+        for kp in np.flatnonzero(kf.point_ids >= 0).tolist():
+            pid = int(kf.point_ids[kp])
+            assert pid in live, "a dead landmark is still observed"
+            assert m.observations[pid][kf_id] == kp
+            seen_by.setdefault(kf_id, set()).add(pid)
+    # covisibility: symmetric, no zero weights, equal to a count from scratch
+    for a, kf in m.keyframes.items():
+        for b, w in kf.covisibility.items():
+            assert w > 0 and m.keyframes[b].covisibility[a] == w
+        for b in m.keyframes:
+            if b != a:
+                shared = len(seen_by.get(a, set()) & seen_by.get(b, set()))
+                assert kf.covisibility.get(b, 0) == shared, (a, b)
+    # spanning tree: one root, parents exist, children mirror parents, every keyframe reaches the root
+    assert set(m.parent) == set(m.keyframes) == set(m.children)
+    roots = [k for k, p in m.parent.items() if p is None]
+    assert len(roots) == (1 if m.keyframes else 0)
+    for k, p in m.parent.items():
+        if p is not None:
+            assert p in m.keyframes and k in m.children[p]
+        for c in m.children[k]:
+            assert m.parent[c] == k
+        steps, node = 0, k
+        while m.parent[node] is not None:
+            node = m.parent[node]
+            steps += 1
+            assert steps <= len(m.keyframes), "cycle in the spanning tree"
+        assert node == roots[0]
+
+
+def _check_snapshot(m: Map) -> None:
+    snap = m.snapshot()
+    assert snap.version == m.version
+    np.testing.assert_array_equal(snap.kf_ids, sorted(m.keyframes))
+    np.testing.assert_array_equal(snap.point_ids, m.live_ids())
+    np.testing.assert_array_equal(snap.point_positions, m.positions[m.live_ids()])
+    edges = {(int(a), int(b)): int(w) for (a, b), w in zip(snap.covisibility_edges, snap.covisibility_weights,
+                                                         strict=True)}
+    assert edges == {(a, b): w for a, kf in m.keyframes.items() for b, w in kf.covisibility.items() if a < b}
+    assert len(snap.tree_edges) == max(0, len(m.keyframes) - 1)
+    assert not np.shares_memory(snap.point_positions, m.positions)
+    for kf in m.keyframes.values():
+        assert not np.shares_memory(snap.kf_cam_from_world, kf.cam_from_world)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.tuples(st.sampled_from(OPS), st.integers(0, 2**31)), min_size=1, max_size=40))
+def test_map_invariants_hold_after_every_change(ops: list[tuple[str, int]]) -> None:
+    m = Map(1.2, 8, covisibility_min_weight=2)
+    for op, seed in ops:
+        before = m.version
+        snap = m.snapshot()
+        frozen = (snap.kf_cam_from_world.copy(), snap.point_positions.copy(), snap.covisibility_weights.copy())
+        _apply(m, op, np.random.default_rng(seed))
+        _check(m)
+        assert m.version >= before
+        # a snapshot taken before the change does not see it
+        np.testing.assert_array_equal(snap.kf_cam_from_world, frozen[0])
+        np.testing.assert_array_equal(snap.point_positions, frozen[1])
+        np.testing.assert_array_equal(snap.covisibility_weights, frozen[2])
+    _check_snapshot(m)
+
+
+def test_similarity_correction_moves_keyframes_and_landmarks_rigidly() -> None:
+    """A whole map corrected by one similarity: poses and points map exactly, reprojections are unchanged."""
+    rng = np.random.default_rng(3)
+    m = Map(1.2, 8)
+    pts = rng.normal(0, 1, (N_KP, 3)) + [0, 0, 6]
+    ids = m.add_landmarks(pts, rng.integers(0, 256, (N_KP, 32), dtype=np.uint8), 0)
+    poses = [make_pose(so3_exp(rng.normal(0, 0.05, 3)), rng.normal(0, 0.2, 3)) for _ in range(3)]
+    for k, pose in enumerate(poses):
+        m.insert_keyframe(k, float(k), _features(rng), pose, ids)
+    sim = np.eye(4)
+    sim[:3, :3] = 2.5 * so3_exp(np.array([0.3, -0.2, 0.1]))
+    sim[:3, 3] = [1.0, -2.0, 0.5]
+    epoch = m.epoch
+    m.transform_by_similarity({k: sim for k in m.keyframes})
+    assert m.epoch == epoch + 1
+    np.testing.assert_allclose(m.positions[ids], pts @ sim[:3, :3].T + sim[:3, 3], atol=1e-12)
+    for k, pose in enumerate(poses):
+        new = m.keyframes[k].cam_from_world
+        np.testing.assert_allclose(new[:3, :3] @ new[:3, :3].T, np.eye(3), atol=1e-12)
+        before = pts @ pose[:3, :3].T + pose[:3, 3]
+        after = m.positions[ids] @ new[:3, :3].T + new[:3, 3]
+        np.testing.assert_allclose(after, 2.5 * before, atol=1e-9)  # the same rays, the depth scaled by s
+
+
+def test_spanning_tree_reattaches_children_to_the_strongest_covisible() -> None:
+    """Keyframe 1 sees every landmark; 2 shares 10 with it and 5 with 0; 3 shares 11 with 1 and 3 with 2. Both
+    hang under 1. Removing 1 puts 2 under 0 (its strongest edge to the tree) and then 3 under 2 (it shares
+    nothing with 0): not both under the removed keyframe's parent."""
+    rng = np.random.default_rng(0)
+    m = Map(1.2, 8)
+    ids = m.add_landmarks(rng.normal(0, 1, (N_KP, 3)), rng.integers(0, 256, (N_KP, 32), dtype=np.uint8), 0)
+
+    def matches(sel: range) -> np.ndarray:
+        out = np.full(N_KP, -1, dtype=np.int64)
+        out[list(sel)] = ids[list(sel)]
+        return out
+
+    m.insert_keyframe(0, 0.0, _features(rng), np.eye(4), matches(range(0, 10)))
+    m.insert_keyframe(1, 1.0, _features(rng), np.eye(4), matches(range(0, 30)))
+    m.insert_keyframe(2, 2.0, _features(rng), np.eye(4), matches(range(5, 15)))
+    m.insert_keyframe(3, 3.0, _features(rng), np.eye(4), matches(range(12, 23)))
+    assert m.parent == {0: None, 1: 0, 2: 1, 3: 1}
+    m.remove_keyframe(1)
+    _check(m)
+    assert m.parent == {0: None, 2: 0, 3: 2}
+    assert m.keyframes[2].covisibility == {0: 5, 3: 3}
