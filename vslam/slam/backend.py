@@ -92,22 +92,25 @@ class Backend:
         self._seq += 1
         self._forget.clear()
 
-    def poll(self, wait: bool = False) -> list[tuple[Job, Result]]:
-        """Finished ``(job, result)`` pairs in submission order; with ``wait``, the next one at least (when any
-        job is pending)."""
+    def poll(self, wait: bool = False, limit: int | None = None) -> list[tuple[Job, Result]]:
+        """Finished ``(job, result)`` pairs in submission order (at most ``limit``; the others wait for the next
+        call); with ``wait``, the next one at least (when any job is pending)."""
         if self.kind != "inline":
             block = wait and bool(self._pending) and not self._done
             while True:
                 try:
-                    item = self._results.get(block=block, timeout=None if block else 0)
+                    # a blocking wait wakes up now and then to notice a dead worker
+                    item = self._results.get(block=block, timeout=1.0 if block else 0)
                 except queue.Empty:
+                    if self.kind == "process" and self._pending and not self._worker.is_alive():
+                        raise RuntimeError(f"the back-end worker process died (exit code {self._worker.exitcode})")
                     break
                 if isinstance(item, BaseException):
                     raise RuntimeError("the back-end worker failed") from item
                 self._done.append(item)
                 block = False
         out = []
-        while self._done:
+        while self._done and (limit is None or len(out) < limit):
             out.append((self._pending.popleft(), self._done.popleft()))
         return out
 

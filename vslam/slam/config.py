@@ -16,9 +16,11 @@ class SlamConfig:
     n_levels: int = 8
     """Pyramid levels."""
     fast_threshold: int = 20
-    """FAST threshold of the first detection pass."""
+    """FAST score from which a corner is strong (exactly the corners a detection with this threshold finds);
+    the grid prefers strong corners."""
     fast_threshold_min: int = 7
-    """Lower FAST threshold used to fill cells where the first pass found too little texture."""
+    """FAST threshold of the detection; corners scoring below ``fast_threshold`` only fill grid cells where the
+    strong ones are too few."""
     grid_cell_px: int = 40
     """Cell size of the grid that spreads features over the image, pixels."""
     init_min_matches: int = 100

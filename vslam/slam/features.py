@@ -1,10 +1,14 @@
 """ORB features spread over the image.
 
-OpenCV's ORB detects FAST corners on a scale pyramid and ranks them by Harris score; left alone it crowds them
-onto the strongest texture. Here detection runs twice per frame, once with the normal FAST threshold and once with
-a low one, and a grid keeps the best corners of each cell, taking the low-threshold corners only in cells where the
-normal pass found too few. The budget per pyramid level follows a geometric series, as in the ORB-SLAM paper
-(Mur-Artal et al., 2015), so that coarse levels are not starved.
+OpenCV's ORB detects FAST corners on a scale pyramid and ranks them by a corner score; left alone it crowds them
+onto the strongest texture. Here one ``detectAndCompute`` call per frame (one pyramid) detects with the low FAST
+threshold (``fast_threshold_min``), keeps more candidates than needed (``OrbExtractor.candidate_factor`` times
+``n_features``) ranked by FAST score, and describes them all. A grid then keeps the best candidates of each cell
+and the descriptors of the kept ones are picked from that call's output. A candidate whose FAST score reaches the
+normal threshold (``fast_threshold``) is exactly a corner that a detection with that threshold would find
+("strong"); the others ("weak") are taken only in cells where the strong corners are too few. The budget per
+pyramid level follows a geometric series, as in the ORB-SLAM paper (Mur-Artal et al., 2015), so that coarse
+levels are not starved.
 """
 
 from __future__ import annotations
@@ -37,86 +41,97 @@ class Features:
         return len(self.pixels)
 
 
+@dataclass(frozen=True)
+class LevelGrid:
+    """The grid of one pyramid level, in level-0 pixels."""
+
+    budget: int
+    """Keypoints kept on the level."""
+    cell: float
+    """Cell side, pixels of the full-resolution image."""
+    cols: int
+    """Cells across."""
+    rows: int
+    """Cells down."""
+    per_cell: int
+    """Keypoints a cell takes before the leftovers of full cells top up the budget."""
+
+
 class OrbExtractor:
     """Extracts :class:`Features` from gray images with a fixed configuration."""
+
+    candidate_factor: float = 2.0
+    """Candidates asked of OpenCV per feature kept: OpenCV keeps this many times each level's budget, by FAST
+    score, before the grid chooses (more spreads the features better and costs descriptor time)."""
 
     def __init__(self, camera: Camera, config: SlamConfig) -> None:
         self.camera = camera
         self.config = config
         n = config.n_features
-        common = dict(scaleFactor=config.scale_factor, nlevels=config.n_levels, edgeThreshold=19, patchSize=31)
-        self._orb = cv2.ORB_create(nfeatures=int(n * 1.5), fastThreshold=config.fast_threshold, **common)
-        self._orb_low = cv2.ORB_create(nfeatures=int(n * 1.5), fastThreshold=config.fast_threshold_min, **common)
-        self._describer = cv2.ORB_create(nfeatures=n, **common)
+        self._orb = cv2.ORB_create(
+            nfeatures=int(round(n * self.candidate_factor)), scaleFactor=config.scale_factor,
+            nlevels=config.n_levels, edgeThreshold=19, patchSize=31, fastThreshold=config.fast_threshold_min,
+            scoreType=cv2.ORB_FAST_SCORE,
+        )
         f = 1.0 / config.scale_factor
         level_share = f ** np.arange(config.n_levels)
-        self._level_budget = np.maximum(1, np.round(n * level_share / level_share.sum())).astype(int)
+        budgets = np.maximum(1, np.round(n * level_share / level_share.sum())).astype(int)
+        budgets[-1] = max(1, n - int(budgets[:-1].sum()))  # the coarsest level takes the rounding: n in all
+        self.levels: list[LevelGrid] = []
+        """The grid of each pyramid level, coarser levels with larger cells."""
+        for lv, budget in enumerate(budgets):
+            cell = config.grid_cell_px * config.scale_factor**lv
+            cols = max(1, int(np.ceil(camera.width / cell)))
+            rows = max(1, int(np.ceil(camera.height / cell)))
+            per_cell = max(1, int(np.ceil(budget / (cols * rows))))
+            self.levels.append(LevelGrid(int(budget), float(cell), cols, rows, per_cell))
 
     def __call__(self, image: np.ndarray) -> Features:
-        """Features ``(N <= n_features)`` of a ``(H, W)`` uint8 image."""
-        strong = self._orb.detect(image, None)
-        weak = self._orb_low.detect(image, None)
-        keypoints = self._distribute(strong, weak)
-        keypoints, desc = self._describer.compute(image, keypoints)
+        """Features ``(N <= n_features, fewer where the image has too few corners)`` of a ``(H, W)`` uint8 image."""
+        keypoints, desc = self._orb.detectAndCompute(image, None)
         if desc is None or not keypoints:
             empty = np.zeros((0, 2))
             return Features(empty, empty, np.zeros(0, int), np.zeros(0, np.float32), np.zeros((0, 32), np.uint8))
-        pixels = np.array([k.pt for k in keypoints], dtype=np.float64)
-        octaves = np.array([k.octave & 0xFF for k in keypoints], dtype=int)
-        angles = np.array([k.angle for k in keypoints], dtype=np.float32)
+        count = len(keypoints)
+        pts = cv2.KeyPoint_convert(keypoints).reshape(-1, 2).astype(np.float64)
+        score = np.fromiter((k.response for k in keypoints), np.float64, count)
+        octaves = np.fromiter((k.octave for k in keypoints), np.int64, count) & 0xFF
+        keep = self.distribute(pts, score, octaves)
+        angles = np.array([keypoints[i].angle for i in keep], dtype=np.float32)
+        pixels = pts[keep]
         undistorted = self.camera.undistort_pixels(pixels) if self.camera.is_distorted else pixels.copy()
-        return Features(pixels, undistorted, octaves, angles, desc)
+        return Features(pixels, undistorted, octaves[keep].astype(int), angles, desc[keep])
 
-    def _distribute(self, strong: list[cv2.KeyPoint], weak: list[cv2.KeyPoint]) -> list[cv2.KeyPoint]:
-        """Per level, keep the best strong keypoints per grid cell, filling weak cells from the weak pass.
+    def distribute(self, pts: np.ndarray, score: np.ndarray, octaves: np.ndarray) -> np.ndarray:
+        """Indices ``(K,)`` into the ``N`` candidates of the keypoints kept, level by level.
 
-        On each level the strong keypoints, then the weak ones that the strong pass did not find (same quarter
-        pixel), are taken by decreasing response while their cell has room (``per_cell``); the budget is then
-        trimmed by response, or topped up with the best strong keypoints that found their cell full.
+        ``pts`` ``(N, 2)`` level-0 pixels, ``score`` ``(N,)`` FAST scores, ``octaves`` ``(N,)`` pyramid levels.
+        On each level the candidates are taken by decreasing score (strong ones, score at least
+        ``fast_threshold``, hence first; ties in candidate order) while their cell has room (``per_cell``); the
+        budget is then trimmed by score, or topped up with the best strong candidates that found their cell full.
+        Weak candidates thus only fill cells that have too few strong ones.
         """
-        cfg = self.config
-        h, w = self.camera.height, self.camera.width
-        kps = list(strong) + list(weak)
-        if not kps:
-            return []
-        pts = cv2.KeyPoint_convert(kps).reshape(-1, 2).astype(np.float64)
-        response = np.array([k.response for k in kps], dtype=np.float64)
-        level = np.array([k.octave for k in kps], dtype=np.int64)
-        is_strong = np.arange(len(kps)) < len(strong)
-        quarter = (pts * 4).astype(np.int64)
+        strong = score >= self.config.fast_threshold
         chosen: list[np.ndarray] = []
-        for lv in np.unique(level):
-            if lv >= len(self._level_budget) or lv < 0:
+        for lv, grid in enumerate(self.levels):
+            on_level = np.flatnonzero(octaves == lv)
+            if on_level.size == 0:
                 continue
-            budget = int(self._level_budget[lv])
-            cell = cfg.grid_cell_px * cfg.scale_factor**lv
-            ncx, ncy = max(1, int(np.ceil(w / cell))), max(1, int(np.ceil(h / cell)))
-            per_cell = max(1, int(np.ceil(budget / (ncx * ncy))))
-            on_level = level == lv
-            s_idx = np.flatnonzero(on_level & is_strong)
-            s_idx = s_idx[np.argsort(-response[s_idx], kind="stable")]
-            w_idx = np.flatnonzero(on_level & ~is_strong)
-            w_idx = w_idx[np.argsort(-response[w_idx], kind="stable")]
-            # the weak pass finds the strong corners again
-            s_keys = quarter[s_idx, 0] * (1 << 32) + quarter[s_idx, 1]
-            w_idx = w_idx[~np.isin(quarter[w_idx, 0] * (1 << 32) + quarter[w_idx, 1], s_keys)]
-            seq = np.concatenate([s_idx, w_idx])
-            cx = np.minimum((pts[seq, 0] / cell).astype(np.int64), ncx - 1)
-            cy = np.minimum((pts[seq, 1] / cell).astype(np.int64), ncy - 1)
-            c = cy * ncx + cx
+            seq = on_level[np.argsort(-score[on_level], kind="stable")]  # strong first: their scores are higher
+            cx = np.minimum((pts[seq, 0] / grid.cell).astype(np.int64), grid.cols - 1)
+            cy = np.minimum((pts[seq, 1] / grid.cell).astype(np.int64), grid.rows - 1)
+            c = cy * grid.cols + cx
             by_cell = np.argsort(c, kind="stable")
             c_sorted = c[by_cell]
-            rank = np.empty(len(seq), dtype=np.int64)
+            rank = np.empty(len(seq), dtype=np.int64)  # rank of each candidate within its cell, by score
             rank[by_cell] = np.arange(len(seq)) - np.searchsorted(c_sorted, c_sorted, side="left")
-            take = rank < per_cell
-            picked = seq[take]
-            if len(picked) > budget:
-                picked = picked[np.argsort(-response[picked], kind="stable")[:budget]]
-            elif len(picked) < budget:
-                leftovers = seq[: len(s_idx)][~take[: len(s_idx)]]  # already by decreasing response
-                picked = np.concatenate([picked, leftovers[: budget - len(picked)]])
+            take = rank < grid.per_cell
+            picked = seq[take][: grid.budget]  # still by decreasing score
+            if len(picked) < grid.budget:
+                leftovers = seq[~take & strong[seq]]
+                picked = np.concatenate([picked, leftovers[: grid.budget - len(picked)]])
             chosen.append(picked)
-        return [kps[i] for i in np.concatenate(chosen)] if chosen else []
+        return np.concatenate(chosen) if chosen else np.zeros(0, dtype=np.int64)
 
 
 def scale_sigma2(config: SlamConfig, octaves: np.ndarray) -> np.ndarray:

@@ -11,6 +11,7 @@ Landmark ids in a result: ids below :data:`NEW_ID_BASE` are existing landmarks; 
 
 from __future__ import annotations
 
+from collections import defaultdict
 from dataclasses import dataclass
 
 import numpy as np
@@ -137,6 +138,23 @@ class _Work:
         self.merged: dict[int, int] = {}
         self.n_new = 0
         self.ops: list[tuple[int, int, int, int]] = []
+        self._row = {pid: row for row, pid in enumerate(lm.ids.tolist())}
+        self._seen: defaultdict[int, dict[int, int]] | None = None
+
+    def row_of(self, pid: int) -> int:
+        """Table row of one landmark id."""
+        return len(self.real_ids) + pid - NEW_ID_BASE if pid >= NEW_ID_BASE else self._row[pid]
+
+    def seen(self) -> defaultdict[int, dict[int, int]]:
+        """Landmark id -> {view id: keypoint} over the job's views, built on first use (after triangulation)
+        and kept up to date by fusion."""
+        if self._seen is None:
+            self._seen = defaultdict(dict)
+            for view_id, pids in self.point_ids.items():
+                kps = np.flatnonzero(pids >= 0)
+                for kp, pid in zip(kps.tolist(), pids[kps].tolist(), strict=True):
+                    self._seen[pid][view_id] = kp
+        return self._seen
 
     def features(self, kf_id: int) -> Features:
         f = self.views[kf_id].features
@@ -307,33 +325,40 @@ def _fuse_into(work: _Work, view_id: int, ids: np.ndarray) -> None:
                                 level_window=1)
     err = ((uv[qi] - feats.undistorted[pi]) ** 2).sum(1) / scale_sigma2(cfg, feats.octaves[pi])
     keep = err < CHI2_2DOF
-    ids_of = work.ids_of_rows(rows)
+    ids_of = work.ids_of_rows(rows).tolist()
+    seen = work.seen()
     for q, p in zip(qi[keep].tolist(), pi[keep].tolist(), strict=True):
         row = int(rows[q])
         if not work.alive[row]:
             continue
-        pid = int(ids_of[q])
-        if np.any(pids == pid):
+        pid = ids_of[q]
+        if view_id in seen[pid]:
             continue
         existing = int(pids[p])
-        if existing >= 0 and work.alive[work.rows(np.array([existing]))[0]]:
-            if work.n_obs[work.rows(np.array([existing]))[0]] >= work.n_obs[row]:
+        if existing >= 0 and work.alive[work.row_of(existing)]:
+            if work.n_obs[work.row_of(existing)] >= work.n_obs[row]:
                 _merge(work, pid, existing)
             else:
                 _merge(work, existing, pid)
         else:
             pids[p] = pid
+            seen[pid][view_id] = p
             work.n_obs[row] += 1
             work.ops.append((OBSERVE, pid, view_id, p))
 
 
 def _merge(work: _Work, old: int, new: int) -> None:
     """Merge landmark ``old`` into ``new`` in the job's copy, and record it."""
-    r_old, r_new = work.rows(np.array([old, new]))
+    r_old, r_new = work.row_of(old), work.row_of(new)
     work.alive[r_old] = False
     work.n_obs[r_new] += work.n_obs[r_old]
-    for pids in work.point_ids.values():
-        at = np.flatnonzero(pids == old)
-        if len(at):
-            pids[at] = -1 if np.any(pids == new) else new
+    seen = work.seen()
+    where_new = seen[new]
+    for view_id, kp in seen.pop(old).items():
+        pids = work.point_ids[view_id]
+        if view_id in where_new:
+            pids[kp] = -1
+        else:
+            pids[kp] = new
+            where_new[view_id] = kp
     work.ops.append((MERGE, old, new, 0))

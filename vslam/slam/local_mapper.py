@@ -29,6 +29,7 @@ from vslam.slam.keyframe_mapping import (
     MappingResult,
 )
 from vslam.slam.map import KeyFrame, Map
+from vslam.transforms import invert_pose
 
 log = logging.getLogger(__name__)
 
@@ -65,22 +66,24 @@ class LocalMapper:
         self.backend.submit(self._mapping_job(kf))
 
     def step(self, protected: set[int], wait: bool = False) -> int:
-        """Apply finished jobs, and the jobs they lead to when those finish at once (``inline``); with
-        ``wait``, everything queued. ``protected`` keyframes are not culled. Returns the jobs applied."""
+        """Apply a finished job (beside tracking: one per call, which bounds the cost of a frame), or with
+        ``inline`` every job and the jobs they lead to; with ``wait``, everything queued. ``protected``
+        keyframes are not culled. Returns the jobs applied."""
+        inline = self.backend.kind == "inline"
         applied = 0
         while True:
-            done = self.backend.drain() if wait else self.backend.poll()
+            done = self.backend.drain() if wait else self.backend.poll(limit=None if inline else 1)
             if not done:
                 return applied
             for job, result in done:
                 if isinstance(job, MappingJob):
                     assert isinstance(result, MappingResult)
-                    self._after_mapping(result)
+                    self._after_mapping(job, result)
                 else:
                     assert isinstance(result, BundleResult)
                     self._after_bundle(job, result, protected)
             applied += len(done)
-            if not wait and self.backend.kind != "inline":
+            if not wait and not inline:
                 return applied
 
     # ----------------------------------------------------------------- jobs
@@ -102,12 +105,12 @@ class LocalMapper:
         return LandmarkTable(ids, p.positions[ids], p.descriptors[ids], p.normals[ids], p.min_distance[ids],
                              p.max_distance[ids], self.map.n_observations(ids))
 
-    def _after_mapping(self, result: MappingResult) -> None:
+    def _after_mapping(self, job: MappingJob, result: MappingResult) -> None:
         m = self.map
         kf = m.keyframes.get(result.kf_id)
         if kf is None:
             return
-        touched = self._apply_mapping(kf, result)
+        touched = self._apply_mapping(kf, result, job.kf.cam_from_world)
         self._cull_recent(kf.id)
         if self.mapping_pending:
             return  # a newer keyframe's bundle adjustment will cover this one
@@ -117,9 +120,13 @@ class LocalMapper:
         if len(touched):
             log.debug("keyframe %d: %d landmarks touched by mapping", kf.id, len(touched))
 
-    def _apply_mapping(self, kf: KeyFrame, result: MappingResult) -> np.ndarray:
+    def _apply_mapping(self, kf: KeyFrame, result: MappingResult, job_pose: np.ndarray) -> np.ndarray:
         """Create the new landmarks whose keypoints are still free, then the fusion operations that still make
-        sense in the map as it is now. Returns the ids of the landmarks touched."""
+        sense in the map as it is now. Returns the ids of the landmarks touched.
+
+        The new landmarks were triangulated with the keyframe at ``job_pose``; when a bundle adjustment has moved
+        it since, they move with it (rigidly), as the landmarks of newer keyframes do in
+        :meth:`Map.apply_bundle`."""
         m = self.map
         q = len(result.positions)
         new_ids = np.full(q, -1, dtype=np.int64)
@@ -129,7 +136,11 @@ class LocalMapper:
                            zip(partners, result.partner_keypoints.tolist(), strict=True)], dtype=bool)
             ok &= kf.point_ids[result.kf_keypoints] < 0
             sel = np.flatnonzero(ok)
-            ids = m.add_landmarks(result.positions[sel], result.descriptors[sel], kf.id,
+            positions = result.positions[sel]
+            if not np.array_equal(job_pose, kf.cam_from_world):
+                world_correction = invert_pose(kf.cam_from_world) @ job_pose  # new_world_from_job_world
+                positions = positions @ world_correction[:3, :3].T + world_correction[:3, 3]
+            ids = m.add_landmarks(positions, result.descriptors[sel], kf.id,
                                   kf.colors[result.kf_keypoints[sel]])
             new_ids[sel] = ids
             for pid, kp1, nid, kp2 in zip(ids.tolist(), result.kf_keypoints[sel].tolist(),
@@ -145,7 +156,7 @@ class LocalMapper:
                 pid = int(new_ids[pid - NEW_ID_BASE])
                 if pid < 0:
                     return -1
-            return int(m.resolve(np.array([pid]))[0])
+            return m.resolve_one(pid)
 
         for kind, a, b, c in result.ops.tolist():
             if kind == OBSERVE:

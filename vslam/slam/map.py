@@ -220,7 +220,8 @@ class Map:
 
     def merge_landmarks(self, old: int, new: int) -> None:
         """Fuse landmark ``old`` into ``new``: ``new`` takes every observation of ``old`` in keyframes that do not
-        see ``new`` yet (the others are dropped), and its tracking counters."""
+        see ``new`` yet (the others are dropped), and its tracking counters. Call :meth:`update_landmarks` on
+        ``new`` afterwards (once for a batch of merges)."""
         if old == new or old not in self.observations or new not in self.observations:
             return
         obs_new = self.observations[new]
@@ -233,7 +234,6 @@ class Map:
         del self.observations[old]
         self.points.alive[old] = False
         self.merged_into[old] = new
-        self.update_landmarks(np.array([new]))
         self.version += 1
 
     def count_tracking(self, visible: np.ndarray, found: np.ndarray) -> None:
@@ -250,15 +250,18 @@ class Map:
         self.points.positions[ids[live]] = positions[live]
         self.version += 1
 
+    def resolve_one(self, pid: int) -> int:
+        """The current id of landmark ``pid`` after fusions; -1 when it was removed."""
+        while pid >= 0 and not self.points.alive[pid]:
+            pid = self.merged_into.get(pid, -1)
+        return pid
+
     def resolve(self, ids: np.ndarray) -> np.ndarray:
         """Current ids ``(N,)`` of landmarks ``ids`` after fusions; -1 for removed ones (and for -1 inputs)."""
         out = np.asarray(ids, dtype=np.int64).copy()
         dead = np.flatnonzero((out >= 0) & ~self.points.alive[np.maximum(out, 0)])
         for i in dead.tolist():
-            pid = int(out[i])
-            while pid >= 0 and not self.points.alive[pid]:
-                pid = self.merged_into.get(pid, -1)
-            out[i] = pid
+            out[i] = self.resolve_one(int(out[i]))
         return out
 
     def update_landmarks(self, ids: np.ndarray) -> None:
