@@ -91,7 +91,10 @@ class RunConfig:
     seed: int = 0
     """Seed of every random choice of the SLAM (``SlamConfig.seed``)."""
     asynchronous: bool = True
-    """Local bundle adjustment in a worker process (``False``: in line, deterministic for a seed)."""
+    """Local mapping and bundle adjustment beside tracking (``False``: in line, deterministic for a seed)."""
+    backend: str | None = None
+    """Where the asynchronous back end runs: ``process`` (the default) or ``thread``; ``inline`` is the same as
+    ``asynchronous=False``."""
     progress: bool = False
     """Show a tqdm progress bar on stderr (it turns itself off when stderr is not a terminal)."""
     mode: str = "mono"
@@ -146,6 +149,7 @@ def run(
     progress: bool = False,
     mode: str = "mono",
     realtime: bool = False,
+    backend: str | None = None,
 ) -> RunResult:
     """Run SLAM on a sequence; see the module docstring and :class:`RunConfig` for the arguments.
 
@@ -165,6 +169,7 @@ def run(
         progress=progress,
         mode=mode,
         realtime=realtime,
+        backend=backend,
     )
     return run_config(config)
 
@@ -375,7 +380,7 @@ def run_config(config: RunConfig) -> RunResult:
     feed_start: float | None = None
     feed_end: float | None = None
     finish_s: float | None = None
-    slam = Slam(camera, slam_config, asynchronous=config.asynchronous)
+    slam = Slam(camera, slam_config, asynchronous=config.asynchronous, backend=config.backend)
     try:
         bar = _Progress(config.progress, len(sequence), sequence.name)
         previous: float | None = None
@@ -457,6 +462,7 @@ def run_config(config: RunConfig) -> RunResult:
         "mode": config.mode,
         "seed": config.seed,
         "asynchronous": config.asynchronous,
+        "backend": slam.backend.kind,
         "frames": n_fed,
         "frames_listed": len(sequence),
         "frames_arrived": n_fed + feed.dropped + feed.skipped,

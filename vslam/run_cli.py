@@ -37,7 +37,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--sync",
         action="store_true",
-        help="local bundle adjustment in line instead of in a worker process (slower, deterministic)",
+        help="local mapping and bundle adjustment in line instead of beside tracking (slower, deterministic)",
+    )
+    parser.add_argument(
+        "--backend",
+        choices=("process", "thread"),
+        help="where local mapping and bundle adjustment run beside tracking (default: process)",
     )
     parser.add_argument(
         "--realtime",
@@ -63,6 +68,7 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
         max_frames=args.max_frames,
         seed=args.seed,
         asynchronous=not args.sync,
+        backend="inline" if args.sync else args.backend,
         progress=not args.quiet,
         mode=args.mode,
         realtime=args.realtime,

@@ -190,7 +190,8 @@ class Slam:
         m = self.map
         r = tracked.result
         m.count_tracking(tracked.visible, r.point_ids[r.point_ids >= 0])
-        if tracked.wants_keyframe and self.mapper.mapping_pending == 0:
+        backlog = self.mapper.mapping_pending
+        if tracked.wants_keyframe and (backlog == 0 or (tracked.urgent and backlog < self.config.mapping_backlog)):
             kf = m.insert_keyframe(index, timestamp, features, r.cam_from_world, r.point_ids, colors)
             self._last_record = self.records.add(index, timestamp, kf.id, np.eye(4))
             self.tracker.keyframe_made(index, features, kf.id, kf.cam_from_world, kf.point_ids)

@@ -61,6 +61,9 @@ class Tracked:
     """Tracked with few inliers: its pose is output but it does not drive the motion model."""
     wants_keyframe: bool
     """Whether the frame should become a keyframe (when the mapper can take one)."""
+    urgent: bool
+    """The frame tracks so few of the reference keyframe's landmarks that a keyframe is due even while the
+    mapper is busy."""
 
 
 @dataclass
@@ -211,8 +214,8 @@ class Tracker:
         # after a run of weak frames the matches are dwindling, not blurred away for a frame: a keyframe with
         # as few as min_tracked inliers brings new landmarks before tracking is lost
         floor = cfg.min_tracked if streak >= cfg.max_weak_frames else cfg.keyframe_min_inliers
-        wants = not weak and self._need_keyframe(the_map, index, result, ref, floor)
-        return Tracked(result, ref, visible, weak, wants)
+        wants, urgent = self._need_keyframe(the_map, index, result, ref, floor) if not weak else (False, False)
+        return Tracked(result, ref, visible, weak, wants, urgent)
 
     def _set_lost(self, index: int) -> None:
         if self.state == TrackingState.OK:
@@ -222,7 +225,11 @@ class Tracker:
         self._velocity = None
         self._weak = 0
 
-    def _need_keyframe(self, the_map: Map, index: int, result: TrackResult, ref: int, min_inliers: int) -> bool:
+    def _need_keyframe(self, the_map: Map, index: int, result: TrackResult, ref: int,
+                       min_inliers: int) -> tuple[bool, bool]:
+        """``(wanted, urgent)``: a keyframe is wanted when the frame tracks fewer than
+        ``keyframe_tracked_ratio`` of the reference keyframe's well-observed landmarks; urgent below
+        ``keyframe_urgent_ratio`` of them."""
         cfg = self.config
         kf = the_map.keyframes[ref]
         min_obs = 3 if len(the_map.keyframes) > 2 else 2
@@ -231,7 +238,8 @@ class Tracker:
         since = index - self._last_kf_frame
         c1 = since >= self._min_interval()
         c2 = min_inliers <= result.n_inliers < cfg.keyframe_tracked_ratio * ref_tracked
-        return bool(c1 and c2)
+        wanted = bool(c1 and c2)
+        return wanted, wanted and result.n_inliers < cfg.keyframe_urgent_ratio * ref_tracked
 
     def _min_interval(self) -> int:
         if self.config.keyframe_min_interval > 0:
