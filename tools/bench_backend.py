@@ -60,7 +60,8 @@ def main(argv: list[str] | None = None) -> int:
     text = "\n".join([
         "# Back end beside tracking: thread or process",
         "",
-        f"Measured by `python tools/bench_backend.py --runs {args.runs}` on {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, "
+        f"Measured by `python tools/bench_backend.py --runs {args.runs}` on "
+        f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, "
         f"commit `{commit}`, two cores; frames fed flat out, medians over {args.runs} runs (seeds 0..{args.runs - 1}), "
         "the two backends interleaved.",
         "",

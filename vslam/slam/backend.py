@@ -103,7 +103,8 @@ class Backend:
                     item = self._results.get(block=block, timeout=1.0 if block else 0)
                 except queue.Empty:
                     if self.kind == "process" and self._pending and not self._worker.is_alive():
-                        raise RuntimeError(f"the back-end worker process died (exit code {self._worker.exitcode})")
+                        code = self._worker.exitcode
+                        raise RuntimeError(f"the back-end worker process died (exit code {code})") from None
                     break
                 if isinstance(item, BaseException):
                     raise RuntimeError("the back-end worker failed") from item
