@@ -103,33 +103,36 @@ def optimize_pose(
     if n < 3:
         return PoseEstimate(pose, np.zeros(n, dtype=bool))
     info = 1.0 / sigma2
-    fx, fy = K[0, 0], K[1, 1]
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
     delta_huber = np.sqrt(CHI2_2DOF)
+    jac = np.zeros((n, 2, 6))
     for rnd in range(rounds):
         for _ in range(iterations):
             pc = points_w @ pose[:3, :3].T + pose[:3, 3]
             x, y, z = pc[:, 0], pc[:, 1], np.maximum(pc[:, 2], 1e-6)
             iz = 1.0 / z
-            res = uv - np.stack([fx * x * iz + K[0, 2], fy * y * iz + K[1, 2]], axis=1)
+            xz, yz = x * iz, y * iz
+            res = uv - np.stack([fx * xz + cx, fy * yz + cy], axis=1)
             chi2 = (res**2).sum(1) * info
             e = np.sqrt(chi2)
             w = info * np.where(e <= delta_huber, 1.0, delta_huber / np.maximum(e, 1e-12))
             w = np.where(inliers & (pc[:, 2] > 0), w, 0.0)
-            # d(uv)/d(pc)
-            ju = np.zeros((n, 2, 3))
-            ju[:, 0, 0] = fx * iz
-            ju[:, 0, 2] = -fx * x * iz * iz
-            ju[:, 1, 1] = fy * iz
-            ju[:, 1, 2] = -fy * y * iz * iz
-            # d(pc)/d(delta) = [-[pc]x | I]
-            jp = np.zeros((n, 3, 6))
-            jp[:, 0, 1], jp[:, 0, 2] = pc[:, 2], -pc[:, 1]
-            jp[:, 1, 0], jp[:, 1, 2] = -pc[:, 2], pc[:, 0]
-            jp[:, 2, 0], jp[:, 2, 1] = pc[:, 1], -pc[:, 0]
-            jp[:, 0, 3] = jp[:, 1, 4] = jp[:, 2, 5] = 1.0
-            j = ju @ jp  # (n, 2, 6)
-            h = np.einsum("nki,n,nkj->ij", j, w, j)
-            g = np.einsum("nki,n,nk->i", j, w, res)
+            # d(uv)/d(omega, v) for pc <- pc + omega x pc + v, in closed form
+            jac[:, 0, 0] = -fx * xz * yz
+            jac[:, 0, 1] = fx * (1.0 + xz * xz)
+            jac[:, 0, 2] = -fx * yz
+            jac[:, 0, 3] = fx * iz
+            jac[:, 0, 5] = -fx * xz * iz
+            jac[:, 1, 0] = -fy * (1.0 + yz * yz)
+            jac[:, 1, 1] = fy * xz * yz
+            jac[:, 1, 2] = fy * xz
+            jac[:, 1, 4] = fy * iz
+            jac[:, 1, 5] = -fy * yz * iz
+            flat = jac.reshape(-1, 6)
+            w2 = np.repeat(w, 2)
+            weighted = flat * w2[:, None]
+            h = weighted.T @ flat
+            g = weighted.T @ res.reshape(-1)
             try:
                 d = np.linalg.solve(h + 1e-9 * np.eye(6), g)
             except np.linalg.LinAlgError:
@@ -141,7 +144,7 @@ def optimize_pose(
             if np.linalg.norm(d) < 1e-8:
                 break
         pc = points_w @ pose[:3, :3].T + pose[:3, 3]
-        proj = np.stack([fx * pc[:, 0] / pc[:, 2] + K[0, 2], fy * pc[:, 1] / pc[:, 2] + K[1, 2]], axis=1)
+        proj = np.stack([fx * pc[:, 0] / pc[:, 2] + cx, fy * pc[:, 1] / pc[:, 2] + cy], axis=1)
         chi2 = ((uv - proj) ** 2).sum(1) * info
         inliers = (chi2 < CHI2_2DOF) & (pc[:, 2] > 0)
         if inliers.sum() < 10 and rnd < rounds - 1:
