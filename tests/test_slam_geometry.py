@@ -79,12 +79,15 @@ def test_pixel_grid_pairs_match_brute_force() -> None:
     rng = np.random.default_rng(4)
     pts = rng.uniform(0, 640, (500, 2))
     q = rng.uniform(0, 640, (200, 2))
-    radius = rng.uniform(2, 20, 200)
-    qi, pi = PixelGrid(pts, 20.0).pairs_within(q, radius)
-    got = set(zip(qi.tolist(), pi.tolist(), strict=True))
     d = np.linalg.norm(q[:, None] - pts[None], axis=2)
-    want = set(zip(*np.nonzero(d <= radius[:, None]), strict=True))
-    assert got == {(int(a), int(b)) for a, b in want}
+    # radii within one cell, and up to five cells (the search then reaches further rings of cells)
+    for cell, high in ((20.0, 20.0), (8.0, 40.0)):
+        radius = rng.uniform(2, high, 200)
+        qi, pi = PixelGrid(pts, cell).pairs_within(q, radius)
+        got = list(zip(qi.tolist(), pi.tolist(), strict=True))
+        assert len(got) == len(set(got))
+        want = set(zip(*np.nonzero(d <= radius[:, None]), strict=True))
+        assert set(got) == {(int(a), int(b)) for a, b in want}
 
 
 def test_rotation_consistency_keeps_the_dominant_rotation() -> None:

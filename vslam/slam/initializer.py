@@ -74,7 +74,7 @@ class Initializer:
 
     def match(self, f1: Features, f2: Features) -> tuple[np.ndarray, np.ndarray]:
         """Keypoint matches ``(i1, i2)`` for initialization: a 100-pixel window, same pyramid level +-1."""
-        grid = PixelGrid(f2.undistorted, 100.0)
+        grid = PixelGrid(f2.undistorted, 25.0)  # 25 px cells: the 100 px window reaches 4 rings of them
         qi, pi, _ = match_by_radius(f1.undistorted, f1.descriptors, 100.0, grid, f2.descriptors,
                                     self.config.match_threshold_low, 0.9, query_level=f1.octaves,
                                     point_level=f2.octaves, level_window=1)

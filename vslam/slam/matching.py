@@ -70,25 +70,33 @@ class PixelGrid:
     def pairs_within(self, queries: np.ndarray, radius: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
         """All ``(query index, point index)`` pairs with distance <= radius (per query ``(N,)`` or scalar).
 
-        The radius must not exceed the cell size times 1 (the search covers the 3x3 neighbouring cells).
+        A query of radius ``r`` looks at the cells within ``ceil(r / cell)`` cells of its own (3 x 3 cells when
+        ``r <= cell``), so a cell somewhat smaller than the typical radius keeps the candidate pairs few.
         """
         q = np.asarray(queries, dtype=np.float64).reshape(-1, 2)
         r = np.broadcast_to(np.asarray(radius, dtype=np.float64), (len(q),))
         if len(q) == 0 or len(self.points) == 0:
             return np.zeros(0, np.int64), np.zeros(0, np.int64)
         qij = np.floor(q / self.cell).astype(np.int64)
+        reach = np.maximum(np.ceil(r / self.cell).astype(np.int64), 1)
+        k_max = int(reach.max())
         qs, ps = [], []
-        for di in (-1, 0, 1):
-            for dj in (-1, 0, 1):
-                key = self._hash(qij[:, 0] + di, qij[:, 1] + dj)
+        for di in range(-k_max, k_max + 1):
+            for dj in range(-k_max, k_max + 1):
+                ring = max(abs(di), abs(dj))
+                sel = np.flatnonzero(reach >= ring) if ring > 1 else None
+                qi_ = qij if sel is None else qij[sel]
+                if len(qi_) == 0:
+                    continue
+                key = self._hash(qi_[:, 0] + di, qi_[:, 1] + dj)
                 lo = np.searchsorted(self._sorted, key, side="left")
                 hi = np.searchsorted(self._sorted, key, side="right")
                 n = hi - lo
                 if not n.any():
                     continue
-                qi = np.repeat(np.arange(len(q)), n)
+                ids = np.arange(len(qi_)) if sel is None else sel
+                qs.append(np.repeat(ids, n))
                 offs = np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)
-                qs.append(qi)
                 ps.append(self._order[np.repeat(lo, n) + offs])
         if not qs:
             return np.zeros(0, np.int64), np.zeros(0, np.int64)

@@ -19,7 +19,7 @@ from vslam.slam.features import Features, scale_sigma2
 from vslam.slam.initializer import Initializer
 from vslam.slam.map import Map
 from vslam.slam.matching import PixelGrid
-from vslam.slam.tracking import FrameTracker, TrackResult
+from vslam.slam.tracking import GRID_CELL_PX, FrameTracker, TrackResult
 from vslam.transforms import interpolate_poses, invert_pose, orthonormalize_pose
 
 log = logging.getLogger(__name__)
@@ -171,13 +171,13 @@ class Tracker:
         local map. None when lost."""
         last = self._last
         assert last is not None
-        coarse = PixelGrid(features.undistorted, 48.0)
+        grid = PixelGrid(features.undistorted, GRID_CELL_PX)
         result: TrackResult | None = None
         if self.state == TrackingState.OK:
             predicted = last.cam_from_world
             if self._velocity is not None:
                 predicted = np.linalg.matrix_power(self._velocity, self._weak + 1) @ last.cam_from_world
-            result = self.stages.track_motion_model(the_map, features, coarse, predicted, last.point_ids,
+            result = self.stages.track_motion_model(the_map, features, grid, predicted, last.point_ids,
                                                     last.features.angles)
             if result is None and last.ref_kf in the_map.keyframes:
                 result = self.stages.track_keyframe(the_map, features, the_map.keyframes[last.ref_kf])
@@ -195,8 +195,7 @@ class Tracker:
         if not counts and last.ref_kf in the_map.keyframes:
             counts[last.ref_kf] = 1
         local = self.stages.local_keyframes(the_map, counts)
-        fine = PixelGrid(features.undistorted, 16.0)
-        result, visible = self.stages.track_local_map(the_map, features, fine, result, local)
+        result, visible = self.stages.track_local_map(the_map, features, grid, result, local)
         if result.n_inliers < self.config.min_tracked:
             self._set_lost(index)
             return None

@@ -22,6 +22,14 @@ from vslam.slam.matching import PixelGrid, match_brute_force, match_by_radius, r
 log = logging.getLogger(__name__)
 
 
+MOTION_SEARCH_MAX_PX = 48.0
+"""Largest search radius of the motion-model search (coarse pyramid levels), pixels."""
+LOCAL_SEARCH_MAX_PX = 16.0
+"""Largest search radius of the local-map search, pixels."""
+GRID_CELL_PX = 16.0
+"""Cell of the keypoint grid that both searches use."""
+
+
 @dataclass(frozen=True)
 class TrackResult:
     """Pose and landmark matches of one frame."""
@@ -60,12 +68,13 @@ class FrameTracker:
         max_dist: int,
         ratio: float | None,
         use_view_angle: bool,
+        max_radius_px: float,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Match landmarks ``point_ids`` projected with a pose to free keypoints (``taken`` marks used ones).
 
         Landmarks must project inside the image in front of the camera, within their scale-invariance distance
         range and (with ``use_view_angle``) less than 60 degrees from their mean viewing direction. The radius
-        grows with the predicted pyramid level. Returns ``(matched landmark ids, keypoint indices, ids of all
+        grows with the predicted pyramid level, up to ``max_radius_px``. Returns ``(matched landmark ids, keypoint indices, ids of all
         landmarks predicted visible)``.
         """
         empty = np.zeros(0, np.int64)
@@ -88,7 +97,7 @@ class FrameTracker:
         radius = radius_px * self.config.scale_factor**level
         if use_view_angle:
             radius = np.where(view_cos[ok] > 0.998, radius * 0.625, radius)
-        radius = np.minimum(radius, grid.cell)
+        radius = np.minimum(radius, max_radius_px)
         qi, pi, _ = match_by_radius(uv[ok], the_map.descriptors[ids], radius, grid, features.descriptors,
                                     max_dist, ratio, point_allowed=~taken, query_level=level,
                                     point_level=features.octaves, level_window=1)
@@ -118,7 +127,7 @@ class FrameTracker:
             point_ids = np.full(len(features), -1, dtype=np.int64)
             pid, kp, _ = self.search_projection(the_map, features, grid, predicted, ids,
                                                 np.zeros(len(features), bool), radius, cfg.match_threshold_high,
-                                                None, use_view_angle=False)
+                                                None, use_view_angle=False, max_radius_px=MOTION_SEARCH_MAX_PX)
             keep = rotation_consistent(np.array([angle_of[int(p)] for p in pid]), features.angles[kp])
             point_ids[kp[keep]] = pid[keep]
             if keep.sum() >= 20:
@@ -183,7 +192,7 @@ class FrameTracker:
         pid, kp, in_view = self.search_projection(the_map, features, grid, result.cam_from_world, free,
                                                   matched >= 0,
                                                   cfg.local_map_radius_px, cfg.match_threshold_high, 0.8,
-                                                  use_view_angle=True)
+                                                  use_view_angle=True, max_radius_px=LOCAL_SEARCH_MAX_PX)
         point_ids = matched.copy()
         point_ids[kp] = pid
         est, point_ids = self.optimize(features, result.cam_from_world, the_map, point_ids)
