@@ -22,6 +22,7 @@ for _name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):  # 
 
 import argparse  # noqa: E402
 import datetime  # noqa: E402
+import importlib.metadata  # noqa: E402
 import pickle  # noqa: E402
 import platform  # noqa: E402
 import statistics  # noqa: E402
@@ -29,15 +30,17 @@ import subprocess  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
+from typing import TYPE_CHECKING  # noqa: E402
 
 import numpy as np  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from vslam.slam import bundle, bundle_schur  # noqa: E402
-from vslam.slam.bundle import BundleProblem, BundleResult  # noqa: E402
 from vslam.transforms import invert_pose, make_pose, rotation_angle, so3_exp  # noqa: E402
+
+if TYPE_CHECKING:  # the solvers (and gtsam) are imported in main, after the CPU pinning
+    from vslam.slam.bundle import BundleProblem, BundleResult
 
 
 def _look_at(center: np.ndarray, target: np.ndarray) -> np.ndarray:
@@ -50,6 +53,8 @@ def _look_at(center: np.ndarray, target: np.ndarray) -> np.ndarray:
 
 def synthetic(kind: str, seed: int = 0) -> BundleProblem:
     """A seeded synthetic local BA: ``teddy`` (hand-held arc around an object) or ``kitti`` (forward drive)."""
+    from vslam.slam.bundle import BundleProblem
+
     rng = np.random.default_rng(seed)
     if kind == "teddy":
         intr, size, n_kf, n_fixed, n_pts, track = (517.3, 516.5, 318.6, 255.3), (640, 480), 18, 2, 1400, 6.3
@@ -111,6 +116,8 @@ def _time(solver, problem: BundleProblem) -> tuple[float, BundleResult]:  # noqa
 
 def measure(name: str, problem: BundleProblem, runs: int) -> dict:
     """Median ms of both solvers over ``runs`` interleaved runs, and the agreement of their results."""
+    from vslam.slam import bundle, bundle_schur
+
     times: dict[str, list[float]] = {"gtsam": [], "schur": []}
     results: dict[str, BundleResult] = {}
     solvers = {"gtsam": bundle.solve, "schur": bundle_schur.solve}
@@ -165,7 +172,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if not args.no_pin and hasattr(os, "sched_getaffinity"):
         os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[-1]})
-    import gtsam  # noqa: F401  (loaded after pinning, so that its thread pool sees one CPU)
+    from vslam.slam import bundle  # noqa: F401 - gtsam loads after the pinning: its thread pool sees one CPU
 
     rows = [measure(f"synthetic {kind}", synthetic(kind), args.runs) for kind in ("teddy", "kitti")]
     print(HEADER)
@@ -184,7 +191,7 @@ def main(argv: list[str] | None = None) -> int:
         "",
         f"Commit {_commit()}; {datetime.date.today().isoformat()}; {platform.platform()}, {os.cpu_count()} CPUs "
         f"(load average {os.getloadavg()[0]:.1f} at the end: the machine is shared, the solvers ran interleaved), "
-        f"Python {platform.python_version()}, numpy {np.__version__}, gtsam {getattr(gtsam, '__version__', '?')}.",
+        f"Python {platform.python_version()}, numpy {np.__version__}, gtsam {importlib.metadata.version('gtsam')}.",
         f"Command: `{command}`. One thread, pinned to one CPU (as the back-end worker); median of {args.runs} runs "
         "per solver and problem. Errors are gtsam's graph error (sum of the Huber losses); pose differences between "
         "the two solvers' results (`cam_from_world` entries, camera centres, rotation angle).",
@@ -196,6 +203,17 @@ def main(argv: list[str] | None = None) -> int:
         "",
         HEADER,
         *(_row(r) for r in rows),
+    ]
+    lines += [
+        "",
+        "Both solvers minimize the same cost from the same start with the same stopping rule, but not along the same "
+        "path: the pose retraction (gtsam: SE(3) exp on `world_from_cam`; here `exp(omega)` and `v` on "
+        "`cam_from_world`) and the conditioning of the damped system differ (gtsam holds the fixed keyframes by a "
+        "1e-6 prior and, on the KITTI-like problem, rejects its steps at small lambda before trying them, reported "
+        "with cost inf by its SUMMARY verbosity; here they are solved and some are rejected on their cost, when "
+        "far points with little parallax overshoot behind a camera). Where the first pass (5 iterations) ends far "
+        "from convergence, the filter between the passes may then keep slightly different observations and the "
+        "final optima differ accordingly (a few inlier flags).",
     ]
     if real:
         tot_g, tot_s = sum(r["ms_gtsam"] for r in real), sum(r["ms_schur"] for r in real)
