@@ -21,7 +21,7 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Any
 
-from vslam.slam.bundle import BundleProblem, BundleResult, solve
+from vslam.slam.bundle import BundleProblem, BundleResult, solve_any
 from vslam.slam.keyframe_mapping import KeyframeView, MappingJob, MappingResult, map_keyframe
 from vslam.slam.worker import serve
 
@@ -36,7 +36,7 @@ def run_job(job: Job) -> Result:
     """Run one job."""
     if isinstance(job, MappingJob):
         return map_keyframe(job)
-    return solve(job)
+    return solve_any(job)
 
 
 @dataclass(frozen=True)

@@ -46,6 +46,8 @@ class BundleProblem:
     """Levenberg-Marquardt iterations of the second solve (the first takes half as many)."""
     remove_outliers: bool = True
     """Whether to drop failing observations between the two solves."""
+    solver: str = "schur"
+    """``schur``: :func:`vslam.slam.bundle_schur.solve` (numpy, Schur complement); ``gtsam``: :func:`solve`."""
     epoch: int = 0
     """The map's :attr:`~vslam.slam.map.Map.epoch` when the problem was made (a later correction makes the
     result stale)."""
@@ -151,6 +153,15 @@ def solve(problem: BundleProblem) -> BundleResult:
             use &= ~drop
     inlier = _residual_test(problem, poses, points)
     return BundleResult(problem.kf_ids, poses, problem.point_ids, points, inlier, initial_error, final_error)
+
+
+def solve_any(problem: BundleProblem) -> BundleResult:
+    """Solve with the problem's :attr:`~BundleProblem.solver`."""
+    if problem.solver == "gtsam":
+        return solve(problem)
+    from vslam.slam.bundle_schur import solve as solve_schur
+
+    return solve_schur(problem)
 
 
 def warm_up() -> None:

@@ -96,6 +96,9 @@ class SlamConfig:
     """Covisible keyframes optimized with a new keyframe in local bundle adjustment (the rest are fixed)."""
     ba_iterations: int = 10
     """Levenberg-Marquardt iterations of local bundle adjustment (after the outlier pass)."""
+    ba_solver: str = "schur"
+    """Bundle-adjustment solver: ``schur`` (numpy Levenberg-Marquardt with a Schur complement, about 3.5x faster
+    on local problems, docs/benchmarks_bundle.md) or ``gtsam`` (the reference; same cost and stopping rule)."""
     final_ba_iterations: int = 20
     """Iterations of the global bundle adjustment at the end of a run (0 disables it)."""
     seed: int = 0

@@ -321,6 +321,7 @@ def build_problem(the_map: Map, camera: Camera, config: SlamConfig, free: list[i
         obs_sigma=np.sqrt(scale_sigma2(config, octaves)),
         iterations=iterations,
         remove_outliers=remove_outliers,
+        solver=config.ba_solver,
         epoch=m.epoch,
     )
 

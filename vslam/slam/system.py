@@ -10,11 +10,13 @@ with ``asynchronous=False`` (then a run is deterministic for a seed).
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import time
 from dataclasses import dataclass
 
 import numpy as np
+from threadpoolctl import ThreadpoolController
 
 from vslam.camera import Camera
 from vslam.slam import bundle
@@ -75,6 +77,7 @@ class Slam:
         self._last_record = -1
         self._last_pose: np.ndarray | None = None
         self._finished = False
+        self._blas = ThreadpoolController()
 
     # ------------------------------------------------------------------ API
     @property
@@ -99,6 +102,15 @@ class Slam:
 
     def track(self, image: np.ndarray, timestamp: float) -> FrameResult:
         """Track one ``(H, W)`` uint8 gray image taken at ``timestamp`` seconds."""
+        with self._one_blas_thread():
+            return self._track(image, timestamp)
+
+    def _one_blas_thread(self) -> contextlib.AbstractContextManager[object]:
+        """BLAS on one thread while the system works: its products are small and the second core belongs to the
+        back end; a multi-threaded BLAS is many times slower here (docs/benchmarks_bundle.md)."""
+        return self._blas.limit(limits=1, user_api="blas")
+
+    def _track(self, image: np.ndarray, timestamp: float) -> FrameResult:
         index = self._n_frames
         self._n_frames += 1
         t0 = time.perf_counter()
@@ -133,6 +145,10 @@ class Slam:
         """Wait for background work, then refine all keyframes and landmarks with a global bundle adjustment."""
         if self._finished:
             return
+        with self._one_blas_thread():
+            self._finish(final_ba)
+
+    def _finish(self, final_ba: bool) -> None:
         self._apply_backend(wait=True)
         self.backend.close()
         kf_ids = sorted(self.map.keyframes)
@@ -140,7 +156,7 @@ class Slam:
             n_fixed = 2 if len(kf_ids) > 2 else 1  # two fix the scale of a monocular map too
             problem = build_problem(self.map, self.camera, self.config, kf_ids[n_fixed:], kf_ids[:n_fixed],
                                     self.map.live_ids(), self.config.final_ba_iterations)
-            self.map.apply_bundle(problem, bundle.solve(problem))
+            self.map.apply_bundle(problem, bundle.solve_any(problem))
             self.records.refine(self.map)
         self._finished = True
 

@@ -142,8 +142,9 @@ class Tracker:
             obs_uv=np.r_[f2.undistorted[kp2], f1.undistorted[kp1]],
             obs_sigma=np.sqrt(scale_sigma2(self.config, np.r_[f2.octaves[kp2], f1.octaves[kp1]])),
             iterations=20,
+            solver=self.config.ba_solver,
         )
-        result = bundle.solve(problem)
+        result = bundle.solve_any(problem)
         keep = result.obs_inlier[:n] & result.obs_inlier[n:]
         pts = result.points[keep]
         depth = pts[:, 2]
