@@ -74,8 +74,8 @@ class FrameTracker:
 
         Landmarks must project inside the image in front of the camera, within their scale-invariance distance
         range and (with ``use_view_angle``) less than 60 degrees from their mean viewing direction. The radius
-        grows with the predicted pyramid level, up to ``max_radius_px``. Returns ``(matched landmark ids, keypoint indices, ids of all
-        landmarks predicted visible)``.
+        grows with the predicted pyramid level, up to ``max_radius_px``. Returns ``(matched landmark ids, keypoint
+        indices, ids of all landmarks predicted visible)``.
         """
         empty = np.zeros(0, np.int64)
         if len(point_ids) == 0:
