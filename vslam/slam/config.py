@@ -70,12 +70,15 @@ class SlamConfig:
     keyframe_tracked_ratio: float = 0.9
     """A keyframe is due when the frame tracks fewer than this fraction of the reference keyframe's points."""
     keyframe_urgent_ratio: float = 0.25
-    """Below this fraction of the reference keyframe's points a keyframe is made even while the local mapper
-    is still busy with earlier ones (up to ``mapping_backlog`` of them): tracking is about to run out of map.
-    As ORB-SLAM's 'c1c' condition."""
+    """Below this fraction of the landmarks the last keyframe was made with, a keyframe is made even while the
+    local mapper is still busy with earlier ones (up to ``mapping_backlog`` of them): tracking is about to run
+    out of map (the fraction of ORB-SLAM's 'c1c' condition)."""
     mapping_backlog: int = 2
     """Most keyframes waiting for the local mapper; with one waiting, local bundle adjustment is skipped so
     that triangulation catches up."""
+    mapping_partners_behind: int = 3
+    """Neighbours a keyframe triangulates and fuses with when it was made while the mapper was still busy
+    (instead of ``covisible_keyframes`` and their neighbours)."""
     weak_inliers: int = 60
     """A frame tracked with fewer pose inliers is weak: its pose is output, but the next frame is still
     predicted from the last strong frame (at most ``max_weak_frames`` in a row)."""

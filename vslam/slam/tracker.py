@@ -92,6 +92,7 @@ class Tracker:
         self._velocity: np.ndarray | None = None
         self._weak = 0
         self._last_kf_frame = 0
+        self._last_kf_inliers = 0
 
     @property
     def reference_keyframe(self) -> int | None:
@@ -161,6 +162,7 @@ class Tracker:
         self.state = TrackingState.OK
         self.initialized_at_frame = index
         self._last = _LastFrame(features, cam_from_world.copy(), point_ids.copy(), kf1_id, True)
+        self._last_kf_inliers = int((point_ids >= 0).sum())
         # the motion between the two frames, per frame, predicts the next one
         self._velocity = orthonormalize_pose(interpolate_poses(np.eye(4), cam_from_world,
                                                                1.0 / max(1, index - ref_index)))
@@ -228,8 +230,10 @@ class Tracker:
     def _need_keyframe(self, the_map: Map, index: int, result: TrackResult, ref: int,
                        min_inliers: int) -> tuple[bool, bool]:
         """``(wanted, urgent)``: a keyframe is wanted when the frame tracks fewer than
-        ``keyframe_tracked_ratio`` of the reference keyframe's well-observed landmarks; urgent below
-        ``keyframe_urgent_ratio`` of them."""
+        ``keyframe_tracked_ratio`` of the reference keyframe's well-observed landmarks; it is urgent when the
+        frame tracks fewer than ``keyframe_urgent_ratio`` of the landmarks the last keyframe was made with
+        (tracking is running out of map, whatever the reference keyframe's landmarks look like while their
+        observations are still being added)."""
         cfg = self.config
         kf = the_map.keyframes[ref]
         min_obs = 3 if len(the_map.keyframes) > 2 else 2
@@ -237,9 +241,10 @@ class Tracker:
         ref_tracked = int((the_map.n_observations(ids) >= min_obs).sum())
         since = index - self._last_kf_frame
         c1 = since >= self._min_interval()
-        c2 = min_inliers <= result.n_inliers < cfg.keyframe_tracked_ratio * ref_tracked
-        wanted = bool(c1 and c2)
-        return wanted, wanted and result.n_inliers < cfg.keyframe_urgent_ratio * ref_tracked
+        enough = result.n_inliers >= min_inliers
+        urgent = bool(c1 and enough and result.n_inliers < cfg.keyframe_urgent_ratio * self._last_kf_inliers)
+        wanted = bool(c1 and enough and result.n_inliers < cfg.keyframe_tracked_ratio * ref_tracked)
+        return wanted or urgent, urgent
 
     def _min_interval(self) -> int:
         if self.config.keyframe_min_interval > 0:
@@ -252,6 +257,7 @@ class Tracker:
                       point_ids: np.ndarray) -> None:
         """The frame became keyframe ``kf_id``: it is the last frame, anchored to itself."""
         self._last_kf_frame = index
+        self._last_kf_inliers = int((point_ids >= 0).sum())
         self._last = _LastFrame(features, cam_from_world.copy(), point_ids.copy(), kf_id, True)
 
     def frame_done(self, features: Features, tracked: Tracked) -> None:
