@@ -1,0 +1,34 @@
+"""The asynchronous path (local mapping and bundle adjustment in a worker process beside tracking) against the
+synchronous one, on the bundled TUM sample, with the same bounds for both.
+
+The bounds are the monocular acceptance figures (initialized by frame 30, >= 95 % of the frames after
+initialization tracked, no lost event) and an ATE bound of 15 mm on these 100 frames (3.3 s; the 10 mm target
+of the issue holds on the full 200-frame teddy run, `tests/test_slam_real.py`, and is measured asynchronously
+over three seeds by `vslam bench`). Asynchronous runs depend on timing, so the worker's results arrive at
+different frames from run to run; what is asserted is that tracking holds and the map stays as accurate.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+import vslam
+
+SAMPLE = Path(__file__).resolve().parents[1] / "datasets" / "tum_fr3_teddy_sample"
+MAX_ATE_M = 0.015
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("asynchronous", [False, True], ids=["sync", "async"])
+def test_sample_run_meets_the_same_bounds_in_both_modes(asynchronous: bool) -> None:
+    result = vslam.run(SAMPLE, seed=0, asynchronous=asynchronous)
+    summary = result.summary
+    assert summary["backend"] == ("process" if asynchronous else "inline")
+    assert summary["initialized_at_frame"] is not None and summary["initialized_at_frame"] <= 30, summary
+    after_init = summary["frames"] - summary["initialized_at_frame"]
+    assert summary["frames_tracked_after_init"] >= 0.95 * after_init, summary
+    assert summary["lost_events"] == 0, summary
+    assert result.ate_rmse_m is not None and result.ate_rmse_m <= MAX_ATE_M, summary
+    assert summary["keyframes"] >= 5, summary  # the worker's results did come back and make a map
