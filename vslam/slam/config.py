@@ -69,13 +69,14 @@ class SlamConfig:
     """Frames after a keyframe before the next one may be inserted (0: a tenth of a second of frames)."""
     keyframe_tracked_ratio: float = 0.9
     """A keyframe is due when the frame tracks fewer than this fraction of the reference keyframe's points."""
-    keyframe_urgent_ratio: float = 0.25
+    keyframe_urgent_ratio: float = 0.5
     """Below this fraction of the landmarks the last keyframe was made with, a keyframe is made even while the
-    local mapper is still busy with earlier ones (up to ``mapping_backlog`` of them): tracking is about to run
-    out of map (the fraction of ORB-SLAM's 'c1c' condition)."""
+    local mapper is still busy with earlier ones (up to ``mapping_backlog`` of them; beyond, tracking waits for
+    the mapper): tracking is running out of map. Half leaves the mapper a frame or two before the matches are
+    gone when they fall by a third per frame (a car turning)."""
     mapping_backlog: int = 2
-    """Most keyframes waiting for the local mapper; with one waiting, local bundle adjustment is skipped so
-    that triangulation catches up."""
+    """Most keyframes waiting for the local mapper (tracking waits beyond); with one waiting, local bundle
+    adjustment is skipped so that triangulation catches up."""
     mapping_partners_behind: int = 3
     """Neighbours a keyframe triangulates and fuses with when it was made while the mapper was still busy
     (instead of ``covisible_keyframes`` and their neighbours)."""

@@ -60,9 +60,10 @@ class LevelGrid:
 class OrbExtractor:
     """Extracts :class:`Features` from gray images with a fixed configuration."""
 
-    candidate_factor: float = 2.0
+    candidate_factor: float = 3.0
     """Candidates asked of OpenCV per feature kept: OpenCV keeps this many times each level's budget, by FAST
-    score, before the grid chooses (more spreads the features better and costs descriptor time)."""
+    score, before the grid chooses. More spreads the features over more cells and costs descriptor time; with 2
+    teddy's ATE varied more with the seed (8.3-10.9 mm over seeds 0-4, 6.8-8.5 mm with 3)."""
 
     def __init__(self, camera: Camera, config: SlamConfig) -> None:
         self.camera = camera

@@ -90,6 +90,17 @@ class LocalMapper:
             if not wait and not inline:
                 return applied
 
+    def wait_for_mapping(self, protected: set[int], at_most: int) -> None:
+        """Block until at most ``at_most`` keyframes wait for their mapping, applying results as they come."""
+        while self.mapping_pending > at_most:
+            for job, result in self.backend.poll(wait=True, limit=1):
+                if isinstance(job, MappingJob):
+                    assert isinstance(result, MappingResult)
+                    self._after_mapping(job, result)
+                else:
+                    assert isinstance(result, BundleResult)
+                    self._after_bundle(job, result, protected)
+
     # ----------------------------------------------------------------- jobs
     def _mapping_job(self, kf: KeyFrame, behind: bool = False) -> MappingJob:
         m = self.map

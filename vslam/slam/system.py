@@ -207,8 +207,19 @@ class Slam:
         r = tracked.result
         m.count_tracking(tracked.visible, r.point_ids[r.point_ids >= 0])
         backlog = self.mapper.mapping_pending
-        if tracked.wants_keyframe and (backlog == 0 or (tracked.urgent and backlog < self.config.mapping_backlog)):
-            kf = m.insert_keyframe(index, timestamp, features, r.cam_from_world, r.point_ids, colors)
+        make = tracked.wants_keyframe and backlog == 0
+        pose = r.cam_from_world
+        if tracked.urgent and not make:
+            # tracking is running out of map: a keyframe now, while earlier ones are still being mapped; with
+            # the backlog full, wait for the mapper (tracking must not outrun the map)
+            if backlog >= self.config.mapping_backlog:
+                ref_before = m.keyframes[tracked.reference].cam_from_world
+                self._wait_for_mapper(self.config.mapping_backlog - 1)
+                if tracked.reference in m.keyframes:  # results applied meanwhile may have moved the keyframes
+                    pose = pose @ invert_pose(ref_before) @ m.keyframes[tracked.reference].cam_from_world
+            make = True
+        if make:
+            kf = m.insert_keyframe(index, timestamp, features, pose, r.point_ids, colors)
             self._last_record = self.records.add(index, timestamp, kf.id, np.eye(4))
             self.tracker.keyframe_made(index, features, kf.id, kf.cam_from_world, kf.point_ids)
             self.mapper.add_keyframe(kf)
@@ -222,6 +233,10 @@ class Slam:
             self._last_record = i
         self.tracker.frame_done(features, tracked)
         return False
+
+    def _wait_for_mapper(self, at_most: int) -> None:
+        ref = self.tracker.reference_keyframe
+        self.mapper.wait_for_mapping(set() if ref is None else {ref}, at_most)
 
     def _apply_backend(self, wait: bool) -> None:
         ref = self.tracker.reference_keyframe
