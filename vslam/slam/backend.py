@@ -7,6 +7,10 @@ job when it is submitted (deterministic, what ``--sync`` uses); ``thread`` and `
 beside tracking. Measured on the two-core machine in ``docs/backend.md``: gtsam and the Python parts of mapping
 hold the GIL, so a thread slows tracking; the process is the default.
 
+A bundle adjustment stops early (after its current Levenberg-Marquardt step) when a mapping job is submitted
+after it, as ORB-SLAM aborts its local BA for a new keyframe: triangulating the new keyframe matters more to
+tracking than the last steps of the previous adjustment. ``inline`` never stops early.
+
 The process worker keeps the features of the keyframes it has seen (they never change), so a job carries the
 features of a keyframe only the first time; :meth:`Backend.forget` drops them when the keyframe is removed.
 """
@@ -18,6 +22,7 @@ import multiprocessing
 import queue
 import threading
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -32,18 +37,33 @@ Result = MappingResult | BundleResult
 BACKENDS: tuple[str, ...] = ("inline", "thread", "process")
 
 
-def run_job(job: Job) -> Result:
-    """Run one job."""
+def run_job(job: Job, should_stop: Callable[[], bool] | None = None) -> Result:
+    """Run one job; a bundle adjustment ends early once ``should_stop()`` is true."""
     if isinstance(job, MappingJob):
         return map_keyframe(job)
-    return solve_any(job)
+    return solve_any(job, should_stop)
 
 
 @dataclass(frozen=True)
-class _Envelope:
+class Envelope:
+    """A job in transit to the worker."""
+
     seq: int
+    """Submission number."""
     job: Job
+    """The job."""
     forget: tuple[int, ...]
+    """Keyframes whose features the worker may drop."""
+    mappings_before: int
+    """Mapping jobs submitted before this one: a bundle adjustment stops early once more have been (a newer
+    keyframe waits for the worker)."""
+
+
+class _Counter:
+    """A number shared with a worker thread (a process gets a ``multiprocessing.Value``)."""
+
+    def __init__(self) -> None:
+        self.value = 0
 
 
 class Backend:
@@ -61,16 +81,18 @@ class Backend:
         self._jobs: Any = None
         self._results: Any = None
         self._worker: Any = None
+        self._mappings: Any = _Counter()
         if kind == "thread":
             self._jobs, self._results = queue.Queue(), queue.Queue()
-            self._worker = threading.Thread(target=serve, args=(self._jobs, self._results, False), daemon=True,
-                                            name="vslam-backend")
+            self._worker = threading.Thread(target=serve, args=(self._jobs, self._results, False, self._mappings),
+                                            daemon=True, name="vslam-backend")
             self._worker.start()
         elif kind == "process":
             ctx = multiprocessing.get_context("spawn")
             self._jobs, self._results = ctx.Queue(), ctx.Queue()
-            self._worker = ctx.Process(target=serve, args=(self._jobs, self._results, True), daemon=True,
-                                       name="vslam-backend")
+            self._mappings = ctx.Value("q", 0, lock=False)
+            self._worker = ctx.Process(target=serve, args=(self._jobs, self._results, True, self._mappings),
+                                       daemon=True, name="vslam-backend")
             self._worker.start()
 
     # ------------------------------------------------------------------- API
@@ -88,7 +110,10 @@ class Backend:
         send = job
         if self.kind == "process" and isinstance(job, MappingJob):
             send = job.with_views(self._strip(job.kf), tuple(self._strip(v) for v in job.views))
-        self._jobs.put(_Envelope(self._seq, send, tuple(self._forget)))
+        before = self._mappings.value
+        if isinstance(job, MappingJob):
+            self._mappings.value = before + 1  # a bundle adjustment running now stops at its next step
+        self._jobs.put(Envelope(self._seq, send, tuple(self._forget), before))
         self._seq += 1
         self._forget.clear()
 

@@ -9,6 +9,7 @@ chi-square test or lie behind the camera, and a second solve.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import gtsam
@@ -155,13 +156,14 @@ def solve(problem: BundleProblem) -> BundleResult:
     return BundleResult(problem.kf_ids, poses, problem.point_ids, points, inlier, initial_error, final_error)
 
 
-def solve_any(problem: BundleProblem) -> BundleResult:
-    """Solve with the problem's :attr:`~BundleProblem.solver`."""
+def solve_any(problem: BundleProblem, should_stop: Callable[[], bool] | None = None) -> BundleResult:
+    """Solve with the problem's :attr:`~BundleProblem.solver`; ``should_stop()`` may end the ``schur`` solver
+    early (see :func:`vslam.slam.bundle_schur.solve`)."""
     if problem.solver == "gtsam":
         return solve(problem)
     from vslam.slam.bundle_schur import solve as solve_schur
 
-    return solve_schur(problem)
+    return solve_schur(problem, should_stop)
 
 
 def warm_up() -> None:

@@ -47,6 +47,8 @@ the cost by less than 1e-5 relative or 1e-6 absolute.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 
 from vslam.slam.bundle import BundleProblem, BundleResult, _residual_test
@@ -264,8 +266,10 @@ def _predicted(st: _Structure, lin: _Linearization, dc: np.ndarray, dp: np.ndarr
 
 
 def _optimize(problem: BundleProblem, use: np.ndarray, poses: np.ndarray, points: np.ndarray,
-              iterations: int) -> tuple[np.ndarray, np.ndarray, float, float]:
-    """One Levenberg-Marquardt run on the observations ``use``: ``(poses, points, initial, final error)``."""
+              iterations: int, should_stop: Callable[[], bool] | None = None
+              ) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """One Levenberg-Marquardt run on the observations ``use``: ``(poses, points, initial, final error)``;
+    ``should_stop()`` true ends it after the current step."""
     if not use.any():
         return poses, points, 0.0, 0.0
     st = _Structure(problem, use)
@@ -297,13 +301,18 @@ def _optimize(problem: BundleProblem, use: np.ndarray, poses: np.ndarray, points
         decrease, error = error - new_error, new_error
         if decrease <= ABSOLUTE_TOL or decrease <= RELATIVE_TOL * (error + decrease):
             break
+        if should_stop is not None and should_stop():
+            break
         if accepted < iterations:
             lin = _Linearization(problem, st, new_residuals)
     return poses, points, initial, error
 
 
-def solve(problem: BundleProblem) -> BundleResult:
-    """Run the bundle adjustment; keyframes or points without observations keep their values."""
+def solve(problem: BundleProblem, should_stop: Callable[[], bool] | None = None) -> BundleResult:
+    """Run the bundle adjustment; keyframes or points without observations keep their values.
+
+    ``should_stop()``, asked after every accepted step, ends it early (as ORB-SLAM aborts a local BA when a new
+    keyframe arrives): the values reached so far are returned, with the outlier test on them."""
     use = np.ones(len(problem.obs_kf), dtype=bool)
     poses = np.array(problem.cam_from_world, dtype=float)
     points = np.array(problem.points, dtype=float)
@@ -312,9 +321,11 @@ def solve(problem: BundleProblem) -> BundleResult:
         passes = [(problem.iterations, False)]
     initial_error = final_error = 0.0
     for n, (iterations, then_filter) in enumerate(passes):
-        poses, points, start, final_error = _optimize(problem, use, poses, points, iterations)
+        poses, points, start, final_error = _optimize(problem, use, poses, points, iterations, should_stop)
         if n == 0:
             initial_error = start
+        if should_stop is not None and should_stop():
+            break
         if then_filter:
             use &= _residual_test(problem, poses, points)
     moved = np.zeros(len(poses), dtype=bool)

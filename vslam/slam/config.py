@@ -70,16 +70,10 @@ class SlamConfig:
     keyframe_tracked_ratio: float = 0.9
     """A keyframe is due when the frame tracks fewer than this fraction of the reference keyframe's points."""
     keyframe_urgent_ratio: float = 0.5
-    """Below this fraction of the landmarks the last keyframe was made with, a keyframe is made even while the
-    local mapper is still busy with earlier ones (up to ``mapping_backlog`` of them; beyond, tracking waits for
-    the mapper): tracking is running out of map. Half leaves the mapper a frame or two before the matches are
-    gone when they fall by a third per frame (a car turning)."""
-    mapping_backlog: int = 2
-    """Most keyframes waiting for the local mapper (tracking waits beyond); with one waiting, local bundle
-    adjustment is skipped so that triangulation catches up."""
-    mapping_partners_behind: int = 3
-    """Neighbours a keyframe triangulates and fuses with when it was made while the mapper was still busy
-    (instead of ``covisible_keyframes`` and their neighbours)."""
+    """A frame tracking fewer than this fraction of the landmarks the last keyframe was made with wants a
+    keyframe, and, while keyframes are still being mapped, waits for them (tracking must not outrun the map).
+    Half leaves the mapper a frame or two before the matches are gone when they fall by a third per frame (a car
+    turning)."""
     weak_inliers: int = 60
     """A frame tracked with fewer pose inliers is weak: its pose is output, but the next frame is still
     predicted from the last strong frame (at most ``max_weak_frames`` in a row)."""

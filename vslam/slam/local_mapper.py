@@ -62,12 +62,8 @@ class LocalMapper:
 
     # ------------------------------------------------------------ keyframes
     def add_keyframe(self, kf: KeyFrame) -> None:
-        """Queue the mapping of a keyframe just inserted into the map. When earlier keyframes still wait for
-        theirs, the mapper is behind: this one triangulates with its ``mapping_partners_behind`` best neighbours
-        only and fuses with them alone, which keeps tracking supplied with new landmarks at a fraction of the
-        cost."""
-        behind = self.mapping_pending > 0
-        self.backend.submit(self._mapping_job(kf, behind))
+        """Queue the mapping of a keyframe just inserted into the map."""
+        self.backend.submit(self._mapping_job(kf))
 
     def step(self, protected: set[int], wait: bool = False) -> int:
         """Apply a finished job (beside tracking: one per call, which bounds the cost of a frame), or with
@@ -102,12 +98,12 @@ class LocalMapper:
                     self._after_bundle(job, result, protected)
 
     # ----------------------------------------------------------------- jobs
-    def _mapping_job(self, kf: KeyFrame, behind: bool = False) -> MappingJob:
+    def _mapping_job(self, kf: KeyFrame) -> MappingJob:
         m = self.map
         cfg = self.config
-        partners = m.neighbours(kf.id, cfg.mapping_partners_behind if behind else cfg.covisible_keyframes)
+        partners = m.neighbours(kf.id, cfg.covisible_keyframes)
         second: list[int] = []
-        for n in [] if behind else partners:
+        for n in partners:
             second += m.neighbours(n, 5)
         targets = list(dict.fromkeys(partners + [k for k in second if k != kf.id]))
         view_ids = list(dict.fromkeys(partners + targets))

@@ -78,6 +78,7 @@ class Slam:
         self._last_pose: np.ndarray | None = None
         self._finished = False
         self._blas = ThreadpoolController()
+        self._waited_s = 0.0
 
     # ------------------------------------------------------------------ API
     @property
@@ -129,9 +130,11 @@ class Slam:
                 pose, inliers = self._write_initial_map(initial, colors)
                 keyframe = True
         else:
-            tracked = self.tracker.track(self.map, index, features)
+            self._waited_s = 0.0
+            tracked = self.tracker.track(self.map, index, features, self._wait_for_map)
             t2 = time.perf_counter()
-            track_s = t2 - t1
+            track_s = t2 - t1 - self._waited_s
+            map_s += self._waited_s
             if tracked is not None:
                 pose, inliers = tracked.result.cam_from_world, tracked.result.n_inliers
                 keyframe = self._after_tracking(index, timestamp, features, colors, tracked)
@@ -206,20 +209,8 @@ class Slam:
         m = self.map
         r = tracked.result
         m.count_tracking(tracked.visible, r.point_ids[r.point_ids >= 0])
-        backlog = self.mapper.mapping_pending
-        make = tracked.wants_keyframe and backlog == 0
-        pose = r.cam_from_world
-        if tracked.urgent and not make:
-            # tracking is running out of map: a keyframe now, while earlier ones are still being mapped; with
-            # the backlog full, wait for the mapper (tracking must not outrun the map)
-            if backlog >= self.config.mapping_backlog:
-                ref_before = m.keyframes[tracked.reference].cam_from_world
-                self._wait_for_mapper(self.config.mapping_backlog - 1)
-                if tracked.reference in m.keyframes:  # results applied meanwhile may have moved the keyframes
-                    pose = pose @ invert_pose(ref_before) @ m.keyframes[tracked.reference].cam_from_world
-            make = True
-        if make:
-            kf = m.insert_keyframe(index, timestamp, features, pose, r.point_ids, colors)
+        if tracked.wants_keyframe and self.mapper.mapping_pending == 0:
+            kf = m.insert_keyframe(index, timestamp, features, r.cam_from_world, r.point_ids, colors)
             self._last_record = self.records.add(index, timestamp, kf.id, np.eye(4))
             self.tracker.keyframe_made(index, features, kf.id, kf.cam_from_world, kf.point_ids)
             self.mapper.add_keyframe(kf)
@@ -234,9 +225,19 @@ class Slam:
         self.tracker.frame_done(features, tracked)
         return False
 
-    def _wait_for_mapper(self, at_most: int) -> None:
+    def _wait_for_map(self) -> bool:
+        """Wait for the keyframes being mapped and apply them (the tracker runs out of map); returns whether
+        there were any. The time counts as map work of the frame."""
+        if not self.mapper.mapping_pending:
+            return False
+        t0 = time.perf_counter()
         ref = self.tracker.reference_keyframe
-        self.mapper.wait_for_mapping(set() if ref is None else {ref}, at_most)
+        self.mapper.wait_for_mapping(set() if ref is None else {ref}, 0)
+        anchored = self.records.pose(self.map, self._last_record) if self._last_record >= 0 else None
+        if anchored is not None:
+            self.tracker.reanchor_last(self.map, *anchored)
+        self._waited_s += time.perf_counter() - t0
+        return True
 
     def _apply_backend(self, wait: bool) -> None:
         ref = self.tracker.reference_keyframe

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import enum
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -61,9 +62,6 @@ class Tracked:
     """Tracked with few inliers: its pose is output but it does not drive the motion model."""
     wants_keyframe: bool
     """Whether the frame should become a keyframe (when the mapper can take one)."""
-    urgent: bool
-    """The frame tracks so few of the reference keyframe's landmarks that a keyframe is due even while the
-    mapper is busy."""
 
 
 @dataclass
@@ -169,9 +167,15 @@ class Tracker:
         self._last_kf_frame = index
 
     # ------------------------------------------------------------- tracking
-    def track(self, the_map: Map, index: int, features: Features) -> Tracked | None:
+    def track(self, the_map: Map, index: int, features: Features,
+              wait_for_map: Callable[[], bool] | None = None) -> Tracked | None:
         """Track a frame: the motion model (or the reference keyframe, or relocalization when lost), then the
-        local map. None when lost."""
+        local map. None when lost.
+
+        When the first stage finds fewer than ``keyframe_urgent_ratio`` of the landmarks the last keyframe was
+        made with, tracking is running out of map: ``wait_for_map()`` (given by the map's owner) then waits for
+        the keyframes still being mapped and applies them, so that the local-map search sees their new
+        landmarks (tracking must not outrun the map)."""
         last = self._last
         assert last is not None
         grid = PixelGrid(features.undistorted, GRID_CELL_PX)
@@ -194,6 +198,10 @@ class Tracker:
         if result is None:
             self._set_lost(index)
             return None
+        cfg = self.config
+        if wait_for_map is not None and result.n_inliers < cfg.keyframe_urgent_ratio * self._last_kf_inliers:
+            wait_for_map()
+            result = TrackResult(result.cam_from_world, the_map.resolve(result.point_ids), result.n_inliers)
         counts = the_map.observer_counts(result.point_ids)
         if not counts and last.ref_kf in the_map.keyframes:
             counts[last.ref_kf] = 1
@@ -204,7 +212,6 @@ class Tracker:
             return None
         self.state = TrackingState.OK
         ref = max(counts, key=lambda k: (counts[k], k)) if counts else last.ref_kf
-        cfg = self.config
         streak = self._weak
         weak = result.n_inliers < cfg.weak_inliers and streak < cfg.max_weak_frames
         if weak:
@@ -216,8 +223,8 @@ class Tracker:
         # after a run of weak frames the matches are dwindling, not blurred away for a frame: a keyframe with
         # as few as min_tracked inliers brings new landmarks before tracking is lost
         floor = cfg.min_tracked if streak >= cfg.max_weak_frames else cfg.keyframe_min_inliers
-        wants, urgent = self._need_keyframe(the_map, index, result, ref, floor) if not weak else (False, False)
-        return Tracked(result, ref, visible, weak, wants, urgent)
+        wants = not weak and self._need_keyframe(the_map, index, result, ref, floor)
+        return Tracked(result, ref, visible, weak, wants)
 
     def _set_lost(self, index: int) -> None:
         if self.state == TrackingState.OK:
@@ -227,24 +234,20 @@ class Tracker:
         self._velocity = None
         self._weak = 0
 
-    def _need_keyframe(self, the_map: Map, index: int, result: TrackResult, ref: int,
-                       min_inliers: int) -> tuple[bool, bool]:
-        """``(wanted, urgent)``: a keyframe is wanted when the frame tracks fewer than
-        ``keyframe_tracked_ratio`` of the reference keyframe's well-observed landmarks; it is urgent when the
-        frame tracks fewer than ``keyframe_urgent_ratio`` of the landmarks the last keyframe was made with
-        (tracking is running out of map, whatever the reference keyframe's landmarks look like while their
-        observations are still being added)."""
+    def _need_keyframe(self, the_map: Map, index: int, result: TrackResult, ref: int, min_inliers: int) -> bool:
+        """A keyframe is wanted when the frame tracks fewer than ``keyframe_tracked_ratio`` of the reference
+        keyframe's well-observed landmarks, or fewer than ``keyframe_urgent_ratio`` of the landmarks the last
+        keyframe was made with (the reference keyframe's landmarks lag while their observations are added)."""
         cfg = self.config
         kf = the_map.keyframes[ref]
         min_obs = 3 if len(the_map.keyframes) > 2 else 2
         ids = kf.point_ids[kf.point_ids >= 0]
         ref_tracked = int((the_map.n_observations(ids) >= min_obs).sum())
         since = index - self._last_kf_frame
-        c1 = since >= self._min_interval()
-        enough = result.n_inliers >= min_inliers
-        urgent = bool(c1 and enough and result.n_inliers < cfg.keyframe_urgent_ratio * self._last_kf_inliers)
-        wanted = bool(c1 and enough and result.n_inliers < cfg.keyframe_tracked_ratio * ref_tracked)
-        return wanted or urgent, urgent
+        if since < self._min_interval() or result.n_inliers < min_inliers:
+            return False
+        return bool(result.n_inliers < cfg.keyframe_tracked_ratio * ref_tracked
+                    or result.n_inliers < cfg.keyframe_urgent_ratio * self._last_kf_inliers)
 
     def _min_interval(self) -> int:
         if self.config.keyframe_min_interval > 0:

@@ -7,9 +7,10 @@ import signal
 from typing import Any
 
 
-def serve(jobs: Any, results: Any, in_process: bool) -> None:
+def serve(jobs: Any, results: Any, in_process: bool, mappings: Any) -> None:
     """Run the jobs of queue ``jobs`` until ``None`` arrives, putting each result on ``results``; an exception is
-    put there instead and ends the loop (the owner raises it)."""
+    put there instead and ends the loop (the owner raises it). ``mappings.value`` counts the mapping jobs
+    submitted so far: a bundle adjustment stops early once it exceeds its envelope's ``mappings_before``."""
     if in_process:
         _prepare_process()
     from vslam.slam.backend import run_job
@@ -33,7 +34,7 @@ def serve(jobs: Any, results: Any, in_process: bool) -> None:
             job = envelope.job
             if in_process and isinstance(job, MappingJob):
                 job = job.with_views(restore(job.kf), tuple(restore(v) for v in job.views))
-            results.put(run_job(job))
+            results.put(run_job(job, lambda before=envelope.mappings_before: bool(mappings.value > before)))
         except BaseException as exc:  # noqa: BLE001 - reported to the owner, which raises it
             results.put(exc)
             return
