@@ -79,29 +79,20 @@ class PixelGrid:
             return np.zeros(0, np.int64), np.zeros(0, np.int64)
         qij = np.floor(q / self.cell).astype(np.int64)
         reach = np.maximum(np.ceil(r / self.cell).astype(np.int64), 1)
-        k_max = int(reach.max())
-        qs, ps = [], []
-        for di in range(-k_max, k_max + 1):
-            for dj in range(-k_max, k_max + 1):
-                ring = max(abs(di), abs(dj))
-                sel = np.flatnonzero(reach >= ring) if ring > 1 else None
-                qi_ = qij if sel is None else qij[sel]
-                if len(qi_) == 0:
-                    continue
-                key = self._hash(qi_[:, 0] + di, qi_[:, 1] + dj)
-                lo = np.searchsorted(self._sorted, key, side="left")
-                hi = np.searchsorted(self._sorted, key, side="right")
-                n = hi - lo
-                if not n.any():
-                    continue
-                ids = np.arange(len(qi_)) if sel is None else sel
-                qs.append(np.repeat(ids, n))
-                offs = np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)
-                ps.append(self._order[np.repeat(lo, n) + offs])
-        if not qs:
+        # every (query, neighbouring cell) pair at once, the cells of a query in row-major order
+        side = 2 * reach + 1
+        n_cells = side * side
+        owner = np.repeat(np.arange(len(q)), n_cells)
+        local = np.arange(int(n_cells.sum())) - np.repeat(np.cumsum(n_cells) - n_cells, n_cells)
+        s, k = side[owner], reach[owner]
+        key = self._hash(qij[owner, 0] + local // s - k, qij[owner, 1] + local % s - k)
+        lo = np.searchsorted(self._sorted, key, side="left")
+        n = np.searchsorted(self._sorted, key, side="right") - lo
+        if not n.any():
             return np.zeros(0, np.int64), np.zeros(0, np.int64)
-        qi = np.concatenate(qs)
-        pi = np.concatenate(ps)
+        offs = np.arange(int(n.sum())) - np.repeat(np.cumsum(n) - n, n)
+        qi = np.repeat(owner, n)
+        pi = self._order[np.repeat(lo, n) + offs]
         d2 = ((q[qi] - self.points[pi]) ** 2).sum(1)
         keep = d2 <= r[qi] ** 2
         return qi[keep], pi[keep]
