@@ -17,7 +17,7 @@ from vslam.slam.features import Features
 from vslam.slam.geometry import project
 from vslam.slam.local_mapper import build_problem
 from vslam.slam.map import Map
-from vslam.transforms import make_pose, so3_exp
+from vslam.transforms import look_at, make_pose, so3_exp
 
 CAMERA = Camera(width=640, height=480, fx=500.0, fy=500.0, cx=320.0, cy=240.0)
 CONFIG = SlamConfig.for_image(CAMERA.width, CAMERA.height)
@@ -31,14 +31,6 @@ iteration lowers the error (half the sum of squared whitened residuals) by less 
 fixed keyframe (scale gauge free) the solve ends 2.5e-4 off, and an unoptimized pose or point is 1e-2 off."""
 
 
-def _look_at(center: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """``cam_from_world`` of a camera at ``center`` with its z axis towards ``target`` (x right, y down)."""
-    z = (target - center) / np.linalg.norm(target - center)
-    x = np.cross([0.0, 1.0, 0.0], z)
-    x /= np.linalg.norm(x)
-    rot = np.stack([x, np.cross(z, x), z])
-    return make_pose(rot, -rot @ center)
-
 
 def _scene(seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.random.Generator]:
     """True ``(cam_from_world (K, 4, 4), points (P, 3), rng)``: cameras 6 m from the centre of a 3 m cube of
@@ -48,7 +40,7 @@ def _scene(seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.random.Generator]:
     poses = []
     for a in np.radians(np.linspace(-25.0, 25.0, N_KF)):
         center = target + 6.0 * np.array([np.sin(a), 0.0, -np.cos(a)]) + rng.normal(0.0, 0.05, 3)
-        poses.append(_look_at(center, target + rng.normal(0.0, 0.1, 3)))
+        poses.append(look_at(center, target + rng.normal(0.0, 0.1, 3)))
     pts = target + rng.uniform(-1.5, 1.5, (N_POINTS, 3))
     for pose in poses:
         uv, z = project(CAMERA.K, pose, pts)

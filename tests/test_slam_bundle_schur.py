@@ -14,7 +14,7 @@ import pytest
 
 from vslam.slam import bundle, bundle_schur
 from vslam.slam.bundle import BundleProblem
-from vslam.transforms import invert_pose, make_pose, rotation_angle, so3_exp
+from vslam.transforms import invert_pose, look_at, make_pose, rotation_angle, so3_exp
 
 FX, FY, CX, CY = 500.0, 500.0, 320.0, 240.0
 N_KF, N_FIXED, N_POINTS = 6, 2, 400
@@ -23,14 +23,6 @@ TOL = 1e-6
 practice; the stopping rule (an iteration lowering the cost by less than 1e-6 absolute) allows an rms residual of
 ~3e-5 px over 2400 observations, i.e. ~4e-7 m at 6 m. An unoptimized pose or point is 1e-2 off."""
 
-
-def _look_at(center: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """``cam_from_world`` of a camera at ``center`` with its z axis towards ``target`` (x right, y down)."""
-    z = (target - center) / np.linalg.norm(target - center)
-    x = np.cross([0.0, 1.0, 0.0], z)
-    x /= np.linalg.norm(x)
-    rot = np.stack([x, np.cross(z, x), z])
-    return make_pose(rot, -rot @ center)
 
 
 def _project(pose: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -45,7 +37,7 @@ def _scene(seed: int) -> tuple[np.ndarray, np.ndarray, np.random.Generator]:
     poses = []
     for a in np.radians(np.linspace(-25.0, 25.0, N_KF)):
         center = target + 6.0 * np.array([np.sin(a), 0.0, -np.cos(a)]) + rng.normal(0.0, 0.05, 3)
-        poses.append(_look_at(center, target + rng.normal(0.0, 0.1, 3)))
+        poses.append(look_at(center, target + rng.normal(0.0, 0.1, 3)))
     pts = target + rng.uniform(-1.5, 1.5, (N_POINTS, 3))
     for pose in poses:
         uv, z = _project(pose, pts)

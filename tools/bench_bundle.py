@@ -37,18 +37,11 @@ import numpy as np  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from vslam.transforms import invert_pose, make_pose, rotation_angle, so3_exp  # noqa: E402
+from vslam.transforms import invert_pose, look_at, make_pose, rotation_angle, so3_exp  # noqa: E402
 
 if TYPE_CHECKING:  # the solvers (and gtsam) are imported in main, after the CPU pinning
     from vslam.slam.bundle import BundleProblem, BundleResult
 
-
-def _look_at(center: np.ndarray, target: np.ndarray) -> np.ndarray:
-    z = (target - center) / np.linalg.norm(target - center)
-    x = np.cross([0.0, 1.0, 0.0], z)
-    x /= np.linalg.norm(x)
-    rot = np.stack([x, np.cross(z, x), z])
-    return make_pose(rot, -rot @ center)
 
 
 def synthetic(kind: str, seed: int = 0) -> BundleProblem:
@@ -59,7 +52,7 @@ def synthetic(kind: str, seed: int = 0) -> BundleProblem:
     if kind == "teddy":
         intr, size, n_kf, n_fixed, n_pts, track = (517.3, 516.5, 318.6, 255.3), (640, 480), 18, 2, 1400, 6.3
         target = np.array([0.0, 0.0, 1.5])
-        poses = [_look_at(target + 1.5 * np.array([np.sin(a), 0.1 * np.cos(3 * a), -np.cos(a)]),
+        poses = [look_at(target + 1.5 * np.array([np.sin(a), 0.1 * np.cos(3 * a), -np.cos(a)]),
                           target + rng.normal(0.0, 0.05, 3)) for a in np.radians(np.linspace(-40, 40, n_kf))]
         depth = (0.8, 2.5)
     else:

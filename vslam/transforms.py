@@ -90,6 +90,17 @@ def make_pose(rotation: FloatArray, translation: FloatArray) -> FloatArray:
     return out
 
 
+def look_at(center: FloatArray, target: FloatArray) -> FloatArray:
+    """``cam_from_world`` ``(4, 4)`` of a camera at ``center`` ``(3,)`` with its z axis towards ``target`` ``(3,)``
+    (x right, y down: the world's y axis points down in the image); the view direction must not be vertical."""
+    center = np.asarray(center, dtype=float)
+    z = (np.asarray(target, dtype=float) - center) / np.linalg.norm(np.asarray(target, dtype=float) - center)
+    x = np.cross([0.0, 1.0, 0.0], z)
+    x /= np.linalg.norm(x)
+    rot = np.stack([x, np.cross(z, x), z])
+    return make_pose(rot, -rot @ center)
+
+
 def invert_pose(pose: FloatArray) -> FloatArray:
     """Inverse of rigid poses ``(..., 4, 4)`` (``b_from_a`` from ``a_from_b``) without a general inverse."""
     pose = np.asarray(pose, dtype=float)

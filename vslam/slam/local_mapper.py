@@ -15,7 +15,7 @@ from collections.abc import Callable
 import numpy as np
 
 from vslam.camera import Camera
-from vslam.slam.backend import Backend
+from vslam.slam.backend import Backend, Job, Result
 from vslam.slam.bundle import BundleProblem, BundleResult
 from vslam.slam.config import SlamConfig
 from vslam.slam.features import scale_sigma2
@@ -76,12 +76,7 @@ class LocalMapper:
             if not done:
                 return applied
             for job, result in done:
-                if isinstance(job, MappingJob):
-                    assert isinstance(result, MappingResult)
-                    self._after_mapping(job, result)
-                else:
-                    assert isinstance(result, BundleResult)
-                    self._after_bundle(job, result, protected)
+                self._apply(job, result, protected)
             applied += len(done)
             if not wait and not inline:
                 return applied
@@ -90,12 +85,15 @@ class LocalMapper:
         """Block until at most ``at_most`` keyframes wait for their mapping, applying results as they come."""
         while self.mapping_pending > at_most:
             for job, result in self.backend.poll(wait=True, limit=1):
-                if isinstance(job, MappingJob):
-                    assert isinstance(result, MappingResult)
-                    self._after_mapping(job, result)
-                else:
-                    assert isinstance(result, BundleResult)
-                    self._after_bundle(job, result, protected)
+                self._apply(job, result, protected)
+
+    def _apply(self, job: Job, result: Result, protected: set[int]) -> None:
+        if isinstance(job, MappingJob):
+            assert isinstance(result, MappingResult)
+            self._after_mapping(job, result)
+        else:
+            assert isinstance(result, BundleResult)
+            self._after_bundle(job, result, protected)
 
     # ----------------------------------------------------------------- jobs
     def _mapping_job(self, kf: KeyFrame) -> MappingJob:
