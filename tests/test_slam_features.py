@@ -1,65 +1,220 @@
-"""The grid distribution of ORB keypoints against a plain per-keypoint reference of the same rule."""
+"""ORB extraction: one OpenCV detectAndCompute per frame, and the grid that keeps the features spread.
+
+The grid is checked against a plain per-keypoint reference of its rule; the extractor on real frames of the
+bundled teddy sample: its features are a subset of what one ``detectAndCompute`` with the same settings returns
+(same descriptors), the level budgets hold, no cell takes more than its share while another has candidates left,
+weak corners only fill cells short of strong ones.
+"""
 
 from __future__ import annotations
 
+from pathlib import Path
+from typing import Any
+
 import cv2
 import numpy as np
+import pytest
 
 from vslam.camera import Camera
 from vslam.slam.config import SlamConfig
-from vslam.slam.features import OrbExtractor
+from vslam.slam.features import Features, OrbExtractor
+
+SAMPLE = Path(__file__).resolve().parents[1] / "datasets" / "tum_fr3_teddy_sample"
+CAMERA = Path(__file__).resolve().parents[1] / "calib" / "tum_fr3.yaml"
 
 
-def _reference(extractor: OrbExtractor, strong: list[cv2.KeyPoint], weak: list[cv2.KeyPoint]) -> list[int]:
-    """Indices into strong + weak, chosen one keypoint at a time as the rule says."""
-    cfg, cam = extractor.config, extractor.camera
-    kps = strong + weak
+def _frames(step: int = 33) -> list[np.ndarray]:
+    """A few ``(480, 640)`` uint8 gray frames of the sample."""
+    files = sorted((SAMPLE / "rgb").glob("*.png"))[::step]
+    return [cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) for p in files]
+
+
+def _one_call(config: SlamConfig, image: np.ndarray) -> tuple[list[cv2.KeyPoint], np.ndarray]:
+    """One ``detectAndCompute`` with the settings the extractor is meant to use, built independently of it."""
+    orb = cv2.ORB_create(nfeatures=int(round(config.n_features * OrbExtractor.candidate_factor)),
+                         scaleFactor=config.scale_factor, nlevels=config.n_levels, edgeThreshold=19, patchSize=31,
+                         fastThreshold=config.fast_threshold_min, scoreType=cv2.ORB_FAST_SCORE)
+    keypoints, desc = orb.detectAndCompute(image, None)
+    return list(keypoints), desc
+
+
+def _grid(config: SlamConfig, camera: Camera, lv: int) -> tuple[int, float, int, int, int]:
+    """Budget, cell side, columns, rows and per-cell share of level ``lv``, from the rule's definition."""
+    share = (1.0 / config.scale_factor) ** np.arange(config.n_levels)
+    budgets = [max(1, int(np.round(config.n_features * s / share.sum()))) for s in share]
+    budget = budgets[lv] if lv < config.n_levels - 1 else max(1, config.n_features - sum(budgets[:-1]))
+    cell = config.grid_cell_px * config.scale_factor**lv
+    cols, rows = max(1, int(np.ceil(camera.width / cell))), max(1, int(np.ceil(camera.height / cell)))
+    return budget, cell, cols, rows, max(1, int(np.ceil(budget / (cols * rows))))
+
+
+def _reference(config: SlamConfig, camera: Camera, pts: np.ndarray, score: np.ndarray,
+               octaves: np.ndarray) -> list[int]:
+    """Indices of the candidates chosen one keypoint at a time as the rule says."""
     out: list[int] = []
-    for lv in sorted({k.octave for k in kps}):
-        budget = int(extractor._level_budget[lv])
-        cell = cfg.grid_cell_px * cfg.scale_factor**lv
-        ncx, ncy = max(1, int(np.ceil(cam.width / cell))), max(1, int(np.ceil(cam.height / cell)))
-        per_cell = max(1, int(np.ceil(budget / (ncx * ncy))))
-        mine = [i for i in range(len(kps)) if kps[i].octave == lv]
-        strong_here = sorted((i for i in mine if i < len(strong)), key=lambda i: -kps[i].response)
-        taken_keys = {(int(kps[i].pt[0] * 4), int(kps[i].pt[1] * 4)) for i in strong_here}
-        weak_here = sorted((i for i in mine if i >= len(strong)), key=lambda i: -kps[i].response)
-        weak_here = [i for i in weak_here if (int(kps[i].pt[0] * 4), int(kps[i].pt[1] * 4)) not in taken_keys]
+    for lv in range(config.n_levels):
+        budget, cell, cols, rows, per_cell = _grid(config, camera, lv)
+        mine = sorted((i for i in range(len(pts)) if octaves[i] == lv), key=lambda i: -score[i])  # stable
         counts: dict[int, int] = {}
         picked, spare = [], []
-        for i in strong_here + weak_here:
-            x, y = kps[i].pt
-            c = min(int(y / cell), ncy - 1) * ncx + min(int(x / cell), ncx - 1)
+        for i in mine:
+            x, y = pts[i]
+            c = min(int(y / cell), rows - 1) * cols + min(int(x / cell), cols - 1)
             if counts.get(c, 0) < per_cell:
                 counts[c] = counts.get(c, 0) + 1
                 picked.append(i)
-            elif i < len(strong):
+            elif score[i] >= config.fast_threshold:
                 spare.append(i)
-        if len(picked) > budget:
-            picked = sorted(picked, key=lambda i: -kps[i].response)[:budget]
+        picked = sorted(picked, key=lambda i: -score[i])[:budget]
         out += picked + spare[: max(0, budget - len(picked))]
     return out
 
 
+def _camera() -> Camera:
+    return Camera(width=640, height=480, fx=500.0, fy=500.0, cx=320.0, cy=240.0)
+
+
 def test_distribution_follows_the_rule() -> None:
     rng = np.random.default_rng(4)
-    camera = Camera(width=640, height=480, fx=500.0, fy=500.0, cx=320.0, cy=240.0)
-    extractor = OrbExtractor(camera, SlamConfig(n_features=300, n_levels=3))
+    camera = _camera()
+    config = SlamConfig(n_features=300, n_levels=3)
+    extractor = OrbExtractor(camera, config)
     for trial in range(5):
-        def keypoints(n: int, dense: bool) -> list[cv2.KeyPoint]:
-            # clustered corners (some cells crowded, some empty) with repeated responses
-            centre = rng.uniform([0, 0], [640, 480], (4, 2))
-            xy = centre[rng.integers(0, 4, n)] + rng.normal(0, 60 if dense else 150, (n, 2))
-            xy = np.clip(xy, 0, [639.9, 479.9]).astype(np.float32)
-            resp = rng.choice(np.linspace(1e-4, 1e-2, 40), n)
-            return [cv2.KeyPoint(float(x), float(y), 31, -1, float(r), int(o))
-                    for (x, y), r, o in zip(xy, resp, rng.integers(0, 3, n), strict=True)]
-        strong = keypoints(400, dense=True)
-        weak = keypoints(500, dense=False) + [cv2.KeyPoint(k.pt[0], k.pt[1], 31, -1, k.response * 0.5, k.octave)
-                                              for k in strong[:50]]  # the weak pass finds strong corners again
-        got = extractor._distribute(strong, weak)
-        kps = strong + weak
-        want = [kps[i] for i in _reference(extractor, strong, weak)]
-        assert [(k.pt, k.octave, k.response) for k in got] == [(k.pt, k.octave, k.response) for k in want], trial
+        # clustered corners (some cells crowded, some empty), FAST-like integer scores with many ties
+        n = 900
+        centre = rng.uniform([0, 0], [640, 480], (4, 2))
+        pts = np.clip(centre[rng.integers(0, 4, n)] + rng.normal(0, 100, (n, 2)), 0, [639.9, 479.9])
+        score = rng.integers(config.fast_threshold_min, 60, n).astype(np.float64)
+        octaves = rng.integers(0, 3, n)
+        got = extractor.distribute(pts, score, octaves)
+        assert got.tolist() == _reference(config, camera, pts, score, octaves), trial
         for lv in range(3):
-            assert sum(1 for k in got if k.octave == lv) <= extractor._level_budget[lv]
+            assert np.sum(octaves[got] == lv) <= _grid(config, camera, lv)[0]
+
+
+def test_level_grids_follow_the_geometric_series() -> None:
+    config = SlamConfig.for_image(1226, 370)
+    camera = Camera(width=1226, height=370, fx=700.0, fy=700.0, cx=613.0, cy=185.0)
+    extractor = OrbExtractor(camera, config)
+    assert len(extractor.levels) == config.n_levels
+    for lv, grid in enumerate(extractor.levels):
+        assert (grid.budget, grid.cell, grid.cols, grid.rows, grid.per_cell) == _grid(config, camera, lv)
+    budgets = [g.budget for g in extractor.levels]
+    assert budgets == sorted(budgets, reverse=True) and sum(budgets) == config.n_features
+
+
+class _CountingOrb:
+    """Passes calls to a real ``cv2.ORB`` and records their names."""
+
+    def __init__(self, orb: Any) -> None:
+        self.orb, self.calls = orb, []
+
+    def __getattr__(self, name: str) -> Any:
+        self.calls.append(name)
+        return getattr(self.orb, name)
+
+
+def test_one_orb_call_per_frame() -> None:
+    extractor = OrbExtractor(Camera.load(CAMERA), SlamConfig.for_image(640, 480))
+    orbs = [name for name, value in vars(extractor).items() if isinstance(value, cv2.Feature2D)]
+    assert len(orbs) == 1  # one ORB object, hence one pyramid per call
+    counting = _CountingOrb(getattr(extractor, orbs[0]))
+    setattr(extractor, orbs[0], counting)
+    features = extractor(_frames()[0])
+    assert len(features) > 500 and counting.calls == ["detectAndCompute"]
+
+
+def _candidate_index(features: Features, keypoints: list[cv2.KeyPoint]) -> np.ndarray:
+    """``(N,)`` index of each feature among the keypoints of one detectAndCompute call (same position and level)."""
+    where = {(k.pt[0], k.pt[1], k.octave): i for i, k in enumerate(keypoints)}
+    return np.array([where[(x, y, int(o))] for (x, y), o in zip(features.pixels, features.octaves, strict=True)])
+
+
+def test_features_are_a_subset_of_one_detect_and_compute() -> None:
+    camera = Camera.load(CAMERA)
+    config = SlamConfig.for_image(camera.width, camera.height)
+    extractor = OrbExtractor(camera, config)
+    for image in _frames():
+        features = extractor(image)
+        keypoints, desc = _one_call(config, image)
+        idx = _candidate_index(features, keypoints)
+        assert len(np.unique(idx)) == len(idx) <= config.n_features
+        np.testing.assert_array_equal(features.descriptors, desc[idx])  # described once, in that call
+        np.testing.assert_array_equal(features.angles, np.array([keypoints[i].angle for i in idx], np.float32))
+        assert features.pixels.dtype == np.float64 and features.pixels.shape == (len(idx), 2)
+        assert features.descriptors.dtype == np.uint8 and features.descriptors.shape == (len(idx), 32)
+        assert features.angles.dtype == np.float32 and features.octaves.dtype.kind == "i"
+        np.testing.assert_array_equal(features.undistorted, features.pixels)  # the TUM camera has no distortion
+
+
+def test_budgets_and_cell_shares_on_real_frames() -> None:
+    camera = Camera.load(CAMERA)
+    config = SlamConfig.for_image(camera.width, camera.height)
+    extractor = OrbExtractor(camera, config)
+    for image in _frames():
+        features = extractor(image)
+        keypoints, _ = _one_call(config, image)
+        chosen = np.zeros(len(keypoints), bool)
+        chosen[_candidate_index(features, keypoints)] = True
+        score = np.array([k.response for k in keypoints])
+        strong = score >= config.fast_threshold
+        for lv in range(config.n_levels):
+            budget, cell, cols, rows, per_cell = _grid(config, camera, lv)
+            on = np.array([k.octave == lv for k in keypoints])
+            assert np.sum(chosen & on) <= budget
+            if np.sum(on) >= budget:
+                assert np.sum(chosen & on) == budget or not np.any(on & ~chosen & strong)
+            xy = np.array([k.pt for k in keypoints])
+            c = np.minimum((xy[:, 1] / cell).astype(int), rows - 1) * cols + np.minimum((xy[:, 0] / cell).astype(int),
+                                                                                   cols - 1)
+            taken = np.bincount(c[chosen & on], minlength=rows * cols)
+            left = np.bincount(c[on & ~chosen], minlength=rows * cols)
+            if taken.max(initial=0) > per_cell:  # over its share only when no cell with room has candidates left
+                assert not np.any((taken < per_cell) & (left > 0)), lv
+            for cc in np.flatnonzero(np.bincount(c[chosen & on & ~strong], minlength=rows * cols)):
+                # a weak corner only where every strong corner of its cell was taken
+                assert not np.any((c == cc) & on & strong & ~chosen), (lv, cc)
+
+
+def test_strong_means_found_at_the_normal_threshold() -> None:
+    """A FAST score at least ``fast_threshold`` in a low-threshold pass is exactly a normal-threshold corner."""
+    config = SlamConfig()
+    image = _frames()[1]
+    low = cv2.FastFeatureDetector_create(config.fast_threshold_min).detect(image)
+    normal = cv2.FastFeatureDetector_create(config.fast_threshold).detect(image)
+    assert {k.pt for k in low if k.response >= config.fast_threshold} == {k.pt for k in normal}
+    assert len(low) > len(normal) > 100
+
+
+def test_weak_corners_fill_low_contrast_cells() -> None:
+    rng = np.random.default_rng(1)
+    strong = 60 + 140 * np.kron(rng.integers(0, 2, (15, 10)), np.ones((32, 32)))  # left: high contrast
+    faint = 120 + 20 * np.kron(rng.integers(0, 2, (60, 40)), np.ones((8, 8)))  # right: FAST scores below 20
+    image = cv2.GaussianBlur(np.hstack([strong, faint]).astype(np.uint8), (5, 5), 1.0)
+    config = SlamConfig(n_features=500)
+    features = OrbExtractor(_camera(), config)(image)
+    right = features.pixels[:, 0] > 340
+    assert right.sum() > 50 and (~right).sum() > 50
+    keypoints, _ = _one_call(config, image)
+    scores = {(k.pt[0], k.pt[1]): k.response for k in keypoints}
+    assert all(scores[(x, y)] < config.fast_threshold for x, y in features.pixels[right])
+    assert len(cv2.ORB_create(nfeatures=500).detect(image[:, 330:], None)) == 0  # a normal threshold finds none
+
+
+def test_deterministic() -> None:
+    camera = Camera.load(CAMERA)
+    config = SlamConfig.for_image(camera.width, camera.height)
+    image = _frames()[2]
+    a, b = OrbExtractor(camera, config)(image), OrbExtractor(camera, config)
+    for other in (b(image), b(image.copy())):
+        for field in ("pixels", "undistorted", "octaves", "angles", "descriptors"):
+            np.testing.assert_array_equal(getattr(a, field), getattr(other, field))
+
+
+@pytest.mark.parametrize("value", [0, 128, 255])
+def test_blank_image_gives_empty_features(value: int) -> None:
+    features = OrbExtractor(_camera(), SlamConfig())(np.full((480, 640), value, np.uint8))
+    assert len(features) == 0
+    assert features.pixels.shape == features.undistorted.shape == (0, 2)
+    assert features.descriptors.shape == (0, 32) and features.descriptors.dtype == np.uint8
+    assert features.octaves.shape == features.angles.shape == (0,)
