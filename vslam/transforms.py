@@ -11,6 +11,8 @@ Conventions used across the project:
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 FloatArray = np.ndarray
@@ -133,12 +135,19 @@ def skew(v: FloatArray) -> FloatArray:
 
 def so3_exp(w: FloatArray) -> FloatArray:
     """Rotation matrix of an axis-angle vector ``(3,)`` (Rodrigues)."""
-    w = np.asarray(w, dtype=float)
-    theta = float(np.linalg.norm(w))
-    k = skew(w)
+    x, y, z = (float(v) for v in np.asarray(w, dtype=float).reshape(3))
+    theta2 = x * x + y * y + z * z
+    theta = math.sqrt(theta2)
     if theta < 1e-8:
-        return np.eye(3) + k + 0.5 * k @ k
-    return np.eye(3) + np.sin(theta) / theta * k + (1 - np.cos(theta)) / theta**2 * k @ k
+        a, b = 1.0, 0.5
+    else:
+        a, b = math.sin(theta) / theta, (1.0 - math.cos(theta)) / theta2
+    # I + a K + b K^2 with K = [w]x, K^2 = w w^T - |w|^2 I, written out (a hot path: no temporary matrices)
+    return np.array([
+        [1.0 - b * (y * y + z * z), b * x * y - a * z, b * x * z + a * y],
+        [b * x * y + a * z, 1.0 - b * (x * x + z * z), b * y * z - a * x],
+        [b * x * z - a * y, b * y * z + a * x, 1.0 - b * (x * x + y * y)],
+    ])
 
 
 def rotation_angle(r: FloatArray) -> FloatArray:
