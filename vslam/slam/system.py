@@ -231,20 +231,25 @@ class Slam:
         if not self.mapper.mapping_pending:
             return False
         t0 = time.perf_counter()
-        ref = self.tracker.reference_keyframe
-        self.mapper.wait_for_mapping(set() if ref is None else {ref}, 0)
-        anchored = self.records.pose(self.map, self._last_record) if self._last_record >= 0 else None
-        if anchored is not None:
-            self.tracker.reanchor_last(self.map, *anchored)
+        self.mapper.wait_for_mapping(self._protected(), 0)
+        self._reanchor_last()
         self._waited_s += time.perf_counter() - t0
         return True
 
     def _apply_backend(self, wait: bool) -> None:
+        if self.mapper.step(self._protected(), wait=wait):
+            self._reanchor_last()
+
+    def _protected(self) -> set[int]:
+        """Keyframes that culling must keep: the tracker's reference."""
         ref = self.tracker.reference_keyframe
-        if self.mapper.step(set() if ref is None else {ref}, wait=wait) and self._last_record >= 0:
-            anchored = self.records.pose(self.map, self._last_record)
-            if anchored is not None:
-                self.tracker.reanchor_last(self.map, *anchored)
+        return set() if ref is None else {ref}
+
+    def _reanchor_last(self) -> None:
+        """The keyframes moved: the tracker's last frame follows its record's reference keyframe."""
+        anchored = self.records.pose(self.map, self._last_record) if self._last_record >= 0 else None
+        if anchored is not None:
+            self.tracker.reanchor_last(self.map, *anchored)
 
     def _remove_keyframe(self, kf_id: int) -> None:
         """Remove a culled keyframe, moving the frames anchored to it to a neighbour."""
