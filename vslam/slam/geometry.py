@@ -14,6 +14,10 @@ from vslam.transforms import orthonormalize_pose, so3_exp
 CHI2_2DOF = 5.991
 """95 % quantile of the chi-square distribution with 2 degrees of freedom (reprojection outlier test)."""
 
+POSE_STEP_TOL = 1e-6
+"""Pose-only Gauss-Newton stops when a step is shorter than this (radians and map units: a micro-radian is far
+below what a pixel measures)."""
+
 
 def project(K: np.ndarray, cam_from_world: np.ndarray, points_w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # noqa: N803
     """Pixels ``(N, 2)`` and depths ``(N,)`` of world points ``(N, 3)`` seen by a camera."""
@@ -141,7 +145,7 @@ def optimize_pose(
             step[:3, :3] = so3_exp(d[:3])
             step[:3, 3] = d[3:]
             pose = step @ pose
-            if np.linalg.norm(d) < 1e-8:
+            if np.linalg.norm(d) < POSE_STEP_TOL:
                 break
         pc = points_w @ pose[:3, :3].T + pose[:3, 3]
         proj = np.stack([fx * pc[:, 0] / pc[:, 2] + cx, fy * pc[:, 1] / pc[:, 2] + cy], axis=1)
