@@ -55,11 +55,6 @@ class LocalMapper:
         """Keyframes whose mapping job has not come back yet."""
         return sum(isinstance(j, MappingJob) for j in self.backend.pending)
 
-    @property
-    def idle(self) -> bool:
-        """Nothing queued or running in the back end."""
-        return not self.backend.pending
-
     # ------------------------------------------------------------ keyframes
     def add_keyframe(self, kf: KeyFrame) -> None:
         """Queue the mapping of a keyframe just inserted into the map."""

@@ -50,11 +50,6 @@ class KeyFrame:
     covisibility: dict[int, int] = field(default_factory=dict)
     """Other keyframe id -> number of live landmarks seen by both (no zero entries)."""
 
-    @property
-    def center(self) -> np.ndarray:
-        """Camera centre ``(3,)`` in the world frame."""
-        return camera_center(self.cam_from_world)
-
     def best_covisible(self, n: int, min_weight: int = 1) -> list[int]:
         """Ids of the ``n`` keyframes sharing most landmarks with this one (at least ``min_weight``; ties: the
         newer keyframe first)."""
@@ -172,11 +167,6 @@ class Map:
         del self.keyframes[kf_id]
         self.version += 1
 
-    def set_pose(self, kf_id: int, cam_from_world: np.ndarray) -> None:
-        """Move one keyframe."""
-        self.keyframes[kf_id].cam_from_world = np.array(cam_from_world, dtype=float)
-        self.version += 1
-
     # ------------------------------------------------------------- landmarks
     def add_landmarks(self, positions: np.ndarray, descriptors: np.ndarray, first_kf: int,
                       colors: np.ndarray | None = None) -> np.ndarray:
@@ -241,13 +231,6 @@ class Map:
         matched in it (ids may repeat; counted once per occurrence)."""
         np.add.at(self.points.visible, visible, 1)
         np.add.at(self.points.found, found, 1)
-        self.version += 1
-
-    def set_positions(self, ids: np.ndarray, positions: np.ndarray) -> None:
-        """Move live landmarks ``ids`` ``(P,)`` to ``positions`` ``(P, 3)`` (dead ids are skipped)."""
-        ids = np.asarray(ids, dtype=np.int64)
-        live = self.points.alive[ids]
-        self.points.positions[ids[live]] = positions[live]
         self.version += 1
 
     def resolve_one(self, pid: int) -> int:

@@ -172,10 +172,21 @@ class Tracker:
         """Track a frame: the motion model (or the reference keyframe, or relocalization when lost), then the
         local map. None when lost.
 
-        When the first stage finds fewer than ``keyframe_urgent_ratio`` of the landmarks the last keyframe was
-        made with, tracking is running out of map: ``wait_for_map()`` (given by the map's owner) then waits for
-        the keyframes still being mapped and applies them, so that the local-map search sees their new
-        landmarks (tracking must not outrun the map)."""
+        Tracking must not outrun the map: when the first stage finds fewer than ``keyframe_urgent_ratio`` of the
+        landmarks the last keyframe was made with, or the frame cannot be tracked at all, ``wait_for_map()``
+        (given by the map's owner) waits for the keyframes still being mapped and applies them; the frame is
+        then tracked against their new landmarks (a failed frame is tried once more)."""
+        tracked = self._attempt(the_map, features, wait_for_map)
+        if tracked is None and wait_for_map is not None and wait_for_map():
+            tracked = self._attempt(the_map, features, None)
+        if tracked is None:
+            self._set_lost(index)
+            return None
+        return self._decide(the_map, index, *tracked)
+
+    def _attempt(self, the_map: Map, features: Features, wait_for_map: Callable[[], bool] | None
+                 ) -> tuple[TrackResult, dict[int, int], np.ndarray] | None:
+        """``(result, landmarks shared per keyframe, landmarks predicted visible)``, or None; no state changes."""
         last = self._last
         assert last is not None
         grid = PixelGrid(features.undistorted, GRID_CELL_PX)
@@ -196,7 +207,6 @@ class Tracker:
                     log.info("relocalized against keyframe %d", kf_id)
                     break
         if result is None:
-            self._set_lost(index)
             return None
         cfg = self.config
         if wait_for_map is not None and result.n_inliers < cfg.keyframe_urgent_ratio * self._last_kf_inliers:
@@ -207,9 +217,16 @@ class Tracker:
             counts[last.ref_kf] = 1
         local = self.stages.local_keyframes(the_map, counts)
         result, visible = self.stages.track_local_map(the_map, features, grid, result, local)
-        if result.n_inliers < self.config.min_tracked:
-            self._set_lost(index)
+        if result.n_inliers < cfg.min_tracked:
             return None
+        return result, counts, visible
+
+    def _decide(self, the_map: Map, index: int, result: TrackResult, counts: dict[int, int],
+                visible: np.ndarray) -> Tracked:
+        """A tracked frame: the state, the motion model and the keyframe decision."""
+        last = self._last
+        assert last is not None
+        cfg = self.config
         self.state = TrackingState.OK
         ref = max(counts, key=lambda k: (counts[k], k)) if counts else last.ref_kf
         streak = self._weak
