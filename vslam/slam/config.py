@@ -74,6 +74,9 @@ class SlamConfig:
     keyframe, and, while keyframes are still being mapped, waits for them (tracking must not outrun the map).
     Half leaves the mapper a frame or two before the matches are gone when they fall by a third per frame (a car
     turning)."""
+    tracking_margin: float = 3.0
+    """A frame with fewer than this many times ``min_tracked`` matches is close to losing tracking: like one under
+    ``keyframe_urgent_ratio``, it waits for the keyframes being mapped, and may make a keyframe though weak."""
     weak_inliers: int = 60
     """A frame tracked with fewer pose inliers is weak: its pose is output, but the next frame is still
     predicted from the last strong frame (at most ``max_weak_frames`` in a row)."""

@@ -209,7 +209,7 @@ class Tracker:
         if result is None:
             return None
         cfg = self.config
-        if wait_for_map is not None and result.n_inliers < cfg.keyframe_urgent_ratio * self._last_kf_inliers:
+        if wait_for_map is not None and self._running_out(result.n_inliers):
             wait_for_map()
             result = TrackResult(result.cam_from_world, the_map.resolve(result.point_ids), result.n_inliers)
         counts = the_map.observer_counts(result.point_ids)
@@ -220,6 +220,12 @@ class Tracker:
         if result.n_inliers < cfg.min_tracked:
             return None
         return result, counts, visible
+
+    def _running_out(self, n_matches: int) -> bool:
+        """Whether a frame with ``n_matches`` is running out of map: under ``keyframe_urgent_ratio`` of what the
+        last keyframe was made with, or under ``tracking_margin`` times ``min_tracked``."""
+        cfg = self.config
+        return n_matches < max(cfg.keyframe_urgent_ratio * self._last_kf_inliers, cfg.tracking_margin * cfg.min_tracked)
 
     def _decide(self, the_map: Map, index: int, result: TrackResult, counts: dict[int, int],
                 visible: np.ndarray) -> Tracked:
@@ -240,7 +246,9 @@ class Tracker:
         # after a run of weak frames the matches are dwindling, not blurred away for a frame: a keyframe with
         # as few as min_tracked inliers brings new landmarks before tracking is lost
         floor = cfg.min_tracked if streak >= cfg.max_weak_frames else cfg.keyframe_min_inliers
-        wants = not weak and self._need_keyframe(the_map, index, result, ref, floor)
+        # a weak frame makes no keyframe (a blurred frame makes a poor one), unless the map is running out
+        wants = (not weak or self._running_out(result.n_inliers)) and self._need_keyframe(
+            the_map, index, result, ref, cfg.min_tracked if weak else floor)
         return Tracked(result, ref, visible, weak, wants)
 
     def _set_lost(self, index: int) -> None:
