@@ -46,7 +46,6 @@ class LocalMapper:
         self.backend = backend
         self._remove_keyframe = remove_keyframe
         self._recent = np.zeros(0, dtype=np.int64)
-        self._ba_due: int | None = None
         self.applied_stale = 0
         """Bundle results dropped because a similarity correction came after their problem."""
 
@@ -70,14 +69,7 @@ class LocalMapper:
         while True:
             done = self.backend.drain() if wait else self.backend.poll(limit=None if inline else 1)
             if not done:
-                if self._ba_due is None:
-                    return applied
-                # the bundle adjustment of the last mapped keyframe, packed in a frame of its own (beside
-                # tracking), which spreads the map work of a keyframe over two frames
-                self._submit_local_ba()
-                if not (wait or inline):
-                    return applied
-                continue
+                return applied
             for job, result in done:
                 self._apply(job, result, protected)
             applied += len(done)
@@ -124,17 +116,13 @@ class LocalMapper:
             return
         touched = self._apply_mapping(kf, result, job.kf.cam_from_world)
         self._cull_recent(kf.id)
-        self._ba_due = kf.id
-        log.debug("keyframe %d: %d landmarks touched by mapping", kf.id, len(touched))
-
-    def _submit_local_ba(self) -> None:
-        kf = self.map.keyframes.get(self._ba_due) if self._ba_due is not None else None
-        self._ba_due = None
-        if kf is None or self.mapping_pending:
+        if self.mapping_pending:
             return  # a newer keyframe's bundle adjustment will cover this one
         problem = self.local_problem(kf)
         if problem is not None:
             self.backend.submit(problem)
+        if len(touched):
+            log.debug("keyframe %d: %d landmarks touched by mapping", kf.id, len(touched))
 
     def _apply_mapping(self, kf: KeyFrame, result: MappingResult, job_pose: np.ndarray) -> np.ndarray:
         """Create the new landmarks whose keypoints are still free, then the fusion operations that still make
