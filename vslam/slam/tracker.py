@@ -172,8 +172,9 @@ class Tracker:
         """Track a frame: the motion model (or the reference keyframe, or relocalization when lost), then the
         local map. None when lost.
 
-        Tracking must not outrun the map: when the first stage finds fewer than ``keyframe_urgent_ratio`` of the
-        landmarks the last keyframe was made with, or the frame cannot be tracked at all, ``wait_for_map()``
+        Tracking must not outrun the map: when the first stage runs out of map (:meth:`_running_out`: under
+        ``keyframe_urgent_ratio`` of the landmarks the last keyframe was made with, or under ``tracking_margin``
+        times ``min_tracked``), or the frame cannot be tracked at all, ``wait_for_map()``
         (given by the map's owner) waits for the keyframes still being mapped and applies them; the frame is
         then tracked against their new landmarks (a failed frame is tried once more)."""
         tracked = self._attempt(the_map, features, wait_for_map)
