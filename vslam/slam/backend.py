@@ -48,8 +48,6 @@ def run_job(job: Job, should_stop: Callable[[], bool] | None = None) -> Result:
 class Envelope:
     """A job in transit to the worker."""
 
-    seq: int
-    """Submission number."""
     job: Job
     """The job."""
     forget: tuple[int, ...]
@@ -75,7 +73,6 @@ class Backend:
         self.kind = kind
         self._pending: deque[Job] = deque()
         self._done: deque[Result] = deque()
-        self._seq = 0
         self._forget: list[int] = []
         self._sent: set[int] = set()
         self._jobs: Any = None
@@ -113,8 +110,7 @@ class Backend:
         before = self._mappings.value
         if isinstance(job, MappingJob):
             self._mappings.value = before + 1  # a bundle adjustment running now stops at its next step
-        self._jobs.put(Envelope(self._seq, send, tuple(self._forget), before))
-        self._seq += 1
+        self._jobs.put(Envelope(send, tuple(self._forget), before))
         self._forget.clear()
 
     def poll(self, wait: bool = False, limit: int | None = None) -> list[tuple[Job, Result]]:

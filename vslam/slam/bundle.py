@@ -164,7 +164,3 @@ def solve_any(problem: BundleProblem, should_stop: Callable[[], bool] | None = N
     from vslam.slam.bundle_schur import solve as solve_schur
 
     return solve_schur(problem, should_stop)
-
-
-def warm_up() -> None:
-    """Nothing: submitted once so that a worker process imports this module (and gtsam) ahead of time."""

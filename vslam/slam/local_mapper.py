@@ -76,9 +76,9 @@ class LocalMapper:
             if not wait and not inline:
                 return applied
 
-    def wait_for_mapping(self, protected: set[int], at_most: int) -> None:
-        """Block until at most ``at_most`` keyframes wait for their mapping, applying results as they come."""
-        while self.mapping_pending > at_most:
+    def wait_for_mapping(self, protected: set[int]) -> None:
+        """Block until no keyframe waits for its mapping, applying results as they come."""
+        while self.mapping_pending:
             for job, result in self.backend.poll(wait=True, limit=1):
                 self._apply(job, result, protected)
 

@@ -231,7 +231,7 @@ class Slam:
         if not self.mapper.mapping_pending:
             return False
         t0 = time.perf_counter()
-        self.mapper.wait_for_mapping(self._protected(), 0)
+        self.mapper.wait_for_mapping(self._protected())
         self._reanchor_last()
         self._waited_s += time.perf_counter() - t0
         return True
