@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
+import sys
 from typing import Any
 
 
@@ -44,12 +46,33 @@ def _prepare_process() -> None:
     """A freshly spawned worker: Ctrl-C belongs to the main process (which finishes the run and writes the
     outputs); one thread for the maths libraries; pinned to the last CPU it may use, so that gtsam's thread pool
     (sized from the affinity when it loads) leaves the other cores to tracking. Then gtsam is loaded, before the
-    first job."""
+    first job.
+
+    Spawning re-imports the main module of the owner's process first: a script that imports numpy or OpenCV at
+    its top has started their thread pools here before this runs. Every thread already started is therefore
+    pinned too (``sched_setaffinity`` moves only the thread it names), and the pools of the libraries already
+    loaded are cut to one thread; otherwise their spinning threads share the tracking core (tracking took twice
+    as long, measured on teddy from a script that imports cv2)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ[name] = "1"
     if hasattr(os, "sched_getaffinity"):
         cpus = sorted(os.sched_getaffinity(0))
         if len(cpus) > 1:
-            os.sched_setaffinity(0, {cpus[-1]})
+            for tid in _thread_ids():
+                with contextlib.suppress(OSError):  # a thread that ended meanwhile
+                    os.sched_setaffinity(tid, {cpus[-1]})
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(limits=1)  # kept for the process's life
+    if "cv2" in sys.modules:
+        sys.modules["cv2"].setNumThreads(1)
     import gtsam  # noqa: F401
+
+
+def _thread_ids() -> list[int]:
+    """Ids of the threads of this process (Linux: ``/proc/self/task``; elsewhere the calling thread, 0)."""
+    try:
+        return [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        return [0]
