@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from vslam.slam.geometry import optimize_pose, project, triangulate
 from vslam.slam.map import Map
@@ -75,10 +76,13 @@ def test_mutual_best_pairs_agree_with_the_dense_masked_matrix() -> None:
         np.testing.assert_array_equal(got_p, best[ok], err_msg=f"trial {trial}")
 
 
-def test_pixel_grid_pairs_match_brute_force() -> None:
+@pytest.mark.parametrize("dense", [True, False])
+def test_pixel_grid_pairs_match_brute_force(dense: bool, monkeypatch: pytest.MonkeyPatch) -> None:
+    if not dense:  # points spread over more cells than the dense table holds: the sorted cell ids are searched
+        monkeypatch.setattr(PixelGrid, "DENSE_CELLS", 10)
     rng = np.random.default_rng(4)
     pts = rng.uniform(0, 640, (500, 2))
-    q = rng.uniform(0, 640, (200, 2))
+    q = rng.uniform(-100, 740, (200, 2))  # some beyond the points' extent
     d = np.linalg.norm(q[:, None] - pts[None], axis=2)
     # radii within one cell, and up to five cells (the search then reaches further rings of cells)
     for cell, high in ((20.0, 20.0), (8.0, 40.0)):
@@ -88,6 +92,7 @@ def test_pixel_grid_pairs_match_brute_force() -> None:
         assert len(got) == len(set(got))
         want = set(zip(*np.nonzero(d <= radius[:, None]), strict=True))
         assert set(got) == {(int(a), int(b)) for a, b in want}
+        assert (np.diff(qi) >= 0).all()  # by query
 
 
 def test_rotation_consistency_keeps_the_dominant_rotation() -> None:

@@ -98,45 +98,55 @@ def optimize_pose(
 
     Observations ``uv`` ``(N, 2)`` of fixed world points ``(N, 3)`` with variances ``sigma2`` ``(N,)`` pixels^2.
     Each round optimizes on the current inliers, then reclassifies every observation by its chi-square value
-    (2 DOF, 95 %); outliers can come back in a later round. The update is ``T <- exp(delta) T`` with ``delta =
-    (omega, v)`` in the camera frame.
+    (2 DOF, 95 %); outliers can come back in a later round. A round that converged and left the inliers as they
+    were is the last (the next one would start where it ended). The update is ``T <- exp(delta) T`` with
+    ``delta = (omega, v)`` in the camera frame.
     """
     pose = cam_from_world.copy()
     n = len(points_w)
     inliers = np.ones(n, dtype=bool)
     if n < 3:
         return PoseEstimate(pose, np.zeros(n, dtype=bool))
-    info = 1.0 / sigma2
+    info_all = 1.0 / np.asarray(sigma2, dtype=np.float64)
+    u_all = np.ascontiguousarray(uv[:, 0], dtype=np.float64)
+    v_all = np.ascontiguousarray(uv[:, 1], dtype=np.float64)
+    points_w = np.asarray(points_w, dtype=np.float64)
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
     delta_huber = np.sqrt(CHI2_2DOF)
-    jac = np.zeros((n, 2, 6))
     for rnd in range(rounds):
+        sel = np.flatnonzero(inliers)
+        pts, u, v, info = points_w[sel], u_all[sel], v_all[sel], info_all[sel]
+        m = len(sel)
+        jac = np.zeros((6, 2, m))  # d(u, v)/d(omega, v) per point, rows contiguous
+        converged = False
         for _ in range(iterations):
-            pc = points_w @ pose[:3, :3].T + pose[:3, 3]
-            x, y, z = pc[:, 0], pc[:, 1], np.maximum(pc[:, 2], 1e-6)
-            iz = 1.0 / z
-            xz, yz = x * iz, y * iz
-            res = uv - np.stack([fx * xz + cx, fy * yz + cy], axis=1)
-            chi2 = (res**2).sum(1) * info
-            e = np.sqrt(chi2)
-            w = info * np.where(e <= delta_huber, 1.0, delta_huber / np.maximum(e, 1e-12))
-            w = np.where(inliers & (pc[:, 2] > 0), w, 0.0)
-            # d(uv)/d(omega, v) for pc <- pc + omega x pc + v, in closed form
-            jac[:, 0, 0] = -fx * xz * yz
-            jac[:, 0, 1] = fx * (1.0 + xz * xz)
-            jac[:, 0, 2] = -fx * yz
-            jac[:, 0, 3] = fx * iz
-            jac[:, 0, 5] = -fx * xz * iz
-            jac[:, 1, 0] = -fy * (1.0 + yz * yz)
-            jac[:, 1, 1] = fy * xz * yz
-            jac[:, 1, 2] = fy * xz
-            jac[:, 1, 4] = fy * iz
-            jac[:, 1, 5] = -fy * yz * iz
-            flat = jac.reshape(-1, 6)
-            w2 = np.repeat(w, 2)
-            weighted = flat * w2[:, None]
-            h = weighted.T @ flat
-            g = weighted.T @ res.reshape(-1)
+            pc = pts @ pose[:3, :3].T + pose[:3, 3]
+            z = pc[:, 2]
+            iz = 1.0 / np.maximum(z, 1e-6)
+            xz, yz = pc[:, 0] * iz, pc[:, 1] * iz
+            res = np.empty((2, m))
+            np.subtract(u, fx * xz + cx, out=res[0])
+            np.subtract(v, fy * yz + cy, out=res[1])
+            chi2 = (res[0] * res[0] + res[1] * res[1]) * info
+            # Huber: weight 1 inside delta, delta / e outside; points behind the camera weigh nothing
+            w = info * np.minimum(1.0, delta_huber / np.sqrt(np.maximum(chi2, 1e-300)))
+            w[z <= 0] = 0.0
+            # pc <- pc + omega x pc + v, in closed form
+            xy = xz * yz
+            jac[0, 0] = -fx * xy
+            jac[1, 0] = fx * (1.0 + xz * xz)
+            jac[2, 0] = -fx * yz
+            jac[3, 0] = fx * iz
+            jac[5, 0] = -fx * xz * iz
+            jac[0, 1] = -fy * (1.0 + yz * yz)
+            jac[1, 1] = fy * xy
+            jac[2, 1] = fy * xz
+            jac[4, 1] = fy * iz
+            jac[5, 1] = -fy * yz * iz
+            flat = jac.reshape(6, 2 * m)
+            weighted = (jac * w).reshape(6, 2 * m)
+            h = weighted @ flat.T
+            g = weighted @ res.reshape(-1)
             try:
                 d = np.linalg.solve(h + 1e-9 * np.eye(6), g)
             except np.linalg.LinAlgError:
@@ -146,11 +156,18 @@ def optimize_pose(
             step[:3, 3] = d[3:]
             pose = step @ pose
             if np.linalg.norm(d) < POSE_STEP_TOL:
+                converged = True
                 break
         pc = points_w @ pose[:3, :3].T + pose[:3, 3]
-        proj = np.stack([fx * pc[:, 0] / pc[:, 2] + cx, fy * pc[:, 1] / pc[:, 2] + cy], axis=1)
-        chi2 = ((uv - proj) ** 2).sum(1) * info
-        inliers = (chi2 < CHI2_2DOF) & (pc[:, 2] > 0)
+        z = pc[:, 2]
+        iz = 1.0 / np.where(z > 0, z, 1.0)
+        du = u_all - (fx * pc[:, 0] * iz + cx)
+        dv = v_all - (fy * pc[:, 1] * iz + cy)
+        chi2 = (du * du + dv * dv) * info_all
+        previous = inliers
+        inliers = (chi2 < CHI2_2DOF) & (z > 0)
         if inliers.sum() < 10 and rnd < rounds - 1:
+            break
+        if converged and np.array_equal(inliers, previous):
             break
     return PoseEstimate(orthonormalize_pose(pose), inliers)

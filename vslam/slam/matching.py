@@ -52,23 +52,50 @@ def hamming_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 class PixelGrid:
-    """A grid hash of 2-D points for fixed-radius neighbour queries."""
+    """A grid of 2-D points for fixed-radius neighbour queries: the points sorted by cell, and a table of where
+    each cell's points start (dense over the cells the points span; sorted cell ids searched beyond
+    ``DENSE_CELLS``)."""
+
+    DENSE_CELLS = 1 << 20
+    """Largest table of cells kept dense; more (points spread over a huge area) searches the sorted cell ids."""
 
     def __init__(self, points: np.ndarray, cell: float) -> None:
         """Index ``points`` ``(M, 2)`` with square cells of side ``cell`` pixels."""
         self.points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
         self.cell = float(cell)
+        self._x = np.ascontiguousarray(self.points[:, 0])
+        self._y = np.ascontiguousarray(self.points[:, 1])
         ij = np.floor(self.points / self.cell).astype(np.int64)
-        self._key = self._hash(ij[:, 0], ij[:, 1])
-        self._order = np.argsort(self._key, kind="stable")
-        self._sorted = self._key[self._order]
+        if len(ij):
+            self._lo = ij.min(axis=0)
+            self._span = ij.max(axis=0) - self._lo + 1
+        else:
+            self._lo = np.zeros(2, np.int64)
+            self._span = np.ones(2, np.int64)
+        ids = (ij[:, 0] - self._lo[0]) * self._span[1] + (ij[:, 1] - self._lo[1])
+        self._order = np.argsort(ids, kind="stable")  # by cell, x-major; points of a cell in index order
+        self._sorted = ids[self._order]
+        n_cells = int(self._span[0] * self._span[1])
+        self._start: np.ndarray | None = None
+        if n_cells <= self.DENSE_CELLS:
+            self._start = np.searchsorted(self._sorted, np.arange(n_cells + 1))
 
-    @staticmethod
-    def _hash(i: np.ndarray, j: np.ndarray) -> np.ndarray:
-        return (i + 100_000) * 200_003 + (j + 100_000)
+    def _cells(self, i: np.ndarray, j: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(first position in the sorted points, count)`` of the cells ``(i, j)`` (any ints, ``(C,)``)."""
+        i, j = i - self._lo[0], j - self._lo[1]
+        inside = (i >= 0) & (i < self._span[0]) & (j >= 0) & (j < self._span[1])
+        ids = np.where(inside, i * self._span[1] + j, 0)
+        if self._start is not None:
+            lo = self._start[ids]
+            n = self._start[ids + 1] - lo
+        else:
+            lo = np.searchsorted(self._sorted, ids, side="left")
+            n = np.searchsorted(self._sorted, ids, side="right") - lo
+        return lo, np.where(inside, n, 0)
 
     def pairs_within(self, queries: np.ndarray, radius: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
-        """All ``(query index, point index)`` pairs with distance <= radius (per query ``(N,)`` or scalar).
+        """All ``(query index, point index)`` pairs with distance <= radius (per query ``(N,)`` or scalar), by
+        query, then by cell (x-major), then by point index.
 
         A query of radius ``r`` looks at the cells within ``ceil(r / cell)`` cells of its own (3 x 3 cells when
         ``r <= cell``), so a cell somewhat smaller than the typical radius keeps the candidate pairs few.
@@ -85,16 +112,16 @@ class PixelGrid:
         owner = np.repeat(np.arange(len(q)), n_cells)
         local = np.arange(int(n_cells.sum())) - np.repeat(np.cumsum(n_cells) - n_cells, n_cells)
         s, k = side[owner], reach[owner]
-        key = self._hash(qij[owner, 0] + local // s - k, qij[owner, 1] + local % s - k)
-        lo = np.searchsorted(self._sorted, key, side="left")
-        n = np.searchsorted(self._sorted, key, side="right") - lo
-        if not n.any():
+        lo, n = self._cells(qij[owner, 0] + local // s - k, qij[owner, 1] + local % s - k)
+        total = int(n.sum())
+        if total == 0:
             return np.zeros(0, np.int64), np.zeros(0, np.int64)
-        offs = np.arange(int(n.sum())) - np.repeat(np.cumsum(n) - n, n)
+        offs = np.arange(total) - np.repeat(np.cumsum(n) - n, n)
         qi = np.repeat(owner, n)
         pi = self._order[np.repeat(lo, n) + offs]
-        d2 = ((q[qi] - self.points[pi]) ** 2).sum(1)
-        keep = d2 <= r[qi] ** 2
+        dx = q[qi, 0] - self._x[pi]
+        dy = q[qi, 1] - self._y[pi]
+        keep = dx * dx + dy * dy <= r[qi] ** 2
         return qi[keep], pi[keep]
 
 
