@@ -1,9 +1,11 @@
-"""ORB extraction: one OpenCV detectAndCompute per frame, and the grid that keeps the features spread.
+"""ORB extraction: one pyramid per frame, one detection and one description per level, and the grid that keeps
+the features spread.
 
 The grid is checked against a plain per-keypoint reference of its rule; the extractor on real frames of the
-bundled teddy sample: its features are a subset of what one ``detectAndCompute`` with the same settings returns
-(same descriptors), the level budgets hold, no cell takes more than its share while another has candidates left,
-weak corners only fill cells short of strong ones.
+bundled teddy sample against OpenCV's own multi-level ORB: the features are corners its detection finds (same
+positions, levels and orientations) and their descriptors are what its ``compute`` gives for them on the full
+image (so the pyramid is OpenCV's); the level budgets hold, no cell takes more than its share while another has
+candidates left, weak corners only fill cells short of strong ones.
 """
 
 from __future__ import annotations
@@ -29,13 +31,10 @@ def _frames(step: int = 33) -> list[np.ndarray]:
     return [cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) for p in files]
 
 
-def _one_call(config: SlamConfig, image: np.ndarray) -> tuple[list[cv2.KeyPoint], np.ndarray]:
-    """One ``detectAndCompute`` with the settings the extractor is meant to use, built independently of it."""
-    orb = cv2.ORB_create(nfeatures=int(round(config.n_features * OrbExtractor.candidate_factor)),
-                         scaleFactor=config.scale_factor, nlevels=config.n_levels, edgeThreshold=19, patchSize=31,
-                         fastThreshold=config.fast_threshold_min, scoreType=cv2.ORB_FAST_SCORE)
-    keypoints, desc = orb.detectAndCompute(image, None)
-    return list(keypoints), desc
+def _opencv_orb(config: SlamConfig, n: int) -> cv2.ORB:
+    """OpenCV's multi-level ORB with the extractor's pyramid and corner settings, built independently of it."""
+    return cv2.ORB_create(nfeatures=n, scaleFactor=config.scale_factor, nlevels=config.n_levels, edgeThreshold=19,
+                          patchSize=31, fastThreshold=config.fast_threshold_min, scoreType=cv2.ORB_FAST_SCORE)
 
 
 def _grid(config: SlamConfig, camera: Camera, lv: int) -> tuple[int, float, int, int, int]:
@@ -114,37 +113,62 @@ class _CountingOrb:
         return getattr(self.orb, name)
 
 
-def test_one_orb_call_per_frame() -> None:
+def test_one_pyramid_one_detection_and_one_description_per_level(monkeypatch: pytest.MonkeyPatch) -> None:
     extractor = OrbExtractor(Camera.load(CAMERA), SlamConfig.for_image(640, 480))
-    orbs = [name for name, value in vars(extractor).items() if isinstance(value, cv2.Feature2D)]
-    assert len(orbs) == 1  # one ORB object, hence one pyramid per call
-    counting = _CountingOrb(getattr(extractor, orbs[0]))
-    setattr(extractor, orbs[0], counting)
+    counting = [_CountingOrb(orb) for orb in extractor._orbs]
+    extractor._orbs = counting  # type: ignore[assignment]
+    resizes: list[tuple[int, int]] = []
+    real_resize = cv2.resize
+
+    def resize(src: np.ndarray, size: tuple[int, int], **kw: Any) -> np.ndarray:
+        resizes.append(size)
+        return real_resize(src, size, **kw)
+
+    monkeypatch.setattr(cv2, "resize", resize)
     features = extractor(_frames()[0])
-    assert len(features) > 500 and counting.calls == ["detectAndCompute"]
+    assert len(features) > 500
+    assert [c.calls for c in counting] == [["detect", "compute"]] * len(counting)
+    assert len(resizes) == len(counting) - 1  # each coarser level once
 
 
-def _candidate_index(features: Features, keypoints: list[cv2.KeyPoint]) -> np.ndarray:
-    """``(N,)`` index of each feature among the keypoints of one detectAndCompute call (same position and level)."""
-    where = {(k.pt[0], k.pt[1], k.octave): i for i, k in enumerate(keypoints)}
-    return np.array([where[(x, y, int(o))] for (x, y), o in zip(features.pixels, features.octaves, strict=True)])
-
-
-def test_features_are_a_subset_of_one_detect_and_compute() -> None:
+def test_features_are_opencv_orb_corners_with_its_descriptors() -> None:
     camera = Camera.load(CAMERA)
     config = SlamConfig.for_image(camera.width, camera.height)
     extractor = OrbExtractor(camera, config)
+    opencv = _opencv_orb(config, int(round(config.n_features * OrbExtractor.candidate_factor)))
     for image in _frames():
         features = extractor(image)
-        keypoints, desc = _one_call(config, image)
-        idx = _candidate_index(features, keypoints)
-        assert len(np.unique(idx)) == len(idx) <= config.n_features
-        np.testing.assert_array_equal(features.descriptors, desc[idx])  # described once, in that call
-        np.testing.assert_array_equal(features.angles, np.array([keypoints[i].angle for i in idx], np.float32))
-        assert features.pixels.dtype == np.float64 and features.pixels.shape == (len(idx), 2)
-        assert features.descriptors.dtype == np.uint8 and features.descriptors.shape == (len(idx), 32)
+        assert len(features) <= config.n_features
+        # the same corners as OpenCV's detection, with the same orientations (its per-level budgets differ a
+        # little from ours at the coarsest level, so a few of ours may be beyond what it keeps there)
+        theirs = {(k.pt[0], k.pt[1], k.octave): k.angle for k in opencv.detect(image, None)}
+        ours = [(x, y, int(o)) for (x, y), o in zip(features.pixels, features.octaves, strict=True)]
+        found = [i for i, key in enumerate(ours) if key in theirs]
+        assert len(found) >= 0.95 * len(ours)
+        np.testing.assert_array_equal(features.angles[found], np.array([theirs[ours[i]] for i in found], np.float32))
+        # described as OpenCV's multi-level compute describes those keypoints on the full image
+        kps = [cv2.KeyPoint(float(x), float(y), 31.0 * config.scale_factor**o, float(a), 0.0, o, i)
+               for i, ((x, y, o), a) in enumerate(zip(ours, features.angles.tolist(), strict=True))]
+        out, desc = opencv.compute(image, kps)
+        rows = np.array([k.class_id for k in out])
+        assert len(rows) == len(features)
+        np.testing.assert_array_equal(features.descriptors[rows], desc)
+        assert features.pixels.dtype == np.float64 and features.pixels.shape == (len(features), 2)
+        assert features.descriptors.dtype == np.uint8 and features.descriptors.shape == (len(features), 32)
         assert features.angles.dtype == np.float32 and features.octaves.dtype.kind == "i"
         np.testing.assert_array_equal(features.undistorted, features.pixels)  # the TUM camera has no distortion
+
+
+def _candidates(extractor: OrbExtractor, image: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(positions (N, 2), FAST scores (N,), levels (N,))`` of the extractor's candidates of an image."""
+    _, pts, score, octaves = extractor.candidates(extractor.pyramid(image))
+    return pts, score, octaves
+
+
+def _index(features: Features, pts: np.ndarray, octaves: np.ndarray) -> np.ndarray:
+    """``(K,)`` index of each feature among the candidates (same position and level)."""
+    where = {(x, y, int(o)): i for i, ((x, y), o) in enumerate(zip(pts, octaves, strict=True))}
+    return np.array([where[(x, y, int(o))] for (x, y), o in zip(features.pixels, features.octaves, strict=True)])
 
 
 def test_budgets_and_cell_shares_on_real_frames() -> None:
@@ -153,18 +177,18 @@ def test_budgets_and_cell_shares_on_real_frames() -> None:
     extractor = OrbExtractor(camera, config)
     for image in _frames():
         features = extractor(image)
-        keypoints, _ = _one_call(config, image)
-        chosen = np.zeros(len(keypoints), bool)
-        chosen[_candidate_index(features, keypoints)] = True
-        score = np.array([k.response for k in keypoints])
+        xy, score, octaves = _candidates(extractor, image)
+        idx = _index(features, xy, octaves)
+        assert len(np.unique(idx)) == len(features)
+        chosen = np.zeros(len(xy), bool)
+        chosen[idx] = True
         strong = score >= config.fast_threshold
         for lv in range(config.n_levels):
             budget, cell, cols, rows, per_cell = _grid(config, camera, lv)
-            on = np.array([k.octave == lv for k in keypoints])
+            on = octaves == lv
             assert np.sum(chosen & on) <= budget
             if np.sum(on) >= budget:
                 assert np.sum(chosen & on) == budget or not np.any(on & ~chosen & strong)
-            xy = np.array([k.pt for k in keypoints])
             c = np.minimum((xy[:, 1] / cell).astype(int), rows - 1) * cols + np.minimum((xy[:, 0] / cell).astype(int),
                                                                                    cols - 1)
             taken = np.bincount(c[chosen & on], minlength=rows * cols)
@@ -195,9 +219,8 @@ def test_weak_corners_fill_low_contrast_cells() -> None:
     features = OrbExtractor(_camera(), config)(image)
     right = features.pixels[:, 0] > 340
     assert right.sum() > 50 and (~right).sum() > 50
-    keypoints, _ = _one_call(config, image)
-    scores = {(k.pt[0], k.pt[1]): k.response for k in keypoints}
-    assert all(scores[(x, y)] < config.fast_threshold for x, y in features.pixels[right])
+    xy, score, octaves = _candidates(OrbExtractor(_camera(), config), image)
+    assert (score[_index(features, xy, octaves)[right]] < config.fast_threshold).all()
     assert len(cv2.ORB_create(nfeatures=500).detect(image[:, 330:], None)) == 0  # a normal threshold finds none
 
 

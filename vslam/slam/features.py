@@ -1,14 +1,18 @@
 """ORB features spread over the image.
 
 OpenCV's ORB detects FAST corners on a scale pyramid and ranks them by a corner score; left alone it crowds them
-onto the strongest texture. Here one ``detectAndCompute`` call per frame (one pyramid) detects with the low FAST
-threshold (``fast_threshold_min``), keeps more candidates than needed (``OrbExtractor.candidate_factor`` times
-``n_features``) ranked by FAST score, and describes them all. A grid then keeps the best candidates of each cell
-and the descriptors of the kept ones are picked from that call's output. A candidate whose FAST score reaches the
-normal threshold (``fast_threshold``) is exactly a corner that a detection with that threshold would find
-("strong"); the others ("weak") are taken only in cells where the strong corners are too few. The budget per
-pyramid level follows a geometric series, as in the ORB-SLAM paper (Mur-Artal et al., 2015), so that coarse
-levels are not starved.
+onto the strongest texture. Here the pyramid is built once per frame (each level resized from the one above,
+as OpenCV's ORB does), and on each level a one-level OpenCV ORB detects FAST corners with the low threshold
+(``fast_threshold_min``), keeping ``OrbExtractor.candidate_factor`` times the level's budget by FAST score, with
+their orientations. A grid then keeps the best candidates of each cell, and only the kept ones are described
+(the same one-level ORB, on the same level image). A candidate whose FAST score reaches the normal threshold
+(``fast_threshold``) is exactly a corner that a detection with that threshold would find ("strong"); the others
+("weak") are taken only in cells where the strong corners are too few. The budget per pyramid level follows a
+geometric series, as in the ORB-SLAM paper (Mur-Artal et al., 2015), so that coarse levels are not starved.
+
+Describing only the kept candidates is what makes this cheaper than one multi-level ``detectAndCompute`` that
+describes every candidate (``docs/benchmarks_extraction.md``); the descriptors are the same as OpenCV's ORB
+computes for those keypoints on the full image (tests/test_slam_features.py).
 """
 
 from __future__ import annotations
@@ -61,47 +65,98 @@ class OrbExtractor:
     """Extracts :class:`Features` from gray images with a fixed configuration."""
 
     candidate_factor: float = 3.0
-    """Candidates asked of OpenCV per feature kept: OpenCV keeps this many times each level's budget, by FAST
-    score, before the grid chooses. More spreads the features over more cells and costs descriptor time; with 2
-    teddy's ATE varied more with the seed (8.3-10.9 mm over seeds 0-4, 6.8-8.5 mm with 3)."""
+    """Candidates detected per feature kept, on each level: the grid chooses among this many times the level's
+    budget, the best by FAST score. More spreads the features over more cells (describing costs nothing extra:
+    only the kept ones are described); with 2 teddy's ATE varied more with the seed (8.3-10.9 mm over seeds 0-4,
+    6.8-8.5 mm with 3)."""
+
+    edge_px: int = 19
+    """Border of each level image where no corner is detected: the 31-pixel descriptor patch, rotated, fits."""
 
     def __init__(self, camera: Camera, config: SlamConfig) -> None:
         self.camera = camera
         self.config = config
         n = config.n_features
-        self._orb = cv2.ORB_create(
-            nfeatures=int(round(n * self.candidate_factor)), scaleFactor=config.scale_factor,
-            nlevels=config.n_levels, edgeThreshold=19, patchSize=31, fastThreshold=config.fast_threshold_min,
-            scoreType=cv2.ORB_FAST_SCORE,
-        )
         f = 1.0 / config.scale_factor
         level_share = f ** np.arange(config.n_levels)
         budgets = np.maximum(1, np.round(n * level_share / level_share.sum())).astype(int)
         budgets[-1] = max(1, n - int(budgets[:-1].sum()))  # the coarsest level takes the rounding: n in all
         self.levels: list[LevelGrid] = []
         """The grid of each pyramid level, coarser levels with larger cells."""
+        self._orbs: list[cv2.ORB] = []
+        """One single-level ORB per pyramid level: detects that level's candidates and describes its kept ones."""
+        self._sizes: list[tuple[int, int]] = []
+        """``(width, height)`` of each level image."""
         for lv, budget in enumerate(budgets):
             cell = config.grid_cell_px * config.scale_factor**lv
             cols = max(1, int(np.ceil(camera.width / cell)))
             rows = max(1, int(np.ceil(camera.height / cell)))
             per_cell = max(1, int(np.ceil(budget / (cols * rows))))
             self.levels.append(LevelGrid(int(budget), float(cell), cols, rows, per_cell))
+            self._orbs.append(cv2.ORB_create(
+                nfeatures=int(round(budget * self.candidate_factor)), nlevels=1, edgeThreshold=self.edge_px,
+                patchSize=31, fastThreshold=config.fast_threshold_min, scoreType=cv2.ORB_FAST_SCORE))
+            scale = config.scale_factor**lv
+            self._sizes.append((int(round(camera.width / scale)), int(round(camera.height / scale))))
+
+    def pyramid(self, image: np.ndarray) -> list[np.ndarray]:
+        """The level images of a ``(H, W)`` uint8 image, finest first; each resized from the one above (bilinear,
+        OpenCV's exact variant), down to the last level with room for a corner inside the border."""
+        out = [image]
+        for size in self._sizes[1:]:
+            if min(size) <= 2 * self.edge_px:
+                break
+            out.append(cv2.resize(out[-1], size, interpolation=cv2.INTER_LINEAR_EXACT))
+        return out
+
+    def candidates(self, levels: list[np.ndarray]) -> tuple[list[list[cv2.KeyPoint]], np.ndarray, np.ndarray,
+                                                            np.ndarray]:
+        """The candidates of each level image: ``(keypoints per level, in level pixels, with their orientations;
+        positions (N, 2) in level-0 pixels, FAST scores (N,), levels (N,))``, levels in turn."""
+        keypoints = [orb.detect(img, None) for orb, img in zip(self._orbs, levels, strict=False)]
+        pts, score, octaves = [], [], []
+        for lv, kps in enumerate(keypoints):
+            if kps:
+                # scaled in single precision, as OpenCV's multi-level ORB reports its keypoints
+                level_px = cv2.KeyPoint_convert(kps).reshape(-1, 2)
+                scale = np.float32(float(np.float32(self.config.scale_factor)) ** lv)
+                pts.append((level_px * scale).astype(np.float64))
+                score.append(np.fromiter((k.response for k in kps), np.float64, len(kps)))
+                octaves.append(np.full(len(kps), lv, np.int64))
+        if not pts:
+            return keypoints, np.zeros((0, 2)), np.zeros(0), np.zeros(0, np.int64)
+        return keypoints, np.concatenate(pts), np.concatenate(score), np.concatenate(octaves)
 
     def __call__(self, image: np.ndarray) -> Features:
         """Features ``(N <= n_features, fewer where the image has too few corners)`` of a ``(H, W)`` uint8 image."""
-        keypoints, desc = self._orb.detectAndCompute(image, None)
-        if desc is None or not keypoints:
-            empty = np.zeros((0, 2))
-            return Features(empty, empty, np.zeros(0, int), np.zeros(0, np.float32), np.zeros((0, 32), np.uint8))
-        count = len(keypoints)
-        pts = cv2.KeyPoint_convert(keypoints).reshape(-1, 2).astype(np.float64)
-        score = np.fromiter((k.response for k in keypoints), np.float64, count)
-        octaves = np.fromiter((k.octave for k in keypoints), np.int64, count) & 0xFF
+        levels = self.pyramid(image)
+        keypoints, pts, score, octaves = self.candidates(levels)
         keep = self.distribute(pts, score, octaves)
-        angles = np.array([keypoints[i].angle for i in keep], dtype=np.float32)
+        first = np.cumsum([0] + [len(k) for k in keypoints])
+        angles = np.zeros(len(keep), np.float32)
+        desc = np.zeros((len(keep), 32), np.uint8)
+        described = np.zeros(len(keep), bool)
+        for lv, kps in enumerate(keypoints):
+            at = np.flatnonzero(octaves[keep] == lv)
+            if len(at) == 0:
+                continue
+            chosen = [kps[i] for i in (keep[at] - first[lv]).tolist()]
+            out, d = self._orbs[lv].compute(levels[lv], chosen)
+            if d is None or not out:
+                continue
+            rows = at
+            if len(out) != len(chosen):  # not expected (detected clear of the border); then say which is which
+                for j, k in zip(at.tolist(), chosen, strict=True):
+                    k.class_id = j
+                out, d = self._orbs[lv].compute(levels[lv], chosen)
+                rows = np.fromiter((k.class_id for k in out), np.int64, len(out))
+            desc[rows] = d
+            angles[rows] = np.fromiter((k.angle for k in out), np.float32, len(out))
+            described[rows] = True
+        keep = keep[described]  # none is dropped (detection kept clear of the border), but never trust a row
         pixels = pts[keep]
         undistorted = self.camera.undistort_pixels(pixels) if self.camera.is_distorted else pixels.copy()
-        return Features(pixels, undistorted, octaves[keep].astype(int), angles, desc[keep])
+        return Features(pixels, undistorted, octaves[keep].astype(int), angles[described], desc[described])
 
     def distribute(self, pts: np.ndarray, score: np.ndarray, octaves: np.ndarray) -> np.ndarray:
         """Indices ``(K,)`` into the ``N`` candidates of the keypoints kept, level by level.
