@@ -205,7 +205,7 @@ def test_kitti_sequence() -> None:
     assert frames[2].image.shape == (370, 1226) and Path(frames[2].path).name == "000002.png"
 
 
-def test_kitti_without_poses_and_bad_times(tmp_path: Path) -> None:
+def test_kitti_without_poses_and_bad_times(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
     seq_dir = tmp_path / "sequences" / "07"
     seq_dir.mkdir(parents=True)
     (seq_dir / "image_0").symlink_to(_need(KITTI) / "image_0")
@@ -222,8 +222,27 @@ def test_kitti_without_poses_and_bad_times(tmp_path: Path) -> None:
     with pytest.raises(InputError, match="100 times but image_0/ has 160 images"):
         open_sequence(seq_dir)
     (seq_dir / "times.txt").unlink()
-    with pytest.raises(InputError, match="without times.txt"):
-        open_sequence(seq_dir)
+    with caplog.at_level(logging.WARNING, logger="vslam.sources"):
+        seq = open_sequence(seq_dir)  # KITTI's 10 Hz, with a warning
+    assert "no times.txt" in caplog.text and "10 Hz" in caplog.text
+    assert len(seq) == 160
+    np.testing.assert_allclose(seq.timestamps, np.arange(160) / 10.0)
+    np.testing.assert_allclose(open_sequence(seq_dir, fps=9.65).timestamps, np.arange(160) / 9.65)
+
+
+def test_kitti_without_times_keeps_its_ground_truth(tmp_path: Path) -> None:
+    """The poses file is read by index: pose k belongs to frame k, at the frames' rate."""
+    seq_dir = tmp_path / "sequences" / "07"
+    seq_dir.mkdir(parents=True)
+    (seq_dir / "image_0").symlink_to(_need(KITTI) / "image_0")
+    shutil.copy(KITTI / "calib.txt", seq_dir / "calib.txt")
+    (tmp_path / "poses").mkdir()
+    shutil.copy(KITTI.parent.parent / "poses" / "07.txt", tmp_path / "poses" / "07.txt")
+    seq = open_sequence(seq_dir)
+    with_times = open_sequence(KITTI)
+    assert seq.groundtruth is not None and with_times.groundtruth is not None
+    np.testing.assert_array_equal(seq.groundtruth.poses, with_times.groundtruth.poses)
+    np.testing.assert_allclose(seq.groundtruth.timestamps, seq.timestamps)
 
 
 # ------------------------------------------------------------------------------------------------- EuRoC

@@ -4,7 +4,8 @@ Only the left gray camera (``image_0``, cam0) is read. ``calib.txt`` lines are `
 row-major projection matrices of the rectified cameras): ``P0`` gives fx, fy, cx, cy (no distortion), ``P1``
 the stereo extrinsics ``cam1_from_cam0`` (translation ``inverse(K1) @ P1[:, 3]``, no rotation). The image size
 is that of the first image. The ground truth ``../../poses/XX.txt`` (relative to ``sequences/XX``) holds
-``world_from_cam0`` poses, one per line of ``times.txt``.
+``world_from_cam0`` poses, one per line of ``times.txt``. Without ``times.txt`` the frames are taken at
+KITTI's 10 Hz (or ``fps``), with a warning, and pose k belongs to frame k.
 """
 
 from __future__ import annotations
@@ -102,10 +103,14 @@ def open_kitti(
     path: Path, camera: Camera | None, fps: float | None, max_frames: int | None, with_depth: bool = False
 ) -> FileSequence:
     """A KITTI odometry sequence folder ``sequences/XX``: cam0 images, calib.txt camera, ground truth."""
-    for required in ("times.txt", "calib.txt"):
-        if not (path / required).is_file():
-            raise InputError(f"KITTI sequence folder without {required} (image_0/ is there)", path=path)
-    if fps is not None:
+    if not (path / "calib.txt").is_file():
+        raise InputError("KITTI sequence folder without calib.txt (image_0/ is there)", path=path)
+    has_times = (path / "times.txt").is_file()
+    rate = fps if fps is not None else KITTI_FPS
+    if not has_times:
+        log.warning("%s: no times.txt; frames are taken %g s apart (%g Hz%s)", path, 1.0 / rate, rate,
+                    "" if fps is not None else ", KITTI's rate; --fps sets another")
+    elif fps is not None:
         log.warning("%s: ignoring fps=%g, KITTI has its own timestamps (times.txt)", path, fps)
     images = sorted(
         (p for p in (path / "image_0").iterdir() if p.suffix.lower() == ".png"),
@@ -113,7 +118,7 @@ def open_kitti(
     )
     if not images:
         raise InputError("no PNG images in image_0/", path=path / "image_0")
-    stamps, _ = read_times(path / "times.txt")
+    stamps = read_times(path / "times.txt")[0] if has_times else np.arange(len(images)) / rate
     if len(stamps) != len(images):
         raise InputError(
             f"has {len(stamps)} times but image_0/ has {len(images)} images", path=path / "times.txt"
@@ -128,9 +133,13 @@ def open_kitti(
     groundtruth = None
     poses = path.parent.parent / "poses" / f"{path.name}.txt"
     if poses.is_file():
-        from vslam.trajectory.io import read_trajectory
+        from vslam.trajectory.io import Trajectory, read_trajectory
 
-        groundtruth = read_trajectory(poses, fmt="kitti", times=path / "times.txt")
+        if has_times:
+            groundtruth = read_trajectory(poses, fmt="kitti", times=path / "times.txt")
+        else:  # pose k belongs to frame k, taken at the same rate as the frames
+            by_index = read_trajectory(poses, fmt="kitti")
+            groundtruth = Trajectory(by_index.timestamps / rate, by_index.poses)
     else:
         log.info("%s: no ground truth (%s not found)", path, poses)
     name = f"kitti_{path.name}" if path.parent.name == "sequences" else path.name
