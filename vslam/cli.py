@@ -20,7 +20,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "eval": ("vslam.trajectory.cli", "evaluate a trajectory against ground truth (ATE / RPE)"),
     "bench": ("vslam.bench.cli", "run the benchmark suite and print its Markdown table"),
     "graph": ("vslam.graph.cli", "pose-graph tools (optimize g2o files)"),
-    "calibrate": ("vslam.calibration.cli", "calibrate a camera from chessboard / ChArUco images"),
+    "calibrate": ("vslam.calibration.cli", "calibrate a camera from chessboard / ChArUco images or a video"),
+    "camera": ("vslam.calibration.camera_cli", "camera files: convert between formats, show, undistort images"),
 }
 
 

@@ -6,19 +6,33 @@ Examples::
     vslam calibrate --stereo left*.jpg --right right*.jpg --board chessboard:9x6:0.025 --out stereo.yaml
     vslam calibrate imgs/ --board charuco:7x5:0.04:0.03:DICT_5X5_100 --model fisheye \
         --export kalibr:chain.yaml
+    vslam calibrate calib.mp4 --board chessboard:9x6:0.025 --max-views 40 --report rep/   # a video
+    vslam calibrate frames/ --sequence --every 3 --board chessboard:9x6:0.025              # a frame folder
+
+A video (or ``--sequence``, or more images than ``--max-views``) is a sequence: frames are sampled, blurred
+and redundant ones dropped and at most ``--max-views`` chosen (:mod:`vslam.calibration.sequence`). Every
+calibration reports its projection uncertainty (:mod:`vslam.calibration.uncertainty`) in the report and in
+the camera YAML's ``report`` section, with a warning when an image corner exceeds 1 px.
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
+import sys
+from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 from vslam.calibration.boards import parse_board
 from vslam.calibration.calibrate import MODELS, CalibrationOptions, CalibrationResult, calibrate, split_half
-from vslam.calibration.detect import DetectionSet, detect_views
+from vslam.calibration.detect import Detection, DetectionSet, detect_views
 from vslam.calibration.formats import FORMATS, write_cameras
+from vslam.calibration.sequence import SequenceOptions, SequenceViews, is_video, sequence_views
+from vslam.calibration.uncertainty import UncertaintyMap, uncertainty_map, uncertainty_warnings
+from vslam.camera import Camera
 from vslam.errors import InputError
+from vslam.sources.base import natural_key
 
 log = logging.getLogger(__name__)
 
@@ -28,7 +42,7 @@ IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".pp
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``vslam calibrate``."""
     parser.add_argument("images", nargs="*",
-                        help="board images (or folders of images); left images with --stereo")
+                        help="board images (or folders of images), or one video; left images with --stereo")
     parser.add_argument("--board", required=True,
                         help="chessboard:COLSxROWS:SQUARE_M (inner corners) or "
                              "charuco:COLSxROWS:SQUARE_M:MARKER_M:DICT (squares), sizes in metres")
@@ -56,14 +70,29 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--outlier-factor", type=float, default=3.0,
                    help="a view is an outlier above max(FACTOR x median RMS, median + 0.5 px) (default 3)")
     g.add_argument("--min-views", type=int, default=5, help="fewest usable views (default 5)")
+    g = parser.add_argument_group("sequences (a video, or image folders of many frames)")
+    g.add_argument("--sequence", action="store_true",
+                   help="treat the images as the frames of a sequence (implied for a video and for more "
+                        "images than --max-views)")
+    g.add_argument("--every", type=int, default=0, metavar="N",
+                   help="examine every N-th frame (default: about 5 per second of a video, every image)")
+    g.add_argument("--max-views", type=int, default=40, help="most views chosen from a sequence (default 40)")
+    g.add_argument("--max-edge-width", type=float, default=0.0, metavar="PX",
+                   help="frames whose board edges are wider are blurred (default: from the sequence, "
+                        "max(1.5 x, +1 px) of its sharp frames)")
+    g = parser.add_argument_group("projection uncertainty")
+    g.add_argument("--uncertainty-distance", type=float, default=2.0, metavar="D",
+                   help="distance of the points whose projection uncertainty is mapped, in the unit of "
+                        "the --board square size (default 2: 2 m for a board given in metres)")
 
 
-def _expand(items: list[str]) -> list[str]:
+def _expand(items: list[str], natural: bool = False) -> list[str]:
     out: list[str] = []
     for item in items:
         p = Path(item)
         if p.is_dir():
-            found = sorted(str(f) for f in p.iterdir() if f.suffix.lower() in IMAGE_SUFFIXES)
+            found = sorted((str(f) for f in p.iterdir() if f.suffix.lower() in IMAGE_SUFFIXES),
+                           key=natural_key if natural else None)
             if not found:
                 raise InputError("no images in the folder", path=p)
             out += found
@@ -118,20 +147,56 @@ def _summary(tag: str, r: CalibrationResult, total: int) -> list[str]:
     return lines
 
 
+def _with_report(camera: Camera, result: CalibrationResult, umap: UncertaintyMap, unit: str) -> Camera:
+    """The camera with its ``report`` section (RMS, views, projection uncertainty) for the YAML file."""
+    section: dict[str, Any] = {"rms_px": round(result.rms_px, 5), "views": len(result.used_views),
+                               "uncertainty": {**umap.summary(), "distance_unit": unit}}
+    return replace(camera, extra={**camera.extra, "report": section})
+
+
+def _uncertainty(tag: str, result: CalibrationResult, views: tuple[Detection, ...], distance: float,
+                 unit: str) -> tuple[UncertaintyMap, str]:
+    umap = uncertainty_map(result, views, distance)
+    for message in uncertainty_warnings(umap, 1.0, unit):
+        log.warning("%s: %s", tag, message)
+    line = (f"{tag} projection uncertainty at {distance:g} {unit}: centre {umap.centre_px:.2f} px, worst corner "
+            f"{umap.worst_corner_px:.2f} px ({umap.worst_corner}), {umap.share_under_half_px:.0%} of the image "
+            "under 0.5 px")
+    return umap, line
+
+
+def _sequence(inputs: list[str], args: argparse.Namespace) -> SequenceViews:
+    opts = SequenceOptions(every=args.every, max_views=args.max_views, max_edge_width_px=args.max_edge_width,
+                           subpix_window=args.subpix_window, progress=sys.stderr.isatty())
+    seq = sequence_views(inputs, parse_board(args.board, legacy=args.legacy), opts)
+    if len(seq.detections) < args.min_views:
+        raise InputError(f"only {len(seq.detections)} usable views in the sequence, need at least "
+                         f"{args.min_views} ({seq.summary()})", path=seq.source)
+    return seq
+
+
 def main(args: argparse.Namespace) -> int:
     """Run ``vslam calibrate``; returns the exit code."""
     options = _options(args)
     exports = _exports(args.export)
     stereo = args.stereo is not None or args.right is not None
-    left = _expand(list(args.stereo or []) + list(args.images))
+    inputs = list(args.stereo or []) + list(args.images)
+    video = len(inputs) == 1 and is_video(inputs[0])
+    left = inputs if video else _expand(inputs, natural=args.sequence)
     if not left:
         raise InputError("no images given")
-    parse_board(args.board, legacy=args.legacy)  # report a bad --board before reading images
+    board = parse_board(args.board, legacy=args.legacy)  # report a bad --board before reading images
+    unit = "m"
     out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
     lines: list[str] = []
+    seq: SequenceViews | None = None
+    umaps: dict[str, UncertaintyMap] = {}
     if stereo:
         from vslam.calibration.stereo import calibrate_stereo
 
+        if video or args.sequence:
+            raise InputError("sequences are mono: give a video or --sequence without --stereo / --right")
         if not args.right:
             raise InputError("--stereo needs --right RIGHT... images")
         right = _expand(list(args.right))
@@ -139,26 +204,46 @@ def main(args: argparse.Namespace) -> int:
         result = calibrate_stereo(left, right, ls, rs, options)
         checks = [split_half(result.left, ls.detections), split_half(result.right, rs.detections)]
         cam0, cam1 = result.cameras()
+        for tag, res, det in (("left", result.left, ls), ("right", result.right, rs)):
+            umaps[tag], line = _uncertainty(tag, res, det.detections, args.uncertainty_distance, unit)
+            lines.append(line)
+        cam0 = _with_report(cam0, result.left, umaps["left"], unit)
+        cam1 = _with_report(cam1, result.right, umaps["right"], unit)
         cam0.save(out)
         right_path = out.with_name(out.stem + "_right" + out.suffix)
         cam1.save(right_path)
         written = [out, right_path]
         for fmt, path in exports:
             written += write_cameras(fmt, path, cam0, cam1)
-        lines += _summary("left", result.left, len(left)) + _summary("right", result.right, len(right))
+        lines = (_summary("left", result.left, len(left)) + _summary("right", result.right, len(right))
+                 + lines)
         lines.append(f"stereo: {len(result.pairs)} pairs, baseline {result.baseline_m * 1000:.2f} mm "
                      f"(split halves differ by {result.baseline_split_diff_pct:.2f} %), epipolar RMS "
                      f"{result.epipolar_rms_px:.3f} px")
         cams = [("left", result.left, checks[0]), ("right", result.right, checks[1])]
     else:
-        found = _detect(left, args, "")
-        mono = calibrate(found.detections, found.image_size, options, found.rejected)
-        checks = [split_half(mono, found.detections)]
-        mono.camera.save(out)
+        if video or args.sequence or len(left) > args.max_views:
+            if not (video or args.sequence):
+                log.info("%d images, more than --max-views %d: treated as a sequence", len(left), args.max_views)
+            seq = _sequence(left, args)
+            views, size, total = seq.detections, seq.image_size, len(seq.detections)
+            mono = calibrate(views, size, options)
+        else:
+            found = _detect(left, args, "")
+            views, size, total = found.detections, found.image_size, len(left)
+            mono = calibrate(views, size, options, found.rejected)
+        checks = [split_half(mono, views)]
+        umaps["camera"], uline = _uncertainty("camera", mono, views, args.uncertainty_distance, unit)
+        camera = _with_report(mono.camera, mono, umaps["camera"], unit)
+        camera.save(out)
         written = [out]
         for fmt, path in exports:
-            written += write_cameras(fmt, path, mono.camera)
-        lines += _summary("camera", mono, len(left))
+            written += write_cameras(fmt, path, camera)
+        if seq is not None:
+            lines.append(f"sequence {seq.source}: {seq.summary()} (every {seq.every}th of {seq.total_frames} "
+                         f"frames; blurred above {seq.edge_width_threshold_px:.2f} px edge width)")
+        lines += _summary("camera", mono, total)
+        lines.append(uline)
         cams = [("camera", mono, checks[0])]
         result = None
     for (tag, _, check) in cams:
@@ -169,7 +254,8 @@ def main(args: argparse.Namespace) -> int:
     if args.report:
         from vslam.calibration.report import write_report
 
-        written.append(write_report(args.report, cams, stereo=result))
+        written.append(write_report(args.report, cams, stereo=result, uncertainty=umaps, sequence=seq,
+                                    square_m=board.square_m))
     lines.append("wrote " + ", ".join(str(p) for p in written))
     print("\n".join(lines))
     return 0

@@ -111,17 +111,25 @@ def _grid_continues(gray: np.ndarray, corners: np.ndarray, grid: tuple[int, int]
     return None
 
 
-def detect_chessboard(gray: np.ndarray, spec: BoardSpec, subpix_window: int = 0) -> np.ndarray | str:
+def detect_chessboard(gray: np.ndarray, spec: BoardSpec, subpix_window: int = 0,
+                      fallback: str = "full") -> np.ndarray | str:
     """Sub-pixel inner corners ``(N, 2)`` of a chessboard in a grey image, or why none was accepted.
 
     ``subpix_window`` is the cornerSubPix half-window in pixels; 0 sizes it from the corner spacing (OpenCV's
     calibration sample uses a fixed 11, which biases corners when squares are smaller than ~25 px).
+    ``fallback``: when the classic detector fails, the sector-based one is tried: ``"full"`` (exhaustive and
+    accurate: 0.3-1 s on a board-less 640x512 frame), ``"quick"`` (normalised image only: 0.05-0.2 s there;
+    what sequences use) or ``"off"``.
     """
     grid = spec.corner_grid
     flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_FAST_CHECK
     ok, corners = cv2.findChessboardCorners(gray, grid, flags=flags)
+    if not ok and fallback == "off":
+        return f"no {grid[0]}x{grid[1]} chessboard found"
     if not ok:
-        sb_flags = cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY
+        sb_flags = cv2.CALIB_CB_NORMALIZE_IMAGE
+        if fallback != "quick":
+            sb_flags |= cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY
         ok, corners = cv2.findChessboardCornersSB(gray, grid, flags=sb_flags)
         if not ok:
             return f"no {grid[0]}x{grid[1]} chessboard found"

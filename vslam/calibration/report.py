@@ -1,8 +1,9 @@
 """The calibration report: ``report.md`` and PNG figures (matplotlib, Agg backend, imported only here).
 
 Per camera: RMS and per-view errors (outliers flagged), the standard deviation of every intrinsic, a coverage
-map of the detected corners, a residual vector plot and the split-half cross-check. Stereo adds
-``cam1_from_cam0``, the baseline (with its split-half check) and the epipolar error.
+map of the detected corners, a residual vector plot, the split-half cross-check and the projection
+uncertainty heat map. Stereo adds ``cam1_from_cam0``, the baseline (with its split-half check) and the
+epipolar error; a sequence adds the chosen views and why every other sampled frame was dropped.
 """
 
 from __future__ import annotations
@@ -14,7 +15,9 @@ from typing import Any
 import numpy as np
 
 from vslam.calibration.calibrate import INTRINSICS, CalibrationResult, SplitHalfCheck
+from vslam.calibration.sequence import STATUSES, SequenceViews
 from vslam.calibration.stereo import StereoResult
+from vslam.calibration.uncertainty import UncertaintyMap, uncertainty_warnings
 
 log = logging.getLogger(__name__)
 
@@ -165,14 +168,88 @@ def split_half_lines(check: SplitHalfCheck) -> list[str]:
     return lines
 
 
+def plot_uncertainty(umap: UncertaintyMap, result: CalibrationResult, path: Path) -> None:
+    """Heat map of the projection uncertainty, its 0.5 and 1 px contours and the used corners."""
+    plt = _plt()
+    w, h = result.camera.size
+    fig, ax = plt.subplots(figsize=(7, 7 * h / w + 0.8))
+    extent = (-0.5, w - 0.5, h - 0.5, -0.5)
+    vmax = max(1.0, float(np.nanpercentile(umap.std_px, 98)))
+    im = ax.imshow(umap.std_px, extent=extent, cmap="viridis", vmin=0, vmax=vmax, interpolation="bilinear")
+    cs = ax.contour(umap.u, umap.v, umap.std_px, levels=[0.5, 1.0], colors=["white", "red"], linewidths=1)
+    ax.clabel(cs, fmt="%.1f px", fontsize=7)
+    pts = np.concatenate([result.image_points[n] for n in result.used_views])
+    ax.plot(pts[:, 0], pts[:, 1], ".", color="k", ms=1, alpha=0.4)
+    ax.set_xlim(-0.5, w - 0.5)
+    ax.set_ylim(h - 0.5, -0.5)
+    ax.set_aspect("equal")
+    fig.colorbar(im, ax=ax, shrink=0.8, label="projection std, px")
+    ax.set_title(f"projection uncertainty at {umap.distance:g} (board unit); dots: used corners")
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def uncertainty_lines(umap: UncertaintyMap, result: CalibrationResult, out: Path, tag: str,
+                      square_m: float) -> list[str]:
+    """Markdown (and ``{tag}_uncertainty.png``) of the projection uncertainty."""
+    plot_uncertainty(umap, result, out / f"{tag}_uncertainty.png")
+    how = ("the point carried through the boards' frames (mrcal's idea)" if umap.through_boards
+           else "the ray projected with the intrinsics alone")
+    lines = ["### Projection uncertainty", "",
+             f"Standard deviation (worst direction) of the projection of a point at distance {umap.distance:g} "
+             f"seen at each pixel, from the covariance of the intrinsics and the {len(result.used_views)} view "
+             f"poses (sigma^2 (J^T J)^-1, corner noise sigma {umap.sigma_px:.3f} px from the residuals), "
+             f"{how}. The distance is in the unit of the board's square size ({square_m:g} given: metres if "
+             "that is the board's real size).", "",
+             f"![projection uncertainty]({tag}_uncertainty.png)", "",
+             "| where | std px |", "|---|---:|", f"| centre | {umap.centre_px:.3f} |"]
+    lines += [f"| {k} | {x:.3f} |" for k, x in umap.corners_px.items()]
+    lines += ["", f"{umap.share_under_half_px:.0%} of the image is under 0.5 px."]
+    for message in uncertainty_warnings(umap):
+        lines += ["", f"**Warning:** {message}."]
+    return lines + [""]
+
+
+def sequence_lines(seq: SequenceViews) -> list[str]:
+    """Markdown of a sequence: sampling, blur threshold, the chosen views and every dropped frame."""
+    how = ("from the sequence: max(1.5 x, + 1 px) of the 10th percentile of the detected frames' widths, "
+           f"{seq.edge_width_reference_px:.2f} px" if seq.threshold_from_sequence else "given")
+    counts = ", ".join(f"{seq.count(s)} {s}" for s in STATUSES if seq.count(s))
+    lines = ["## Sequence", "", f"`{seq.source}`: {seq.total_frames} frames"
+             f"{f' at {seq.fps:g} fps' if seq.fps else ''}; every {seq.every}th examined: {counts}.", "",
+             f"Blurred: edge width at the corners above **{seq.edge_width_threshold_px:.2f} px** ({how}). "
+             f"Redundant: the board within {seq.still_px:.1f} px (2 % of the diagonal) of a kept frame's "
+             "position; one view per held position. Chosen greedily for the coverage of the image cells and "
+             "of the board poses (tilt, tilt direction, distance); order of choice: "
+             + ", ".join(_short(n) for n in seq.choice_order) + ".", "",
+             "| frame | time s | edge width px | tilt deg | status | why |", "|---|---:|---:|---:|---|---|"]
+    for f in seq.frames:
+        t = f"{f.time_s:.2f}" if f.time_s is not None else "-"
+        wdt = f"{f.edge_width_px:.2f}" if np.isfinite(f.edge_width_px) else "-"
+        tilt = f"{f.pose.tilt_deg:.0f}" if f.pose is not None else "-"
+        lines.append(f"| {_short(f.name)} | {t} | {wdt} | {tilt} | {f.status} | {f.reason} |")
+    return lines + [""]
+
+
 def write_report(out_dir: str | Path, results: list[tuple[str, CalibrationResult, SplitHalfCheck | None]],
-                 stereo: StereoResult | None = None, title: str = "Camera calibration") -> Path:
-    """Write ``report.md`` and its PNGs into ``out_dir``; returns the Markdown path."""
+                 stereo: StereoResult | None = None, title: str = "Camera calibration",
+                 uncertainty: dict[str, UncertaintyMap] | None = None, sequence: SequenceViews | None = None,
+                 square_m: float = 1.0) -> Path:
+    """Write ``report.md`` and its PNGs into ``out_dir``; returns the Markdown path.
+
+    ``uncertainty``: tag -> projection uncertainty map of that camera; ``sequence``: the sequence the views
+    were chosen from; ``square_m``: the board's square size (states the distance unit).
+    """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     lines = [f"# {title}", ""]
     for tag, result, check in results:
         lines += camera_section(result, check, out, tag)
+        if uncertainty and tag in uncertainty:
+            lines += uncertainty_lines(uncertainty[tag], result, out, tag, square_m)
+    if sequence is not None:
+        lines += sequence_lines(sequence)
     if stereo is not None:
         lines += stereo_lines(stereo)
     path = out / "report.md"
