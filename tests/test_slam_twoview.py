@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from vslam.camera import Camera
+from vslam.slam import two_view
 from vslam.slam.config import SlamConfig
 from vslam.slam.features import Features
 from vslam.slam.geometry import parallax_cos, project
@@ -68,7 +69,7 @@ def test_two_view_init_recovers_pose_scale_points_and_pairing() -> None:
     init = Initializer(CAMERA, CONFIG).try_initialize(f1, f2)
 
     assert init is not None
-    assert init.model == "CALIBRATED"  # a 3-D scene, not a plane or a pure rotation
+    assert init.model == "essential"  # a 3-D scene, not a plane or a pure rotation
     # every point is matched and triangulated, and the pairs are the true ones
     assert sorted(init.idx1.tolist()) == list(range(len(pts)))
     np.testing.assert_array_equal(perm[init.idx2], init.idx1)
@@ -142,3 +143,80 @@ def test_pose_difference_is_zero_for_identical_poses() -> None:
     for _ in range(20):
         pose = make_pose(so3_exp(rng.normal(size=3)), _unit(rng.normal(size=3)))
         assert _pose_difference_deg(pose, pose.copy()) < 1e-5
+
+
+def _plane_scene(baseline: float, seed: int = 3, n: int = 300
+                 ) -> tuple[np.ndarray, np.ndarray, Features, Features]:
+    """``n`` points on a tilted plane 4 m ahead (``n . X = 4`` in camera 1), seen from the origin and from a
+    camera ``baseline`` m to the right; keypoint ``i`` of both frames is point ``i``."""
+    rng = np.random.default_rng(seed)
+    normal = np.array([0.15, -0.25, 1.0])
+    rot = so3_exp(np.radians(ROTATION_DEG))
+    cam2_from_cam1 = make_pose(rot, -rot @ np.array([baseline, 0.0, 0.0]))
+    uv = rng.uniform([20.0, 20.0], [CAMERA.width - 20.0, CAMERA.height - 20.0], (4 * n, 2))
+    rays = np.c_[(uv - [CAMERA.cx, CAMERA.cy]) / CAMERA.fx, np.ones(len(uv))]
+    pts = rays * (4.0 / (rays @ normal))[:, None]
+    uv2, z2 = project(CAMERA.K, cam2_from_cam1, pts)
+    keep = CAMERA.in_image(np.nan_to_num(uv2, nan=-1.0), 20.0) & (z2 > 0)
+    pts, uv = pts[keep][:n], uv[keep][:n]
+    assert len(pts) == n
+    uv2, _ = project(CAMERA.K, cam2_from_cam1, pts)
+    descriptors = rng.integers(0, 256, (n, 32), dtype=np.uint8)
+    return pts, cam2_from_cam1, _features(uv, descriptors), _features(uv2, descriptors)
+
+
+def test_planar_scene_initializes_from_the_homography() -> None:
+    """A plane fits a fundamental matrix better than an essential one, which made COLMAP's configuration test
+    call a calibrated camera uncalibrated; scored against the essential matrix, the homography wins and its
+    decomposition gives the true pose."""
+    pts, truth, f1, f2 = _plane_scene(0.5)
+    assert _ranked_parallax_deg(pts, truth)[CONFIG.init_parallax_rank - 1] > CONFIG.init_min_parallax_deg
+    init = Initializer(CAMERA, CONFIG).try_initialize(f1, f2)
+    assert init is not None and init.model == "homography"
+    assert len(init.idx1) == len(pts)
+    np.testing.assert_array_equal(init.idx1, init.idx2)
+    rel = init.cam2_from_cam1
+    # exact pixels: the homography, its decomposition and the triangulation are exact up to conditioning
+    np.testing.assert_allclose(rel[:3, :3], truth[:3, :3], rtol=0, atol=1e-7)
+    scale = 1.0 / float(np.median(pts[init.idx1, 2]))
+    np.testing.assert_allclose(rel[:3, 3], truth[:3, 3] * scale, rtol=0, atol=1e-7)
+    np.testing.assert_allclose(init.points, pts[init.idx1] * scale, rtol=1e-6, atol=0)
+
+
+def test_general_scene_scores_for_the_essential_matrix_and_plane_for_the_homography() -> None:
+    initializer = Initializer(CAMERA, CONFIG)
+    options = initializer._options[0]
+    for scene, kind in ((_scene(0.5)[2:4], "essential"), (_plane_scene(0.5)[2:4], "homography")):
+        f1, f2 = scene
+        i1, i2 = initializer.match(f1, f2)
+        sigma2 = np.ones(len(i1))
+        model = two_view.select(f1.undistorted[i1], f2.undistorted[i2], sigma2, initializer._cam, CAMERA.K,
+                                options)
+        assert model is not None and model.kind == kind
+        assert (model.homography_share > two_view.HOMOGRAPHY_RATIO) == (kind == "homography")
+        assert model.inliers.all()  # exact matches
+
+
+def test_homography_decompositions_contain_the_true_pose() -> None:
+    rot = so3_exp(np.radians([2.0, -4.0, 1.0]))
+    t = np.array([0.3, -0.1, 0.05])
+    normal, d = np.array([0.1, 0.2, 1.0]) / np.linalg.norm([0.1, 0.2, 1.0]), 3.0
+    h = CAMERA.K @ (rot + np.outer(t, normal) / d) @ np.linalg.inv(CAMERA.K)
+    poses = two_view.homography_poses(h / h[2, 2], CAMERA.K)
+    errors = [np.abs(p[:3, :3] - rot).max() + np.abs(p[:3, 3] - t / np.linalg.norm(t)).max() for p in poses]
+    assert min(errors) < 1e-9
+
+
+def test_matching_window_follows_the_motion() -> None:
+    """Keypoints 150 px from where they were: outside a window around their old place, inside one around where
+    they were matched last."""
+    rng = np.random.default_rng(2)
+    uv = rng.uniform([200.0, 40.0], [600.0, 440.0], (200, 2))
+    descriptors = rng.integers(0, 256, (200, 32), dtype=np.uint8)
+    f1 = _features(uv, descriptors)
+    shift = np.array([-150.0, 0.0])
+    f2 = _features(uv + shift, descriptors)
+    initializer = Initializer(CAMERA, CONFIG)
+    assert len(initializer.match(f1, f2)[0]) < 20
+    i1, i2 = initializer.match(f1, f2, uv + shift + rng.normal(0, 10, uv.shape))
+    assert len(i1) == len(uv) and np.array_equal(i1, i2)

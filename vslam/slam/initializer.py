@@ -1,10 +1,12 @@
 """Monocular initialization from two frames.
 
-Matches between a reference frame and the current frame feed COLMAP's two-view geometry estimator (through
-pycolmap), which scores essential / fundamental against homography models and picks the planar or general case.
-The relative pose is decomposed, inlier matches are triangulated with cheirality, parallax and reprojection checks,
-and the pair is accepted only when enough points with enough parallax result. The map scale is then set so that the
-median scene depth in the first frame is 1.
+Matches between a reference frame and the current frame are searched in a window that follows the motion (around
+where each reference keypoint was matched last). A homography and an essential matrix are estimated and scored on
+every match (:mod:`vslam.slam.two_view`); the winner is decomposed (a homography into up to four poses, of which
+the one that triangulates the matches wins, unless a second one does nearly as well), inlier matches are
+triangulated with cheirality, parallax and reprojection checks, and the pair is accepted only when enough points
+with enough parallax result and independent RANSAC runs agree. The map scale is then set so that the median scene
+depth in the first frame is 1.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ import numpy as np
 import pycolmap
 
 from vslam.camera import Camera
+from vslam.slam import two_view
 from vslam.slam.config import SlamConfig
 from vslam.slam.features import Features, scale_sigma2
 from vslam.slam.geometry import CHI2_2DOF, parallax_cos, project, triangulate
@@ -46,7 +49,7 @@ class TwoViewInit:
     points: np.ndarray
     """``(P, 3)`` triangulated points in the first camera's frame."""
     model: str
-    """Name of the two-view model COLMAP chose (e.g. ``CALIBRATED``, ``PLANAR``)."""
+    """The two-view model: ``essential`` (a general scene) or ``homography`` (a plane)."""
 
 
 def _pycolmap_camera(camera: Camera) -> pycolmap.Camera:
@@ -54,8 +57,34 @@ def _pycolmap_camera(camera: Camera) -> pycolmap.Camera:
                            params=[camera.fx, camera.fy, camera.cx, camera.cy])
 
 
+AMBIGUOUS_SHARE = 0.75
+"""A homography's best decomposition is ambiguous when the second best triangulates more than this share of its
+good points (the criterion of the ORB-SLAM paper's planar reconstruction); the pair then waits for parallax."""
+
+
+@dataclass(frozen=True)
+class _Reconstruction:
+    """One relative pose with its inlier matches triangulated."""
+
+    kind: str
+    """``homography`` or ``essential``."""
+    cam2_from_cam1: np.ndarray
+    """``(4, 4)`` with unit translation."""
+    inliers: np.ndarray
+    """``(I,)`` indices into the matches."""
+    points: np.ndarray
+    """``(I, 3)`` triangulated in camera 1 (zeros where triangulation failed)."""
+    good: np.ndarray
+    """``(I,)`` bool: in front of both cameras, within the reprojection threshold, with some parallax."""
+    cos_parallax: np.ndarray
+    """``(I,)`` cosine of each point's parallax angle."""
+
+
 class Initializer:
     """Tries to initialize the map between a fixed reference frame and later frames."""
+
+    window_px: float = 100.0
+    """Radius of the matching window around where a reference keypoint was matched last, pixels."""
 
     def __init__(self, camera: Camera, config: SlamConfig) -> None:
         self.camera = camera
@@ -64,40 +93,56 @@ class Initializer:
         self._options = [self._make_options(config.seed + k) for k in range(max(1, config.init_consensus_runs))]
 
     @staticmethod
-    def _make_options(seed: int) -> pycolmap.TwoViewGeometryOptions:
-        options = pycolmap.TwoViewGeometryOptions()
-        options.ransac.max_error = 2.0
-        options.ransac.random_seed = seed
-        options.ransac.min_num_trials = 200
-        options.ransac.num_threads = 1
+    def _make_options(seed: int) -> pycolmap.RANSACOptions:
+        options = pycolmap.RANSACOptions()
+        options.max_error = 2.0
+        options.random_seed = seed
+        options.min_num_trials = 200
+        options.num_threads = 1
         return options
 
-    def match(self, f1: Features, f2: Features) -> tuple[np.ndarray, np.ndarray]:
-        """Keypoint matches ``(i1, i2)`` for initialization: a 100-pixel window, same pyramid level +-1."""
-        grid = PixelGrid(f2.undistorted, 25.0)  # 25 px cells: the 100 px window reaches 4 rings of them
-        qi, pi, _ = match_by_radius(f1.undistorted, f1.descriptors, 100.0, grid, f2.descriptors,
+    def match(self, f1: Features, f2: Features, centres: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Keypoint matches ``(i1, i2)`` for initialization: within :attr:`window_px` of ``centres`` ``(N1, 2)``
+        (where each keypoint of ``f1`` is expected in ``f2``; default: where it is in ``f1``), same pyramid
+        level +-1."""
+        grid = PixelGrid(f2.undistorted, self.window_px / 4)  # the window reaches 4 rings of cells
+        where = f1.undistorted if centres is None else centres
+        qi, pi, _ = match_by_radius(where, f1.descriptors, self.window_px, grid, f2.descriptors,
                                     self.config.match_threshold_low, 0.9, query_level=f1.octaves,
                                     point_level=f2.octaves, level_window=1)
         return qi, pi
 
-    def _two_view(self, uv1: np.ndarray, uv2: np.ndarray, options: pycolmap.TwoViewGeometryOptions
-                  ) -> tuple[str, np.ndarray, np.ndarray] | None:
-        """``(model name, (4, 4) cam2_from_cam1 with unit translation, inlier match indices)`` or None."""
-        matches = np.stack([np.arange(len(uv1))] * 2, axis=1).astype(np.uint32)
-        geom = pycolmap.estimate_calibrated_two_view_geometry(self._cam, uv1, self._cam, uv2, matches, options)
-        name = pycolmap.TwoViewGeometryConfiguration(geom.config).name
-        if name not in ("CALIBRATED", "PLANAR", "PLANAR_OR_PANORAMIC"):
-            log.debug("init: two-view model %s rejected", name)
+    def _reconstruct(self, uv1: np.ndarray, uv2: np.ndarray, s1: np.ndarray, s2: np.ndarray,
+                     options: pycolmap.RANSACOptions) -> _Reconstruction | None:
+        """The chosen two-view model's pose with its inliers triangulated, or None (no model, or an ambiguous
+        planar decomposition)."""
+        model = two_view.select(uv1, uv2, np.maximum(s1, s2), self._cam, self.camera.K, options)
+        if model is None:
+            log.debug("init: no two-view model")
             return None
-        if not pycolmap.estimate_two_view_geometry_pose(self._cam, uv1, self._cam, uv2, geom):
+        inl = np.flatnonzero(model.inliers)
+        found = sorted((self._triangulate(model.kind, pose, inl, uv1, uv2, s1, s2) for pose in model.poses),
+                       key=lambda r: -int(r.good.sum()))
+        best = found[0]
+        if len(found) > 1 and found[1].good.sum() > AMBIGUOUS_SHARE * best.good.sum():
+            log.debug("init: homography decompositions ambiguous (%d and %d good points)", best.good.sum(),
+                      found[1].good.sum())
             return None
-        rel = np.eye(4)
-        rel[:3] = geom.cam2_from_cam1.matrix()
-        norm = float(np.linalg.norm(rel[:3, 3]))
-        if norm < 1e-9:
-            return None
-        rel[:3, 3] /= norm
-        return name, rel, np.asarray(geom.inlier_matches)[:, 0].astype(int)
+        return best
+
+    def _triangulate(self, kind: str, rel: np.ndarray, inl: np.ndarray, uv1: np.ndarray, uv2: np.ndarray,
+                     s1: np.ndarray, s2: np.ndarray) -> _Reconstruction:
+        K = self.camera.K  # noqa: N806
+        pts = triangulate(K, np.eye(4), rel, uv1[inl], uv2[inl])
+        ok = np.isfinite(pts).all(1)
+        pts = np.where(ok[:, None], pts, 0.0)
+        p1, z1 = project(K, np.eye(4), pts)
+        p2, z2 = project(K, rel, pts)
+        e1 = ((p1 - uv1[inl]) ** 2).sum(1) / s1[inl]
+        e2 = ((p2 - uv2[inl]) ** 2).sum(1) / s2[inl]
+        cos_par = parallax_cos(np.zeros(3), -rel[:3, :3].T @ rel[:3, 3], pts)
+        ok &= (z1 > 0) & (z2 > 0) & (e1 < CHI2_2DOF) & (e2 < CHI2_2DOF) & (cos_par < 0.99998)
+        return _Reconstruction(kind, rel, inl, pts, ok, cos_par)
 
     def try_initialize(self, f1: Features, f2: Features, min_parallax_deg: float | None = None,
                        matches: tuple[np.ndarray, np.ndarray] | None = None) -> TwoViewInit | None:
@@ -111,32 +156,15 @@ class Initializer:
             return None
         uv1 = f1.undistorted[i1]
         uv2 = f2.undistorted[i2]
-        estimates = []
-        for options in self._options:
-            estimate = self._two_view(uv1, uv2, options)
-            if estimate is None:
-                return None
-            estimates.append(estimate)
-        cfg_name, rel, inl = estimates[0]
-        spread = max((_pose_difference_deg(rel, other[1]) for other in estimates[1:]), default=0.0)
-        if spread > cfg.init_consensus_deg:
-            log.debug("init: RANSAC runs disagree by %.1f deg, two-view pose ill-conditioned", spread)
+        s1 = scale_sigma2(cfg, f1.octaves[i1])
+        s2 = scale_sigma2(cfg, f2.octaves[i2])
+        found = self._reconstruct(uv1, uv2, s1, s2, self._options[0])
+        if found is None:
             return None
-        K = self.camera.K  # noqa: N806
-        pts = triangulate(K, np.eye(4), rel, uv1[inl], uv2[inl])
-        ok = np.isfinite(pts).all(1)
-        pts = np.where(ok[:, None], pts, 0.0)
-        p1, z1 = project(K, np.eye(4), pts)
-        p2, z2 = project(K, rel, pts)
-        s1 = scale_sigma2(cfg, f1.octaves[i1[inl]])
-        s2 = scale_sigma2(cfg, f2.octaves[i2[inl]])
-        e1 = ((p1 - uv1[inl]) ** 2).sum(1) / s1
-        e2 = ((p2 - uv2[inl]) ** 2).sum(1) / s2
-        cos_par = parallax_cos(np.zeros(3), -rel[:3, :3].T @ rel[:3, 3], pts)
-        ok &= (z1 > 0) & (z2 > 0) & (e1 < CHI2_2DOF) & (e2 < CHI2_2DOF) & (cos_par < 0.99998)
+        ok, inl, cos_par = found.good, found.inliers, found.cos_parallax
         n_ok = int(ok.sum())
         if n_ok < cfg.init_min_triangulated:
-            log.debug("init: %d good points of %d inliers, too few", n_ok, len(inl))
+            log.debug("init: %s model, %d good points of %d inliers, too few", found.kind, n_ok, len(inl))
             return None
         parallax = np.sort(np.degrees(np.arccos(np.clip(cos_par[ok], -1, 1))))[::-1]
         ranked = float(parallax[min(cfg.init_parallax_rank, len(parallax)) - 1])
@@ -144,10 +172,21 @@ class Initializer:
         if ranked < (cfg.init_min_parallax_deg if min_parallax_deg is None else min_parallax_deg):
             log.debug("init: parallax of point %d is %.2f deg, too small", cfg.init_parallax_rank, ranked)
             return None
-        pts = pts[ok]
+        rel = found.cam2_from_cam1.copy()
+        # the other RANSAC runs must find the same pose (only asked of a pair that passed everything else)
+        for options in self._options[1:]:
+            other = self._reconstruct(uv1, uv2, s1, s2, options)
+            if other is None or other.kind != found.kind:
+                log.debug("init: RANSAC runs disagree on the model")
+                return None
+            spread = _pose_difference_deg(rel, other.cam2_from_cam1)
+            if spread > cfg.init_consensus_deg:
+                log.debug("init: RANSAC runs disagree by %.1f deg, two-view pose ill-conditioned", spread)
+                return None
+        pts = found.points[ok]
         scale = 1.0 / float(np.median(pts[:, 2]))
-        rel[:3, 3] *= scale  # rel is this call's own array
-        log.info("initialized with %s model: %d points of %d matches (%d inliers), median parallax %.1f deg, "
-                 "parallax of point %d %.1f deg", cfg_name, n_ok, len(i1), len(inl), median_parallax,
+        rel[:3, 3] *= scale
+        log.info("initialized with the %s model: %d points of %d matches (%d inliers), median parallax %.1f deg, "
+                 "parallax of point %d %.1f deg", found.kind, n_ok, len(i1), len(inl), median_parallax,
                  cfg.init_parallax_rank, ranked)
-        return TwoViewInit(rel, i1[inl][ok], i2[inl][ok], pts * scale, cfg_name)
+        return TwoViewInit(rel, i1[inl][ok], i2[inl][ok], pts * scale, found.kind)

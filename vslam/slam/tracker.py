@@ -86,6 +86,8 @@ class Tracker:
         self.initialized_at_frame: int | None = None
         self.lost_events = 0
         self._init_ref: tuple[int, float, Features] | None = None
+        self._init_centres = np.zeros((0, 2))
+        """``(N, 2)`` where each keypoint of the initialization reference was last matched, undistorted pixels."""
         self._last: _LastFrame | None = None
         self._velocity: np.ndarray | None = None
         self._weak = 0
@@ -99,29 +101,38 @@ class Tracker:
 
     # -------------------------------------------------------- initialization
     def initialize(self, index: int, timestamp: float, features: Features) -> InitialMap | None:
-        """Try to initialize against the reference frame; the two-view map is bundle-adjusted in line."""
+        """Try to initialize against the reference frame; the two-view map is bundle-adjusted in line.
+
+        The matching window of each reference keypoint follows it: it is centred where the keypoint was matched
+        in the last frame that matched it, so a motion larger than the window over several frames is followed."""
         cfg = self.config
         if self._init_ref is None or len(self._init_ref[2]) < cfg.init_min_matches:
-            self._init_ref = (index, timestamp, features)
+            self._new_init_ref(index, timestamp, features)
             return None
         ref_index, ref_ts, ref_features = self._init_ref
         patient = timestamp - ref_ts < cfg.init_patience_s
-        matches = self.initializer.match(ref_features, features)
+        matches = self.initializer.match(ref_features, features, self._init_centres)
         init = self.initializer.try_initialize(
             ref_features, features, cfg.init_good_parallax_deg if patient else cfg.init_min_parallax_deg, matches)
         if init is None:
             if len(matches[0]) < cfg.init_min_matches or index - ref_index > cfg.init_max_frames_apart:
-                self._init_ref = (index, timestamp, features)
+                self._new_init_ref(index, timestamp, features)
+            else:
+                self._init_centres[matches[0]] = features.undistorted[matches[1]]
             return None
         initial = self._refine_initial(init.points, init.idx1, init.idx2, ref_features, features,
                                        init.cam2_from_cam1)
         if initial is None:
             log.info("initialization rejected after bundle adjustment")
-            self._init_ref = (index, timestamp, features)
+            self._new_init_ref(index, timestamp, features)
             return None
         points, kp1, kp2, pose2 = initial
         return InitialMap(((ref_index, ref_ts, ref_features), (index, timestamp, features)), (np.eye(4), pose2),
                           points, (kp1, kp2))
+
+    def _new_init_ref(self, index: int, timestamp: float, features: Features) -> None:
+        self._init_ref = (index, timestamp, features)
+        self._init_centres = features.undistorted.copy()
 
     def _refine_initial(self, points: np.ndarray, kp1: np.ndarray, kp2: np.ndarray, f1: Features, f2: Features,
                         pose2: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
