@@ -147,18 +147,32 @@ def load_mono(path: str | Path, size: tuple[int, int] | None = None) -> Camera:
 
 
 # ------------------------------------------------------------------------------------------- field of view
+def axis_angle(cam: Camera, pixels: np.ndarray) -> np.ndarray:
+    """Angle (radians) between the optical axis and the rays of pixels ``(N, 2)``; fisheye rays may pass 90
+    degrees (solved from ``theta_d = theta (1 + k1 theta^2 + ...)`` by Newton steps)."""
+    q = np.asarray(pixels, dtype=float).reshape(-1, 2)
+    if cam.model != "fisheye":
+        return np.arctan(np.linalg.norm(cam.undistort_points(q), axis=1))
+    k = list(cam.distortion) or [0.0] * 4
+    theta_d = np.hypot((q[:, 0] - cam.cx) / cam.fx, (q[:, 1] - cam.cy) / cam.fy)
+    theta = theta_d.copy()
+    for _ in range(50):
+        t2 = theta * theta
+        f = theta * (1 + t2 * (k[0] + t2 * (k[1] + t2 * (k[2] + t2 * k[3])))) - theta_d
+        df = 1 + t2 * (3 * k[0] + t2 * (5 * k[1] + t2 * (7 * k[2] + t2 * 9 * k[3])))
+        theta = theta - f / df
+    return theta
+
+
 def field_of_view(cam: Camera) -> dict[str, float]:
-    """Horizontal, vertical and diagonal field of view in degrees: the angle between the rays through the
-    outer edges of the image (pixel-centre convention: the image spans -0.5 .. width - 0.5), through the
-    principal point's row / column for the horizontal / vertical one."""
+    """Horizontal, vertical and diagonal field of view, degrees: the angles from the optical axis of the rays
+    through two opposite edges of the image, added (pixel-centre convention: the image spans -0.5 .. width
+    - 0.5). Horizontal: along the principal point's row; vertical: its column; diagonal: the top-left and the
+    bottom-right corners. Fisheye fields can exceed 180 degrees."""
     w, h = cam.width, cam.height
     pairs = {"horizontal": ((-0.5, cam.cy), (w - 0.5, cam.cy)), "vertical": ((cam.cx, -0.5), (cam.cx, h - 0.5)),
              "diagonal": ((-0.5, -0.5), (w - 0.5, h - 0.5))}
-    out = {}
-    for name, (a, b) in pairs.items():
-        ra, rb = cam.unproject(np.array([a, b], dtype=float))
-        out[name] = math.degrees(math.acos(float(np.clip(ra @ rb, -1.0, 1.0))))
-    return out
+    return {name: math.degrees(float(axis_angle(cam, np.array([a, b])).sum())) for name, (a, b) in pairs.items()}
 
 
 def describe(cam: Camera, tag: str = "camera") -> list[str]:
