@@ -192,3 +192,31 @@ def test_sequence_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> 
 def test_detect_chessboard_fallback_off_on_blank() -> None:
     assert detect_chessboard(np.full((100, 120), 128, np.uint8), parse_board(BOARD), fallback="off") == \
         "no 9x6 chessboard found"
+
+
+def test_charuco_folder_sequence(tmp_path: Path) -> None:
+    """Rendered ChArUco views, each held for 3 frames and followed by a 5 px motion-blurred frame: one view per
+    position chosen, every blurred frame dropped."""
+    spec = parse_board("charuco:7x5:0.04:0.03:DICT_5X5_100")
+    cam = Camera(640, 480, 500.0, 500.0, 319.5, 239.5)
+    texture = board_texture(spec)
+    centre = np.array([0.14, 0.10, 0.0])
+    paths = []
+    blurred = set()
+    for i, (rx, ry, x, y) in enumerate([(0.3, 0.1, -0.08, -0.05), (-0.3, 0.2, 0.08, -0.04),
+                                        (0.1, -0.35, -0.06, 0.06), (-0.2, -0.2, 0.07, 0.05)]):
+        rot = so3_exp(np.array([rx, ry, 0.05]))
+        img = render_view(texture, cam, make_pose(rot, np.array([x, y, 0.6]) - rot @ centre), supersample=3)
+        for k in range(3):
+            paths.append(tmp_path / f"frame{4 * i + k}.png")
+            cv2.imwrite(str(paths[-1]), img)
+        paths.append(tmp_path / f"frame{4 * i + 3}.png")
+        blurred.add(str(paths[-1]))
+        cv2.imwrite(str(paths[-1]), cv2.filter2D(img, -1, np.ones((1, 5)) / 5))
+    code = vslam_main(["calibrate", str(tmp_path), "--sequence", "--board", "charuco:7x5:0.04:0.03:DICT_5X5_100",
+                       "--min-views", "3", "--out", str(tmp_path / "c.yaml")])
+    assert code == 0
+    seq = sequence_views([str(p) for p in paths], spec, SequenceOptions())
+    assert [Path(d.name).name for d in seq.detections] == ["frame0.png", "frame4.png", "frame8.png", "frame12.png"]
+    assert all(f.status in ("blurred", "no board") for f in seq.frames if f.name in blurred)
+    assert seq.count("blurred") >= 3 and seq.count("redundant") == 8

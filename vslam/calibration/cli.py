@@ -25,7 +25,14 @@ from pathlib import Path
 from typing import Any
 
 from vslam.calibration.boards import parse_board
-from vslam.calibration.calibrate import MODELS, CalibrationOptions, CalibrationResult, calibrate, split_half
+from vslam.calibration.calibrate import (
+    MODELS,
+    CalibrationOptions,
+    CalibrationResult,
+    SplitHalfCheck,
+    calibrate,
+    split_half,
+)
 from vslam.calibration.detect import Detection, DetectionSet, detect_views
 from vslam.calibration.formats import FORMATS, write_cameras
 from vslam.calibration.sequence import SequenceOptions, SequenceViews, is_video, sequence_views
@@ -165,6 +172,17 @@ def _uncertainty(tag: str, result: CalibrationResult, views: tuple[Detection, ..
     return umap, line
 
 
+_HALF_VIEWS = 3
+
+
+def _split(result: CalibrationResult, views: tuple[Detection, ...]) -> SplitHalfCheck | None:
+    """The split-half check, or None when a half would have fewer than 3 views."""
+    if len(result.used_views) < 2 * _HALF_VIEWS:
+        log.info("split-half check skipped: %d views", len(result.used_views))
+        return None
+    return split_half(result, views)
+
+
 def _sequence(inputs: list[str], args: argparse.Namespace) -> SequenceViews:
     opts = SequenceOptions(every=args.every, max_views=args.max_views, max_edge_width_px=args.max_edge_width,
                            subpix_window=args.subpix_window, progress=sys.stderr.isatty())
@@ -202,7 +220,7 @@ def main(args: argparse.Namespace) -> int:
         right = _expand(list(args.right))
         ls, rs = _detect(left, args, "left"), _detect(right, args, "right")
         result = calibrate_stereo(left, right, ls, rs, options)
-        checks = [split_half(result.left, ls.detections), split_half(result.right, rs.detections)]
+        checks = [_split(result.left, ls.detections), _split(result.right, rs.detections)]
         cam0, cam1 = result.cameras()
         for tag, res, det in (("left", result.left, ls), ("right", result.right, rs)):
             umaps[tag], line = _uncertainty(tag, res, det.detections, args.uncertainty_distance, unit)
@@ -232,7 +250,7 @@ def main(args: argparse.Namespace) -> int:
             found = _detect(left, args, "")
             views, size, total = found.detections, found.image_size, len(left)
             mono = calibrate(views, size, options, found.rejected)
-        checks = [split_half(mono, views)]
+        checks = [_split(mono, views)]
         umaps["camera"], uline = _uncertainty("camera", mono, views, args.uncertainty_distance, unit)
         camera = _with_report(mono.camera, mono, umaps["camera"], unit)
         camera.save(out)
@@ -247,6 +265,9 @@ def main(args: argparse.Namespace) -> int:
         cams = [("camera", mono, checks[0])]
         result = None
     for (tag, _, check) in cams:
+        if check is None:
+            lines.append(f"{tag} split-half: skipped (fewer than {2 * _HALF_VIEWS} views)")
+            continue
         flag = "within" if check.within_3_sigma else "NOT within"
         sig = ", ".join(f"{k} {v:.1f}" for k, v in check.sigmas.items())
         lines.append(f"{tag} split-half: {flag} 3 sigma ({sig} sigma); largest projection difference "

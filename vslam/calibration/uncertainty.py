@@ -55,7 +55,8 @@ class UncertaintyMap:
     centre_px: float
     """At the image centre, pixels."""
     corners_px: dict[str, float]
-    """At the grid's corner cells: ``top-left corner`` ... -> pixels."""
+    """At the grid's corner cells: ``top-left corner`` ... -> pixels (where the model does not reach a corner
+    cell, e.g. a fisheye's dark corners, at the first cell inward along the diagonal that it reaches)."""
     share_under_half_px: float
     """Share of the grid points under 0.5 px."""
     sigma_px: float
@@ -229,6 +230,16 @@ def projection_std(result: CalibrationResult, views: Sequence[Detection], pixels
     return out
 
 
+def _corner_value(std: np.ndarray, bottom: int, right: int) -> float:
+    """The value of a corner cell of the grid, or of the first finite cell inward along its diagonal."""
+    rows, cols = std.shape
+    for k in range(min(rows, cols)):
+        value = std[rows - 1 - k if bottom else k, cols - 1 - k if right else k]
+        if np.isfinite(value):
+            return float(value)
+    return float("nan")
+
+
 def uncertainty_map(result: CalibrationResult, views: Sequence[Detection], distance: float = 2.0,
                     columns: int = 40, through_boards: bool = True) -> UncertaintyMap:
     """The projection uncertainty over a ``columns`` x (aspect) grid of cell centres of the image."""
@@ -245,7 +256,8 @@ def uncertainty_map(result: CalibrationResult, views: Sequence[Detection], dista
     centre = np.array([[(w - 1) / 2, (h - 1) / 2]])
     std = projection_std(result, views, np.concatenate([grid, centre]), distance, through_boards, covariance)
     sm = std[:-1].reshape(rows, columns)
-    corners = dict(zip(CORNERS, (sm[0, 0], sm[0, -1], sm[-1, 0], sm[-1, -1]), strict=True))
+    corners = {name: _corner_value(sm, bottom, right)
+               for name, (bottom, right) in zip(CORNERS, ((0, 0), (0, 1), (1, 0), (1, 1)), strict=True)}
     valid = np.isfinite(sm)
     share = float(np.mean(sm[valid] < 0.5)) if valid.any() else 0.0
     cov, names, sigma, _ = covariance
