@@ -65,6 +65,11 @@ class SlamConfig:
     strong edges (the strongest edge when there is none)."""
     local_keyframes: int = 20
     """Keyframes of the local map used by tracking."""
+    relocalization_candidates: int = 3
+    """Keyframes a lost frame tries to relocalize against (descriptor matching and PnP each), the best ranked by
+    shared landmark descriptors; bounds the cost of a lost frame."""
+    relocalization_sample: int = 200
+    """Keypoints of a lost frame whose descriptors rank the keyframes (against every landmark's)."""
     keyframe_min_interval: int = 0
     """Frames after a keyframe before the next one may be inserted (0: a tenth of a second of frames)."""
     keyframe_tracked_ratio: float = 0.9

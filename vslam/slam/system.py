@@ -21,6 +21,7 @@ from threadpoolctl import ThreadpoolController
 from vslam.camera import Camera
 from vslam.slam import bundle
 from vslam.slam.backend import Backend
+from vslam.slam.clock import StageClock
 from vslam.slam.config import SlamConfig
 from vslam.slam.features import Features, OrbExtractor
 from vslam.slam.local_mapper import LocalMapper, build_problem
@@ -31,6 +32,9 @@ from vslam.slam.tracker import InitialMap, Tracked, Tracker, TrackingState
 from vslam.transforms import invert_pose
 
 log = logging.getLogger(__name__)
+
+SLOW_FRAME_S = 0.1
+"""A frame that keeps the tracking thread longer than this is logged (``-v``) with where its time went."""
 
 __all__ = ["FrameResult", "Slam", "TrackingState"]
 
@@ -114,33 +118,42 @@ class Slam:
     def _track(self, image: np.ndarray, timestamp: float) -> FrameResult:
         index = self._n_frames
         self._n_frames += 1
+        clock = StageClock()
         t0 = time.perf_counter()
-        self._apply_backend(wait=False)
+        with clock.stage("back-end results"):
+            self._apply_backend(wait=False)
         t1 = time.perf_counter()
-        features = self.extractor(image)
-        colors = _colors_at(image, features.pixels)
+        with clock.stage("extraction"):
+            features = self.extractor(image)
+            colors = _colors_at(image, features.pixels)
         keyframe = False
         pose: np.ndarray | None = None
         inliers = 0
         map_s = t1 - t0
         if self.tracker.state == TrackingState.NOT_INITIALIZED:
-            initial = self.tracker.initialize(index, timestamp, features)
+            with clock.stage("initialization"):
+                initial = self.tracker.initialize(index, timestamp, features)
             track_s = time.perf_counter() - t1
             if initial is not None:
-                pose, inliers = self._write_initial_map(initial, colors)
+                with clock.stage("initial map"):
+                    pose, inliers = self._write_initial_map(initial, colors)
                 keyframe = True
         else:
             self._waited_s = 0.0
-            tracked = self.tracker.track(self.map, index, features, self._wait_for_map)
+            tracked = self.tracker.track(self.map, index, features, self._wait_for_map, clock)
             t2 = time.perf_counter()
             track_s = t2 - t1 - self._waited_s
             map_s += self._waited_s
+            clock.add("waiting for the mapper", self._waited_s)
             if tracked is not None:
                 pose, inliers = tracked.result.cam_from_world, tracked.result.n_inliers
-                keyframe = self._after_tracking(index, timestamp, features, colors, tracked)
+                with clock.stage("keyframe" if tracked.wants_keyframe else "bookkeeping"):
+                    keyframe = self._after_tracking(index, timestamp, features, colors, tracked)
                 map_s += time.perf_counter() - t2
         if pose is not None:
             self._last_pose = pose
+        if track_s + map_s > SLOW_FRAME_S:
+            log.info("frame %d took %.0f ms: %s", index, 1000 * (track_s + map_s), clock.describe())
         return FrameResult(index, timestamp, self.tracker.state, None if pose is None else pose.copy(), inliers,
                            keyframe, track_s * 1000, map_s * 1000)
 

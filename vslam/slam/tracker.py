@@ -15,11 +15,12 @@ import numpy as np
 
 from vslam.camera import Camera
 from vslam.slam import bundle
+from vslam.slam.clock import StageClock
 from vslam.slam.config import SlamConfig
 from vslam.slam.features import Features, scale_sigma2
 from vslam.slam.initializer import Initializer
 from vslam.slam.map import Map
-from vslam.slam.matching import PixelGrid
+from vslam.slam.matching import PixelGrid, hamming_matrix
 from vslam.slam.tracking import GRID_CELL_PX, FrameTracker, TrackResult
 from vslam.transforms import interpolate_poses, invert_pose, orthonormalize_pose
 
@@ -179,7 +180,7 @@ class Tracker:
 
     # ------------------------------------------------------------- tracking
     def track(self, the_map: Map, index: int, features: Features,
-              wait_for_map: Callable[[], bool] | None = None) -> Tracked | None:
+              wait_for_map: Callable[[], bool] | None = None, clock: StageClock | None = None) -> Tracked | None:
         """Track a frame: the motion model (or the reference keyframe, or relocalization when lost), then the
         local map. None when lost.
 
@@ -187,17 +188,19 @@ class Tracker:
         ``keyframe_urgent_ratio`` of the landmarks the last keyframe was made with, or under ``tracking_margin``
         times ``min_tracked``), or the frame cannot be tracked at all, ``wait_for_map()``
         (given by the map's owner) waits for the keyframes still being mapped and applies them; the frame is
-        then tracked against their new landmarks (a failed frame is tried once more)."""
-        tracked = self._attempt(the_map, features, wait_for_map)
+        then tracked against their new landmarks (a failed frame is tried once more). ``clock`` times the
+        stages."""
+        clock = clock or StageClock()
+        tracked = self._attempt(the_map, features, wait_for_map, clock)
         if tracked is None and wait_for_map is not None and wait_for_map():
-            tracked = self._attempt(the_map, features, None)
+            tracked = self._attempt(the_map, features, None, clock)
         if tracked is None:
             self._set_lost(index)
             return None
         return self._decide(the_map, index, *tracked)
 
-    def _attempt(self, the_map: Map, features: Features, wait_for_map: Callable[[], bool] | None
-                 ) -> tuple[TrackResult, dict[int, int], np.ndarray] | None:
+    def _attempt(self, the_map: Map, features: Features, wait_for_map: Callable[[], bool] | None,
+                 clock: StageClock) -> tuple[TrackResult, dict[int, int], np.ndarray] | None:
         """``(result, landmarks shared per keyframe, landmarks predicted visible)``, or None; no state changes."""
         last = self._last
         assert last is not None
@@ -207,17 +210,19 @@ class Tracker:
             predicted = last.cam_from_world
             if self._velocity is not None:
                 predicted = np.linalg.matrix_power(self._velocity, self._weak + 1) @ last.cam_from_world
-            result = self.stages.track_motion_model(the_map, features, grid, predicted, last.point_ids,
-                                                    last.features.angles)
+            with clock.stage("motion model"):
+                result = self.stages.track_motion_model(the_map, features, grid, predicted, last.point_ids,
+                                                        last.features.angles)
             if result is None and last.ref_kf in the_map.keyframes:
-                result = self.stages.track_keyframe(the_map, features, the_map.keyframes[last.ref_kf])
+                with clock.stage("reference keyframe"):
+                    result = self.stages.track_keyframe(the_map, features, the_map.keyframes[last.ref_kf])
         else:
-            # relocalization: every keyframe, newest first (a place-recognition index would rank them instead)
-            for kf_id in sorted(the_map.keyframes, reverse=True):
-                result = self.stages.track_keyframe(the_map, features, the_map.keyframes[kf_id])
-                if result is not None:
-                    log.info("relocalized against keyframe %d", kf_id)
-                    break
+            with clock.stage("relocalization"):
+                for kf_id in self._relocalization_candidates(the_map, features):
+                    result = self.stages.track_keyframe(the_map, features, the_map.keyframes[kf_id])
+                    if result is not None:
+                        log.info("relocalized against keyframe %d", kf_id)
+                        break
         if result is None:
             return None
         cfg = self.config
@@ -227,11 +232,28 @@ class Tracker:
         counts = the_map.observer_counts(result.point_ids)
         if not counts and last.ref_kf in the_map.keyframes:
             counts[last.ref_kf] = 1
-        local = self.stages.local_keyframes(the_map, counts)
-        result, visible = self.stages.track_local_map(the_map, features, grid, result, local)
+        with clock.stage("local map"):
+            local = self.stages.local_keyframes(the_map, counts)
+            result, visible = self.stages.track_local_map(the_map, features, grid, result, local)
         if result.n_inliers < cfg.min_tracked:
             return None
         return result, counts, visible
+
+    def _relocalization_candidates(self, the_map: Map, features: Features) -> list[int]:
+        """Keyframes to try for relocalization, at most ``relocalization_candidates``: those that observe the
+        most landmarks whose descriptors match a sample of the frame's (``relocalization_sample`` keypoints
+        spread over the frame), most first (until the vocabulary's keyframe database ranks them)."""
+        cfg = self.config
+        ids = the_map.live_ids()
+        if len(ids) == 0 or len(features) == 0:
+            return []
+        sample = np.unique(np.linspace(0, len(features) - 1, min(len(features), cfg.relocalization_sample)
+                                       ).astype(int))
+        dist = hamming_matrix(features.descriptors[sample], the_map.descriptors[ids])
+        best = dist.argmin(axis=1)
+        matched = ids[best[dist[np.arange(len(sample)), best] <= cfg.match_threshold_high]]
+        votes = the_map.observer_counts(matched)
+        return sorted(votes, key=lambda k: (-votes[k], -k))[: cfg.relocalization_candidates]
 
     def _running_out(self, n_matches: int) -> bool:
         """Whether a frame with ``n_matches`` is running out of map: under ``keyframe_urgent_ratio`` of what the
