@@ -55,6 +55,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--only", nargs="+", choices=sorted(SCENARIOS), metavar="NAME", help="these scenarios only")
     parser.add_argument("--data", type=Path, default=ROOT.parent / "shared" / "data", help="photos for textures")
     parser.add_argument("--max-frames", type=int, help="write only the first N frames of each scenario")
+    parser.add_argument(
+        "--supersample", type=int, help="render samples per pixel per axis (default 1; 2: smoother edges)"
+    )
     parser.add_argument("-v", "--verbose", action="store_true", help="log progress")
     return parser.parse_args(argv)
 
@@ -66,7 +69,7 @@ def main(argv: list[str] | None = None) -> int:
     out = args.out or Path("out") / ("stress_small" if args.small else "stress")
     for name in args.only or list(SCENARIOS):
         start = time.perf_counter()
-        scenario = build(name, args.seed, small=args.small, data_root=args.data)
+        scenario = build(name, args.seed, small=args.small, data_root=args.data, supersample=args.supersample)
         summary = write_scenario(scenario, out / name, args.max_frames)
         print(
             f"{name}: {summary['frames']} frames {summary['width']}x{summary['height']} @ {summary['fps']:g} Hz, "

@@ -179,11 +179,13 @@ def highway(rng: np.random.Generator, frames: int, fps: float) -> Motion:
 
 def desk(rng: np.random.Generator, frames: int, fps: float) -> Motion:
     """A hand-held camera 0.4-0.5 m over a desk (the plane z = 0), looking down 65-80 degrees, moving 1.1-1.9 cm
-    per frame along a Lissajous curve, yawing slowly (+-25 degrees)."""
+    per frame around a drifting ellipse, yawing slowly (+-25 degrees)."""
     t = time_grid(frames, fps)
     phi = np.linspace(0.0, 40 * math.pi, 40000)
     p = rng.uniform(0, 2 * math.pi, 4)
-    curve = np.stack([0.28 * np.sin(phi + p[0]), 0.16 * np.sin(1.37 * phi + p[1])], axis=1)
+    # an ellipse whose centre drifts slowly: no sharp turns (the chord of a frame stays ~ its arc)
+    drift = np.stack([0.05 * np.sin(0.31 * phi + p[1]), 0.04 * np.cos(0.23 * phi + p[1])], axis=1)
+    curve = np.stack([0.25 * np.cos(phi + p[0]), 0.15 * np.sin(phi + p[0])], axis=1) + drift
     speed = 0.45 * (1 + 0.25 * np.sin(2 * math.pi * t / 4.0 + p[2]))
     xy = along_curve(curve, cumulative(t, speed))
     z = 0.45 + 0.04 * np.sin(2 * math.pi * t / 6.0 + p[3])

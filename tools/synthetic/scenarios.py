@@ -62,8 +62,9 @@ class ScenarioSettings:
     frame's timestamp)."""
     exposure: float = 0.0
     """Exposure time, seconds: the sub-frames span ``[t - exposure / 2, t + exposure / 2]``."""
-    supersample: int = 2
-    """Render samples per pixel along each axis (anti-aliasing)."""
+    supersample: int = 1
+    """Render samples per pixel along each axis (anti-aliasing of face edges; textures are mip-mapped anyway).
+    2 looks better and costs ~3x the time."""
     near: float = 0.1
     """Near clipping plane, metres."""
     textures: int = 8
@@ -115,7 +116,7 @@ def _street(rng: np.random.Generator, n: int, m: motions.Motion) -> list[Face]:
 
 SCENARIOS: dict[str, tuple[ScenarioSettings, MotionFn, WorldFn]] = {
     "car_turn": (
-        ScenarioSettings("car_turn", _KITTI_LIKE, 200, noise_sigma=1.5, small_first=50, small_frames=40),
+        ScenarioSettings("car_turn", _KITTI_LIKE, 200, noise_sigma=1.5, small_first=56, small_frames=30),
         motions.car_turn,
         _street,
     ),
@@ -130,12 +131,12 @@ SCENARIOS: dict[str, tuple[ScenarioSettings, MotionFn, WorldFn]] = {
         lambda rng, n, m: worlds.highway(rng, n, float(m.track.positions[-1, 0])),
     ),
     "walk_rotation": (
-        ScenarioSettings("walk_rotation", _TUM_LIKE, 240, small_first=95, small_frames=40),
+        ScenarioSettings("walk_rotation", _TUM_LIKE, 240, small_first=100, small_frames=30),
         motions.walk_rotation,
         lambda rng, n, m: worlds.courtyard(rng, n, _path_xy(m)[:: motions.OVERSAMPLE]),
     ),
     "shake": (
-        ScenarioSettings("shake", _TUM_LIKE, 200, blur_samples=3, exposure=0.012, small_first=90, small_frames=40),
+        ScenarioSettings("shake", _TUM_LIKE, 200, blur_samples=3, exposure=0.012, small_first=95, small_frames=30),
         motions.shake,
         lambda rng, n, m: worlds.courtyard(rng, n, _path_xy(m)[:: motions.OVERSAMPLE]),
     ),
@@ -208,11 +209,16 @@ class Scenario:
         return np.clip(np.rint(image), 0, 255).astype(np.uint8), centre
 
 
-def build(name: str, seed: int = 0, small: bool = False, data_root: Path | None = None) -> Scenario:
+def build(
+    name: str, seed: int = 0, small: bool = False, data_root: Path | None = None, supersample: int | None = None
+) -> Scenario:
     """The scenario ``name`` (a key of :data:`SCENARIOS`), full or small, with textures from ``data_root``
-    (default: ``../shared/data`` beside the repository)."""
+    (default: ``../shared/data`` beside the repository); ``supersample`` overrides the settings' one."""
     if name not in SCENARIOS:
         raise KeyError(f"unknown scenario {name!r} (known: {', '.join(SCENARIOS)})")
     settings = SCENARIOS[name][0]
     root = data_root if data_root is not None else Path(__file__).resolve().parents[3] / "shared" / "data"
-    return Scenario(settings.small() if small else settings, seed, root, settings.frames)
+    chosen = settings.small() if small else settings
+    if supersample is not None:
+        chosen = replace(chosen, supersample=int(supersample))
+    return Scenario(chosen, seed, root, settings.frames)

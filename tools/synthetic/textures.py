@@ -59,10 +59,13 @@ def find_photos(data_root: Path, rng: np.random.Generator) -> list[Path]:
 
 
 def texture_score(crop: np.ndarray) -> float:
-    """Share of the 16 x 16 blocks of a ``(S, S)`` crop whose gray-level spread (std) exceeds 12."""
-    s = crop.shape[0] // 16 * 16
-    blocks = crop[:s, :s].astype(np.float32).reshape(s // 16, 16, s // 16, 16)
-    return float(np.mean(blocks.std(axis=(1, 3)) > 12.0))
+    """Share of the 16 x 16 blocks of a ``(S, S)`` crop (S a multiple of 16) whose gray-level spread (std)
+    exceeds 12."""
+    c = crop.astype(np.float32)
+    n = crop.shape[0] // 16
+    mean = cv2.resize(c, (n, n), interpolation=cv2.INTER_AREA)
+    mean_sq = cv2.resize(c * c, (n, n), interpolation=cv2.INTER_AREA)
+    return float(np.mean(mean_sq - mean * mean > 144.0))
 
 
 class PhotoBank:
