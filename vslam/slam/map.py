@@ -396,13 +396,18 @@ class Map:
         strong = kf.best_covisible(n, self.covisibility_min_weight)
         return strong if strong else kf.best_covisible(1)
 
-    def landmarks_of(self, kf_ids: Iterable[int]) -> np.ndarray:
-        """Unique live landmark ids ``(P,)`` seen by the given keyframes."""
+    def landmarks_of(self, kf_ids: Iterable[int], exclude: np.ndarray | None = None) -> np.ndarray:
+        """Unique live landmark ids ``(P,)`` seen by the given keyframes, ascending, without those in
+        ``exclude`` (ids, -1 entries ignored)."""
         arrays = [self.keyframes[k].point_ids for k in kf_ids]
         if not arrays:
             return np.zeros(0, dtype=np.int64)
-        ids = np.concatenate(arrays)
-        return np.unique(ids[ids >= 0])
+        seen = np.zeros(len(self.points.positions), dtype=bool)  # ids are rows: a mask instead of a sort
+        for ids in arrays:
+            seen[ids[ids >= 0]] = True
+        if exclude is not None:
+            seen[exclude[exclude >= 0]] = False
+        return np.flatnonzero(seen)
 
     def observation_arrays(self, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Every observation of landmarks ``ids`` ``(P,)`` as ``(row in ids, keyframe id, keypoint)`` arrays

@@ -186,9 +186,8 @@ class FrameTracker:
         """Search the local map's landmarks not yet matched, then optimize; returns the result and the ids
         predicted visible (for the landmarks' visibility counters)."""
         cfg = self.config
-        local_ids = the_map.landmarks_of(local_kfs)
         matched = result.point_ids
-        free = np.setdiff1d(local_ids, matched[matched >= 0], assume_unique=False)
+        free = the_map.landmarks_of(local_kfs, exclude=matched)
         pid, kp, in_view = self.search_projection(the_map, features, grid, result.cam_from_world, free,
                                                   matched >= 0,
                                                   cfg.local_map_radius_px, cfg.match_threshold_high, 0.8,
