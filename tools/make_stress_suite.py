@@ -2,7 +2,7 @@
 
 Usage (from the repository root)::
 
-    python tools/make_stress_suite.py --out out/stress          # the six scenarios, full size (~10 min)
+    python tools/make_stress_suite.py --out out/stress          # the six scenarios, full size (~5 min)
     vslam bench tools/suites/stress.yaml                        # run and evaluate them
     vslam run out/stress/car_turn --camera out/stress/car_turn/camera.yaml --out out/car_turn
 
