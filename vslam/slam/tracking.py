@@ -122,13 +122,15 @@ class FrameTracker:
         kp_last = np.flatnonzero(last_ids >= 0)
         kp_last = kp_last[the_map.alive[last_ids[kp_last]]]
         ids = last_ids[kp_last]
-        angle_of = dict(zip(ids.tolist(), last_angles[kp_last].tolist(), strict=True))
+        by_id = np.argsort(ids, kind="stable")  # each landmark's angle: its last keypoint's, should it have two
+        sorted_ids, sorted_angles = ids[by_id], last_angles[kp_last][by_id].astype(np.float64)
         for radius in (cfg.search_radius_px, 2 * cfg.search_radius_px):
             point_ids = np.full(len(features), -1, dtype=np.int64)
             pid, kp, _ = self.search_projection(the_map, features, grid, predicted, ids,
                                                 np.zeros(len(features), bool), radius, cfg.match_threshold_high,
                                                 None, use_view_angle=False, max_radius_px=MOTION_SEARCH_MAX_PX)
-            keep = rotation_consistent(np.array([angle_of[int(p)] for p in pid]), features.angles[kp])
+            angles = sorted_angles[np.searchsorted(sorted_ids, pid, side="right") - 1]
+            keep = rotation_consistent(angles, features.angles[kp])
             point_ids[kp[keep]] = pid[keep]
             if keep.sum() >= 20:
                 break
