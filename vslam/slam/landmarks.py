@@ -99,6 +99,15 @@ def representative_descriptors(descs: np.ndarray, starts: np.ndarray, counts: np
         idx = starts[rows, None] + np.arange(c)[None, :]  # (R, c)
         w = all_words[idx]  # (R, c, 4)
         d = np.bitwise_count(w[:, :, None, :] ^ w[:, None, :, :]).sum(axis=3, dtype=np.int32)  # (R, c, c)
-        best = np.argmin(np.median(d, axis=2), axis=1)
+        best = np.argmin(_median_last(d), axis=1)
         out[rows] = descs[idx[np.arange(len(rows)), best]]
     return out
+
+
+def _median_last(d: np.ndarray) -> np.ndarray:
+    """``np.median(d, axis=-1)`` by a partial sort (the same values, faster for the small integer arrays here)."""
+    c = d.shape[-1]
+    if c % 2:
+        return np.partition(d, c // 2, axis=-1)[..., c // 2].astype(np.float64)
+    part = np.partition(d, (c // 2 - 1, c // 2), axis=-1)
+    return 0.5 * (part[..., c // 2 - 1].astype(np.float64) + part[..., c // 2])

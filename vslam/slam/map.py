@@ -268,14 +268,11 @@ class Map:
         uniq, kf_pos = np.unique(kf_a, return_inverse=True)
         frames = [self.keyframes[int(k)] for k in uniq]
         centers = np.array([camera_center(f.cam_from_world) for f in frames])
-        octave_of = [f.features.octaves for f in frames]
-        desc_of = [f.features.descriptors for f in frames]
-        octaves = np.empty(len(kp_a), dtype=np.int64)
-        descs = np.empty((len(kp_a), 32), dtype=np.uint8)
-        for j in range(len(uniq)):
-            sel = np.flatnonzero(kf_pos == j)
-            octaves[sel] = octave_of[j][kp_a[sel]]
-            descs[sel] = desc_of[j][kp_a[sel]]
+        # one gather from the keyframes' features laid end to end (a loop over keyframes costs more)
+        offset = np.cumsum([0] + [len(f.features) for f in frames[:-1]])
+        at = offset[kf_pos] + kp_a
+        octaves = np.concatenate([f.features.octaves for f in frames])[at].astype(np.int64)
+        descs = np.concatenate([f.features.descriptors for f in frames])[at]
         rays = self.points.positions[ids[row_a]] - centers[kf_pos]
         dists = np.sqrt((rays**2).sum(1))
         unit = rays / np.maximum(dists, 1e-12)[:, None]
