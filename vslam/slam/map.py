@@ -17,6 +17,7 @@ project thousands of them at once.
 from __future__ import annotations
 
 from collections.abc import Iterable, Mapping
+from itertools import chain
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -409,16 +410,14 @@ class Map:
     def observation_arrays(self, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Every observation of landmarks ``ids`` ``(P,)`` as ``(row in ids, keyframe id, keypoint)`` arrays
         ``(M,)``, grouped by landmark in the order of ``ids`` (dead ids have none)."""
-        rows: list[int] = []
-        kfs: list[int] = []
-        kps: list[int] = []
         empty: dict[int, int] = {}
-        for row, pid in enumerate(np.asarray(ids).tolist()):
-            obs = self.observations.get(pid, empty)
-            rows.extend([row] * len(obs))
-            kfs.extend(obs.keys())
-            kps.extend(obs.values())
-        return np.array(rows, dtype=np.int64), np.array(kfs, dtype=np.int64), np.array(kps, dtype=np.int64)
+        get = self.observations.get
+        obs = [get(pid, empty) for pid in np.asarray(ids).tolist()]
+        counts = np.fromiter(map(len, obs), np.int64, len(obs))
+        total = int(counts.sum())
+        kfs = np.fromiter(chain.from_iterable(o.keys() for o in obs), np.int64, total)
+        kps = np.fromiter(chain.from_iterable(o.values() for o in obs), np.int64, total)
+        return np.repeat(np.arange(len(obs), dtype=np.int64), counts), kfs, kps
 
     def observer_counts(self, point_ids: np.ndarray) -> dict[int, int]:
         """Keyframe id -> how many of the landmarks ``point_ids`` ``(M,)`` (-1 entries ignored) it observes."""
