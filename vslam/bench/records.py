@@ -67,7 +67,8 @@ class BenchRow:
         track_ms_median: median over runs of the per-frame tracking time median, ms.
         track_ms_p95: median over runs of the per-frame tracking time 95th percentile, ms.
         frame_ms_median: median over runs of the per-frame median of tracking plus the mapping work done in
-            line (keyframe insertion, triangulation, fusion): the time the tracking thread spends on a frame, ms.
+            line (keyframe insertion, applying the back end's results, waiting for the mapper): the time the
+            tracking thread spends on a frame, ms.
         frame_ms_p95: the same for the 95th percentile, ms.
         fps: median over runs of frames / wall time of the whole run.
         feed_fps: median over runs of frames / feed time (first frame fed to the return of the last track
