@@ -93,6 +93,17 @@ def test_pixel_grid_pairs_match_brute_force(dense: bool, monkeypatch: pytest.Mon
         want = set(zip(*np.nonzero(d <= radius[:, None]), strict=True))
         assert set(got) == {(int(a), int(b)) for a, b in want}
         assert (np.diff(qi) >= 0).all()  # by query
+        # with levels: only the points within the window of each query's level
+        levels = rng.integers(0, 8, len(pts))
+        query_levels = rng.integers(0, 8, len(q))
+        for window in (0, 1, 2):
+            qi, pi = PixelGrid(pts, cell, levels).pairs_within(q, radius, query_levels, window)
+            got = list(zip(qi.tolist(), pi.tolist(), strict=True))
+            assert len(got) == len(set(got)) and (np.diff(qi) >= 0).all()
+            near = (d <= radius[:, None]) & (np.abs(query_levels[:, None] - levels[None, :]) <= window)
+            assert set(got) == {(int(a), int(b)) for a, b in zip(*np.nonzero(near), strict=True)}
+        qi, pi = PixelGrid(pts, cell, levels).pairs_within(q, radius)  # no window: every level
+        assert set(zip(qi.tolist(), pi.tolist(), strict=True)) == {(int(a), int(b)) for a, b in want}
 
 
 def test_rotation_consistency_keeps_the_dominant_rotation() -> None:

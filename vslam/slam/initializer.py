@@ -105,7 +105,7 @@ class Initializer:
         """Keypoint matches ``(i1, i2)`` for initialization: within :attr:`window_px` of ``centres`` ``(N1, 2)``
         (where each keypoint of ``f1`` is expected in ``f2``; default: where it is in ``f1``), same pyramid
         level +-1."""
-        grid = PixelGrid(f2.undistorted, self.window_px / 4)  # the window reaches 4 rings of cells
+        grid = PixelGrid(f2.undistorted, self.window_px, f2.octaves)  # 3 x 3 cells of each level in the window
         where = f1.undistorted if centres is None else centres
         qi, pi, _ = match_by_radius(where, f1.descriptors, self.window_px, grid, f2.descriptors,
                                     self.config.match_threshold_low, 0.9, query_level=f1.octaves,

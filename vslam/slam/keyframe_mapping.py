@@ -319,7 +319,7 @@ def _fuse_into(work: _Work, view_id: int, ids: np.ndarray) -> None:
     level = np.clip(np.ceil(np.log(np.maximum(ratio, 1e-9)) / np.log(cfg.scale_factor)), 0, cfg.n_levels - 1)
     level = level.astype(int)
     radius = 3.0 * cfg.scale_factor**level
-    grid = PixelGrid(feats.undistorted, float(radius.max()))
+    grid = PixelGrid(feats.undistorted, float(radius.max()), feats.octaves)
     qi, pi, _ = match_by_radius(uv, work.descriptors[rows], radius, grid, feats.descriptors,
                                 cfg.match_threshold_low, None, query_level=level, point_level=feats.octaves,
                                 level_window=1)

@@ -52,17 +52,21 @@ def hamming_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 class PixelGrid:
-    """A grid of 2-D points for fixed-radius neighbour queries: the points sorted by cell, and a table of where
-    each cell's points start (dense over the cells the points span; sorted cell ids searched beyond
-    ``DENSE_CELLS``)."""
+    """A grid of 2-D points for fixed-radius neighbour queries: the points sorted by (pyramid level, cell), and a
+    table of where each cell's points start (dense over the levels and cells the points span; sorted cell ids
+    searched beyond ``DENSE_CELLS``). With levels, a query can ask for the points of a few levels only, so that
+    the other levels' points never become candidate pairs."""
 
     DENSE_CELLS = 1 << 20
     """Largest table of cells kept dense; more (points spread over a huge area) searches the sorted cell ids."""
 
-    def __init__(self, points: np.ndarray, cell: float) -> None:
-        """Index ``points`` ``(M, 2)`` with square cells of side ``cell`` pixels."""
+    def __init__(self, points: np.ndarray, cell: float, levels: np.ndarray | None = None) -> None:
+        """Index ``points`` ``(M, 2)`` with square cells of side ``cell`` pixels, and by their pyramid ``levels``
+        ``(M,)`` ints >= 0 when given."""
         self.points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
         self.cell = float(cell)
+        self.levels = None if levels is None else np.asarray(levels, dtype=np.int64).reshape(-1)
+        """``(M,)`` level of each point, or None."""
         self._x = np.ascontiguousarray(self.points[:, 0])
         self._y = np.ascontiguousarray(self.points[:, 1])
         ij = np.floor(self.points / self.cell).astype(np.int64)
@@ -72,19 +76,24 @@ class PixelGrid:
         else:
             self._lo = np.zeros(2, np.int64)
             self._span = np.ones(2, np.int64)
+        self._n_cells = int(self._span[0] * self._span[1])
+        self._n_levels = 1 if self.levels is None or len(self.levels) == 0 else int(self.levels.max()) + 1
         ids = (ij[:, 0] - self._lo[0]) * self._span[1] + (ij[:, 1] - self._lo[1])
-        self._order = np.argsort(ids, kind="stable")  # by cell, x-major; points of a cell in index order
+        if self.levels is not None:
+            ids = ids + self.levels * self._n_cells
+        self._order = np.argsort(ids, kind="stable")  # by level, cell (x-major), then point index
         self._sorted = ids[self._order]
-        n_cells = int(self._span[0] * self._span[1])
         self._start: np.ndarray | None = None
-        if n_cells <= self.DENSE_CELLS:
-            self._start = np.searchsorted(self._sorted, np.arange(n_cells + 1))
+        if self._n_cells * self._n_levels <= self.DENSE_CELLS:
+            self._start = np.searchsorted(self._sorted, np.arange(self._n_cells * self._n_levels + 1))
 
-    def _cells(self, i: np.ndarray, j: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``(first position in the sorted points, count)`` of the cells ``(i, j)`` (any ints, ``(C,)``)."""
+    def _cells(self, i: np.ndarray, j: np.ndarray, level: np.ndarray | int = 0) -> tuple[np.ndarray, np.ndarray]:
+        """``(first position in the sorted points, count)`` of the cells ``(i, j)`` of ``level`` (any ints,
+        ``(C,)``)."""
         i, j = i - self._lo[0], j - self._lo[1]
         inside = (i >= 0) & (i < self._span[0]) & (j >= 0) & (j < self._span[1])
-        ids = np.where(inside, i * self._span[1] + j, 0)
+        inside &= (level >= 0) & (level < self._n_levels)
+        ids = np.where(inside, level * self._n_cells + i * self._span[1] + j, 0)
         if self._start is not None:
             lo = self._start[ids]
             n = self._start[ids + 1] - lo
@@ -93,26 +102,40 @@ class PixelGrid:
             n = np.searchsorted(self._sorted, ids, side="right") - lo
         return lo, np.where(inside, n, 0)
 
-    def pairs_within(self, queries: np.ndarray, radius: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
+    def pairs_within(self, queries: np.ndarray, radius: np.ndarray | float, query_levels: np.ndarray | None = None,
+                     level_window: int = 0) -> tuple[np.ndarray, np.ndarray]:
         """All ``(query index, point index)`` pairs with distance <= radius (per query ``(N,)`` or scalar), by
-        query, then by cell (x-major), then by point index.
+        query, then by level, then by cell (x-major), then by point index.
 
-        A query of radius ``r`` looks at the cells within ``ceil(r / cell)`` cells of its own (3 x 3 cells when
-        ``r <= cell``), so a cell somewhat smaller than the typical radius keeps the candidate pairs few.
+        With ``query_levels`` ``(N,)`` (the grid must have levels), only points within ``level_window`` levels
+        of the query's are paired. A query of radius ``r`` looks at the cells within ``ceil(r / cell)`` cells of
+        its own (3 x 3 cells when ``r <= cell``), so a cell somewhat smaller than the typical radius keeps the
+        candidate pairs few.
         """
         q = np.asarray(queries, dtype=np.float64).reshape(-1, 2)
         r = np.broadcast_to(np.asarray(radius, dtype=np.float64), (len(q),))
         if len(q) == 0 or len(self.points) == 0:
             return np.zeros(0, np.int64), np.zeros(0, np.int64)
+        if query_levels is not None and self.levels is None:
+            raise ValueError("a level window needs a grid built with levels")
         qij = np.floor(q / self.cell).astype(np.int64)
         reach = np.maximum(np.ceil(r / self.cell).astype(np.int64), 1)
-        # every (query, neighbouring cell) pair at once, the cells of a query in row-major order
+        if query_levels is None:  # every level of the grid
+            first_level = np.zeros(len(q), np.int64)
+            n_slots = self._n_levels
+        else:
+            first_level = np.asarray(query_levels, dtype=np.int64) - level_window
+            n_slots = 2 * level_window + 1
+        # every (query, level, neighbouring cell) triple at once, the cells of a query in row-major order
         side = 2 * reach + 1
         n_cells = side * side
-        owner = np.repeat(np.arange(len(q)), n_cells)
-        local = np.arange(int(n_cells.sum())) - np.repeat(np.cumsum(n_cells) - n_cells, n_cells)
+        n_combos = n_cells * n_slots
+        owner = np.repeat(np.arange(len(q)), n_combos)
+        local = np.arange(int(n_combos.sum())) - np.repeat(np.cumsum(n_combos) - n_combos, n_combos)
+        c_q = n_cells[owner]
+        slot, local = local // c_q, local % c_q
         s, k = side[owner], reach[owner]
-        lo, n = self._cells(qij[owner, 0] + local // s - k, qij[owner, 1] + local % s - k)
+        lo, n = self._cells(qij[owner, 0] + local // s - k, qij[owner, 1] + local % s - k, first_level[owner] + slot)
         total = int(n.sum())
         if total == 0:
             return np.zeros(0, np.int64), np.zeros(0, np.int64)
@@ -190,12 +213,16 @@ def match_by_radius(
     ``point_allowed`` ``(M,)`` masks keypoints that may be matched; with levels and a window, a keypoint's pyramid
     level must be within ``level_window`` of the query's predicted level. Returns ``(query idx, point idx, dist)``.
     """
-    qi, pi = grid.pairs_within(query_uv, radius)
+    windowed = level_window is not None and query_level is not None
+    if windowed and grid.levels is not None:  # the grid pairs only the levels in the window
+        qi, pi = grid.pairs_within(query_uv, radius, query_level, level_window or 0)
+    else:
+        qi, pi = grid.pairs_within(query_uv, radius)
+        if windowed and point_level is not None and len(pi):
+            keep = np.abs(point_level[pi] - query_level[qi]) <= level_window
+            qi, pi = qi[keep], pi[keep]
     if point_allowed is not None and len(pi):
         keep = point_allowed[pi]
-        qi, pi = qi[keep], pi[keep]
-    if level_window is not None and query_level is not None and point_level is not None and len(pi):
-        keep = np.abs(point_level[pi] - query_level[qi]) <= level_window
         qi, pi = qi[keep], pi[keep]
     dist = hamming(query_desc[qi], point_desc[pi])
     return best_matches(qi, pi, dist, max_dist, ratio)

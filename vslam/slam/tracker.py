@@ -204,7 +204,7 @@ class Tracker:
         """``(result, landmarks shared per keyframe, landmarks predicted visible)``, or None; no state changes."""
         last = self._last
         assert last is not None
-        grid = PixelGrid(features.undistorted, GRID_CELL_PX)
+        grid = PixelGrid(features.undistorted, GRID_CELL_PX, features.octaves)
         result: TrackResult | None = None
         if self.state == TrackingState.OK:
             predicted = last.cam_from_world

@@ -26,8 +26,9 @@ MOTION_SEARCH_MAX_PX = 48.0
 """Largest search radius of the motion-model search (coarse pyramid levels), pixels."""
 LOCAL_SEARCH_MAX_PX = 16.0
 """Largest search radius of the local-map search, pixels."""
-GRID_CELL_PX = 16.0
-"""Cell of the keypoint grid that both searches use."""
+GRID_CELL_PX = 32.0
+"""Cell of the keypoint grid that both searches use (the grid keeps each pyramid level apart, so a cell holds
+few keypoints of one level and can be larger than the search radius)."""
 
 
 @dataclass(frozen=True)
