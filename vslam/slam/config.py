@@ -76,12 +76,13 @@ class SlamConfig:
     """A keyframe is due when the frame tracks fewer than this fraction of the reference keyframe's points."""
     keyframe_urgent_ratio: float = 0.5
     """A frame tracking fewer than this fraction of the landmarks the last keyframe was made with wants a
-    keyframe, and, while keyframes are still being mapped, waits for them (tracking must not outrun the map).
-    Half leaves the mapper a frame or two before the matches are gone when they fall by a third per frame (a car
-    turning)."""
+    keyframe (even a weak one). Half leaves the mapper a frame or two before the matches are gone when they fall
+    by a third per frame (a car turning)."""
     tracking_margin: float = 3.0
-    """A frame with fewer than this many times ``min_tracked`` matches is close to losing tracking: like one under
-    ``keyframe_urgent_ratio``, it waits for the keyframes being mapped, and may make a keyframe though weak."""
+    """A frame with fewer than this many times ``min_tracked`` matches is close to losing tracking: it waits for
+    the keyframes being mapped (tracking must not outrun the map), and may make a keyframe though weak. (Waiting
+    already under ``keyframe_urgent_ratio`` slowed teddy to 25-28 frames/s, against 30-34 without, and made
+    neither the stress suite's car turn nor KITTI 07 more accurate, 3 seeds each.)"""
     weak_inliers: int = 60
     """A frame tracked with fewer pose inliers is weak: its pose is output, but the next frame is still
     predicted from the last strong frame (at most ``max_weak_frames`` in a row)."""

@@ -184,11 +184,11 @@ class Tracker:
         """Track a frame: the motion model (or the reference keyframe, or relocalization when lost), then the
         local map. None when lost.
 
-        Tracking must not outrun the map: when the first stage runs out of map (:meth:`_running_out`: under
-        ``keyframe_urgent_ratio`` of the landmarks the last keyframe was made with, or under ``tracking_margin``
-        times ``min_tracked``), or the frame cannot be tracked at all, ``wait_for_map()``
-        (given by the map's owner) waits for the keyframes still being mapped and applies them; the frame is
-        then tracked against their new landmarks (a failed frame is tried once more). ``clock`` times the
+        Tracking must not outrun the map: when the first stage is close to losing tracking (under
+        ``tracking_margin`` times ``min_tracked`` matches), or the frame cannot be tracked at all,
+        ``wait_for_map()`` (given by the map's owner) waits for the keyframes still being mapped and applies them;
+        the frame is then tracked against their new landmarks (a failed frame is tried once more). A frame that
+        merely runs out of map (:meth:`_running_out`) does not wait: it wants a keyframe. ``clock`` times the
         stages."""
         clock = clock or StageClock()
         tracked = self._attempt(the_map, features, wait_for_map, clock)
@@ -226,7 +226,7 @@ class Tracker:
         if result is None:
             return None
         cfg = self.config
-        if wait_for_map is not None and self._running_out(result.n_inliers):
+        if wait_for_map is not None and result.n_inliers < cfg.tracking_margin * cfg.min_tracked:
             wait_for_map()
             result = TrackResult(result.cam_from_world, the_map.resolve(result.point_ids), result.n_inliers)
         counts = the_map.observer_counts(result.point_ids)
