@@ -233,10 +233,7 @@ def _triangulate(work: _Work) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.nd
         lines = x1 @ fmat.T  # (n1, 3) lines in image 2, scaled so that line . x2 is a distance in pixels
         lines /= np.maximum(np.hypot(lines[:, 0], lines[:, 1]), 1e-12)[:, None]
         band = np.sqrt(CHI2_1DOF * scale_sigma2(cfg, f2.octaves[free2]))
-        # candidate pairs near the epipolar line (float32: a distance of a few pixels needs no more)
-        dist_px = lines.astype(np.float32) @ x2.T.astype(np.float32)
-        near = np.less(np.abs(dist_px, out=dist_px), band.astype(np.float32)[None, :]).ravel()
-        qa, qb = np.divmod(np.flatnonzero(near), len(free2))  # (np.nonzero of the 2-D mask is slower)
+        qa, qb = _near_epipolar_lines(lines, x2, band)
         dist = hamming_pairs(f1.descriptors[free1], f2.descriptors[free2], qa, qb)
         a, b = mutual_best_pairs(qa, qb, dist, cfg.match_threshold_low, 0.6)
         i1, i2 = free1[a], free2[b]
@@ -276,6 +273,32 @@ def _triangulate(work: _Work) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.nd
         return np.zeros((0, 3)), np.zeros((0, 32), np.uint8), e, e, e
     return (np.concatenate(out_pos), np.concatenate(out_desc), np.concatenate(out_kp1), np.concatenate(out_nid),
             np.concatenate(out_kp2))
+
+
+EPIPOLAR_BLOCK = 1 << 18
+"""Line-point distances computed at a time (1 MB of float32): blocks of lines small enough to stay in cache,
+which the tracking thread on the other core shares."""
+
+
+def _near_epipolar_lines(lines: np.ndarray, x2: np.ndarray, band: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pairs ``(line index, point index)`` ``(C,)``, row-major, of lines ``(n1, 3)`` (normalized: ``line . x`` is
+    a distance in pixels) and homogeneous points ``(n2, 3)`` closer than the point's ``band`` ``(n2,)`` pixels
+    (float32: a distance of a few pixels needs no more)."""
+    n2 = len(x2)
+    x2t = x2.T.astype(np.float32)
+    lim = band.astype(np.float32)[None, :]
+    rows = max(1, EPIPOLAR_BLOCK // max(n2, 1))
+    out_a, out_b = [], []
+    for start in range(0, len(lines), rows):
+        dist_px = lines[start:start + rows].astype(np.float32) @ x2t
+        near = np.less(np.abs(dist_px, out=dist_px), lim).ravel()
+        a, b = np.divmod(np.flatnonzero(near), n2)  # (np.nonzero of the 2-D mask is slower)
+        out_a.append(a + start)
+        out_b.append(b)
+    if not out_a:
+        e = np.zeros(0, np.int64)
+        return e, e
+    return np.concatenate(out_a), np.concatenate(out_b)
 
 
 # ------------------------------------------------------------------------------------------------- fusion
