@@ -9,19 +9,17 @@ Six keyframes on an arc look at 400 points; the map is built with the :class:`Ma
 from __future__ import annotations
 
 import numpy as np
+from ba_scene import CAMERA, N_FIXED, N_KF, N_POINTS, arc_scene
 
-from vslam.camera import Camera
 from vslam.slam import bundle
 from vslam.slam.config import SlamConfig
 from vslam.slam.features import Features
 from vslam.slam.geometry import project
 from vslam.slam.local_mapper import build_problem
 from vslam.slam.map import Map
-from vslam.transforms import look_at, make_pose, so3_exp
+from vslam.transforms import make_pose, so3_exp
 
-CAMERA = Camera(width=640, height=480, fx=500.0, fy=500.0, cx=320.0, cy=240.0)
 CONFIG = SlamConfig.for_image(CAMERA.width, CAMERA.height)
-N_KF, N_FIXED, N_POINTS = 6, 2, 400
 TOL = 1e-6
 """Pose (metres, rotation entries) and point (metres) tolerance. On exact data the solve ends at rounding level
 (~1e-15). The bound that the solver itself guarantees is looser: gtsam's Levenberg-Marquardt stops once an
@@ -30,22 +28,6 @@ iteration lowers the error (half the sum of squared whitened residuals) by less 
 3e-5 px, i.e. ~6e-8 rad and ~4e-7 m at 6 m. 1e-6 covers that and still catches real defects: with one
 fixed keyframe (scale gauge free) the solve ends 2.5e-4 off, and an unoptimized pose or point is 1e-2 off."""
 
-
-
-def _scene(seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.random.Generator]:
-    """True ``(cam_from_world (K, 4, 4), points (P, 3), rng)``: cameras 6 m from the centre of a 3 m cube of
-    points, over a 50 degree arc, all points in every image."""
-    rng = np.random.default_rng(seed)
-    target = np.array([0.0, 0.0, 6.0])
-    poses = []
-    for a in np.radians(np.linspace(-25.0, 25.0, N_KF)):
-        center = target + 6.0 * np.array([np.sin(a), 0.0, -np.cos(a)]) + rng.normal(0.0, 0.05, 3)
-        poses.append(look_at(center, target + rng.normal(0.0, 0.1, 3)))
-    pts = target + rng.uniform(-1.5, 1.5, (N_POINTS, 3))
-    for pose in poses:
-        uv, z = project(CAMERA.K, pose, pts)
-        assert (z > 0).all() and CAMERA.in_image(uv, 5.0).all()
-    return np.stack(poses), pts, rng
 
 
 def _build_map(poses: np.ndarray, pts: np.ndarray, rng: np.random.Generator,
@@ -87,7 +69,7 @@ def _solve(the_map: Map, ids: np.ndarray) -> tuple[bundle.BundleProblem, bundle.
 
 
 def test_local_bundle_adjustment_returns_to_the_truth() -> None:
-    poses, pts, rng = _scene()
+    poses, pts, rng = arc_scene(0)
     the_map, ids = _build_map(poses, pts, rng)
     _perturb(the_map, ids, rng)
     start = np.stack([the_map.keyframes[k].cam_from_world for k in range(N_KF)])
@@ -118,7 +100,7 @@ def test_local_bundle_adjustment_returns_to_the_truth() -> None:
 
 
 def test_local_bundle_adjustment_rejects_gross_outlier_observations() -> None:
-    poses, pts, rng = _scene(seed=1)
+    poses, pts, rng = arc_scene(1)
     # twelve observations, on twelve different points, in fixed and free keyframes, moved by 20-60 px
     victims = rng.choice(N_POINTS, 12, replace=False)
     kfs = rng.integers(0, N_KF, 12)

@@ -1,6 +1,6 @@
 """The Schur-complement bundle adjustment (:mod:`vslam.slam.bundle_schur`) on exact synthetic problems.
 
-Six keyframes on a 50 degree arc, 6 m from the centre of a 3 m cube of 400 points, every point in every image;
+The scene of ``tests/ba_scene.py`` (six keyframes on a 50 degree arc around 400 points, all seen by all);
 the :class:`BundleProblem` is built directly (observations at pyramid levels 0-2, standard deviation 1.2^level).
 The first two keyframes are fixed, which holds the gauge of a monocular map (position, orientation, scale), so the
 unique optimum of exact observations is the truth itself. On noisy observations the reference is gtsam's solver
@@ -11,38 +11,18 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from ba_scene import CAMERA, N_FIXED, N_KF, N_POINTS, arc_scene
 
 from vslam.slam import bundle, bundle_schur
 from vslam.slam.bundle import BundleProblem
-from vslam.transforms import invert_pose, look_at, make_pose, rotation_angle, so3_exp
+from vslam.slam.geometry import project
+from vslam.transforms import invert_pose, make_pose, rotation_angle, so3_exp
 
-FX, FY, CX, CY = 500.0, 500.0, 320.0, 240.0
-N_KF, N_FIXED, N_POINTS = 6, 2, 400
 TOL = 1e-6
 """Pose (metres, rotation entries) and point (metres) tolerance on exact data. The solve ends at rounding level in
 practice; the stopping rule (an iteration lowering the cost by less than 1e-6 absolute) allows an rms residual of
 ~3e-5 px over 2400 observations, i.e. ~4e-7 m at 6 m. An unoptimized pose or point is 1e-2 off."""
 
-
-
-def _project(pose: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    pc = pts @ pose[:3, :3].T + pose[:3, 3]
-    return np.c_[FX * pc[:, 0] / pc[:, 2] + CX, FY * pc[:, 1] / pc[:, 2] + CY], pc[:, 2]
-
-
-def _scene(seed: int) -> tuple[np.ndarray, np.ndarray, np.random.Generator]:
-    """True ``(cam_from_world (K, 4, 4), points (P, 3), rng)``."""
-    rng = np.random.default_rng(seed)
-    target = np.array([0.0, 0.0, 6.0])
-    poses = []
-    for a in np.radians(np.linspace(-25.0, 25.0, N_KF)):
-        center = target + 6.0 * np.array([np.sin(a), 0.0, -np.cos(a)]) + rng.normal(0.0, 0.05, 3)
-        poses.append(look_at(center, target + rng.normal(0.0, 0.1, 3)))
-    pts = target + rng.uniform(-1.5, 1.5, (N_POINTS, 3))
-    for pose in poses:
-        uv, z = _project(pose, pts)
-        assert (z > 0).all() and (uv > 5).all() and (uv < [635, 475]).all()
-    return np.stack(poses), pts, rng
 
 
 def _problem(poses: np.ndarray, pts: np.ndarray, rng: np.random.Generator, noise: float = 0.0,
@@ -56,7 +36,7 @@ def _problem(poses: np.ndarray, pts: np.ndarray, rng: np.random.Generator, noise
     order = rng.permutation(len(kf))
     kf, pt = kf[order], pt[order]
     sigma = 1.2 ** rng.integers(0, 3, len(kf)).astype(float)
-    uv = np.concatenate([_project(poses[k], pts[i][None])[0] for k, i in zip(kf, pt, strict=True)])
+    uv = np.concatenate([project(CAMERA.K, poses[k], pts[i][None])[0] for k, i in zip(kf, pt, strict=True)])
     uv += noise * sigma[:, None] * rng.normal(size=uv.shape)
     for m, (k, i) in enumerate(zip(kf.tolist(), pt.tolist(), strict=True)):
         if corrupt and (k, i) in corrupt:
@@ -67,12 +47,13 @@ def _problem(poses: np.ndarray, pts: np.ndarray, rng: np.random.Generator, noise
         for k in np.flatnonzero(~fixed):
             start[k] = make_pose(so3_exp(rng.normal(0.0, np.radians(1.0), 3)), rng.normal(0.0, 0.03, 3)) @ start[k]
         start_pts = pts + rng.normal(0.0, 0.03, pts.shape)
-    return BundleProblem((FX, FY, CX, CY), np.arange(len(poses)) * 10, start, fixed, np.arange(len(pts)) + 100,
+    intrinsics = (CAMERA.fx, CAMERA.fy, CAMERA.cx, CAMERA.cy)
+    return BundleProblem(intrinsics, np.arange(len(poses)) * 10, start, fixed, np.arange(len(pts)) + 100,
                          start_pts, kf, pt, uv, sigma, **kwargs)
 
 
 def test_exact_observations_return_to_the_truth() -> None:
-    poses, pts, rng = _scene(0)
+    poses, pts, rng = arc_scene(0)
     problem = _problem(poses, pts, rng)
     assert np.abs(problem.cam_from_world - poses).max() > 100 * TOL  # premise: there is something to undo
 
@@ -90,7 +71,7 @@ def test_exact_observations_return_to_the_truth() -> None:
 
 
 def test_gross_outliers_are_exactly_the_rejected_observations() -> None:
-    poses, pts, rng = _scene(1)
+    poses, pts, rng = arc_scene(1)
     # twelve observations, on twelve different points, in fixed and free keyframes, moved by 20-60 px
     victims = rng.choice(N_POINTS, 12, replace=False)
     kfs = rng.integers(0, N_KF, 12)
@@ -113,7 +94,7 @@ def test_gross_outliers_are_exactly_the_rejected_observations() -> None:
 
 @pytest.mark.parametrize("remove_outliers", [True, False])
 def test_noisy_problem_agrees_with_gtsam(remove_outliers: bool) -> None:
-    poses, pts, rng = _scene(2)
+    poses, pts, rng = arc_scene(2)
     victims = rng.choice(N_POINTS, 12, replace=False)
     corrupt = {(int(k), int(i)): np.array([25.0, -20.0]) for k, i in zip(rng.integers(0, N_KF, 12), victims,
                                                                            strict=True)}
@@ -138,7 +119,7 @@ def test_noisy_problem_agrees_with_gtsam(remove_outliers: bool) -> None:
 
 
 def test_single_view_point_and_unobserved_keyframe_stay_finite() -> None:
-    poses, pts, rng = _scene(3)
+    poses, pts, rng = arc_scene(3)
     base = _problem(poses, pts, rng, noise=0.5)
     # a seventh, free keyframe that sees nothing; point 400 seen by keyframe 3 only, point 401 by nobody, point
     # 402 seen by keyframe 4 only and behind keyframe 2 (an observation that cannot be projected)
@@ -146,8 +127,8 @@ def test_single_view_point_and_unobserved_keyframe_stay_finite() -> None:
     lonely = np.array([[0.3, -0.2, 5.5], [9.0, 9.0, 9.0], [0.1, 0.1, 6.0]])
     behind = invert_pose(poses[2])[:3, 3] - 1.0 * invert_pose(poses[2])[:3, 2]  # 1 m behind keyframe 2
     lonely[2] = behind
-    uv3 = _project(poses[3], lonely[:1])[0] + 0.7
-    uv4 = _project(poses[4], lonely[2:])[0]
+    uv3 = project(CAMERA.K, poses[3], lonely[:1])[0] + 0.7
+    uv4 = project(CAMERA.K, poses[4], lonely[2:])[0]
     problem = BundleProblem(
         base.intrinsics, np.r_[base.kf_ids, 999], np.concatenate([base.cam_from_world, extra_pose[None]]),
         np.r_[base.fixed, False], np.r_[base.point_ids, 1, 2, 3], np.concatenate([base.points, lonely]),
@@ -170,7 +151,7 @@ def test_single_view_point_and_unobserved_keyframe_stay_finite() -> None:
 
 
 def test_same_problem_gives_bit_identical_results() -> None:
-    poses, pts, rng = _scene(4)
+    poses, pts, rng = arc_scene(4)
     problem = _problem(poses, pts, rng, noise=0.5, corrupt={(3, 7): np.array([30.0, 0.0])})
     before = (problem.cam_from_world.copy(), problem.points.copy())
     first, second = bundle_schur.solve(problem), bundle_schur.solve(problem)
