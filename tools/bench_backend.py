@@ -13,11 +13,11 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import subprocess
 import time
 from pathlib import Path
 
 import vslam
+from vslam.bench.table import git_commit
 
 ROOT = Path.cwd()
 SEQUENCES = {
@@ -55,8 +55,7 @@ def main(argv: list[str] | None = None) -> int:
             rows.append(f"| {name} | {backend} | {med['track_ms_median']:.1f} | {med['frame_ms_median']:.1f} / "
                         f"{med['frame_ms_p95']:.1f} | {med['feed_fps']:.1f} | {med['keyframes']:.0f} | "
                         f"{med['ate_rmse_m']:.4f} |")
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                            cwd=ROOT).stdout.strip() or "unknown"
+    commit = git_commit(ROOT)
     text = "\n".join([
         "# Back end beside tracking: thread or process",
         "",

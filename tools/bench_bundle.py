@@ -26,7 +26,6 @@ import importlib.metadata  # noqa: E402
 import pickle  # noqa: E402
 import platform  # noqa: E402
 import statistics  # noqa: E402
-import subprocess  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -37,6 +36,7 @@ import numpy as np  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from vslam.bench.table import git_commit  # noqa: E402
 from vslam.transforms import invert_pose, look_at, make_pose, rotation_angle, so3_exp  # noqa: E402
 
 if TYPE_CHECKING:  # the solvers (and gtsam) are imported in main, after the CPU pinning
@@ -147,14 +147,6 @@ HEADER = ("| problem | keyframes (fixed) | points | observations | gtsam ms | sc
           "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
 
 
-def _commit() -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True,
-                              check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--problems", type=Path, help="pickled list of BundleProblem to time as well")
@@ -182,7 +174,7 @@ def main(argv: list[str] | None = None) -> int:
     lines = [
         "# Local bundle adjustment benchmarks (`vslam.slam.bundle` vs `vslam.slam.bundle_schur`)",
         "",
-        f"Commit {_commit()}; {datetime.date.today().isoformat()}; {platform.platform()}, {os.cpu_count()} CPUs "
+        f"Commit {git_commit(ROOT)}; {datetime.date.today().isoformat()}; {platform.platform()}, {os.cpu_count()} CPUs "
         f"(load average {os.getloadavg()[0]:.1f} at the end: the machine is shared, the solvers ran interleaved), "
         f"Python {platform.python_version()}, numpy {np.__version__}, gtsam {importlib.metadata.version('gtsam')}.",
         f"Command: `{command}`. One thread, pinned to one CPU (as the back-end worker); median of {args.runs} runs "

@@ -36,6 +36,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from vslam.bench.table import git_commit  # noqa: E402
 from vslam.camera import Camera  # noqa: E402
 from vslam.slam.config import SlamConfig  # noqa: E402
 from vslam.slam.features import OrbExtractor  # noqa: E402
@@ -51,14 +52,6 @@ class Sequence:
     name: str
     images: Path
     camera: Path
-
-
-def _commit() -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True,
-                              text=True, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
 
 
 def load_frames(folder: Path, n: int) -> list[np.ndarray]:
@@ -160,7 +153,7 @@ def main() -> int:
     command = "tools/bench_extraction.py " + " ".join(sys.argv[1:])
     lines = [
         "# ORB extraction benchmark", "",
-        f"Commit `{_commit()}`, {datetime.date.today().isoformat()}; `{command.strip()}`; "
+        f"Commit `{git_commit(ROOT)}`, {datetime.date.today().isoformat()}; `{command.strip()}`; "
         f"{platform.processor() or platform.machine()}, OpenCV {cv2.__version__} with {cv2.getNumThreads()} "
         "threads.", "",
         "A frame's time is its fastest of the repeats (extractors interleaved frame by frame); median and 95th "
