@@ -14,6 +14,9 @@ from vslam.transforms import orthonormalize_pose, so3_exp
 CHI2_2DOF = 5.991
 """95 % quantile of the chi-square distribution with 2 degrees of freedom (reprojection outlier test)."""
 
+CHI2_1DOF = 3.841
+"""95 % quantile of the chi-square distribution with 1 degree of freedom (distance to an epipolar line)."""
+
 POSE_STEP_TOL = 1e-6
 """Pose-only Gauss-Newton stops when a step is shorter than this (radians and map units: a micro-radian is far
 below what a pixel measures)."""

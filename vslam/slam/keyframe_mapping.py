@@ -19,12 +19,9 @@ import numpy as np
 from vslam.camera import Camera
 from vslam.slam.config import SlamConfig
 from vslam.slam.features import Features, scale_sigma2
-from vslam.slam.geometry import CHI2_2DOF, camera_center, parallax_cos, project, triangulate
+from vslam.slam.geometry import CHI2_1DOF, CHI2_2DOF, camera_center, parallax_cos, project, triangulate
 from vslam.slam.matching import PixelGrid, hamming_pairs, match_by_radius, mutual_best_pairs
 from vslam.transforms import skew
-
-CHI2_1DOF = 3.841
-"""95 % quantile of the chi-square distribution with 1 degree of freedom (epipolar distance test)."""
 
 NEW_ID_BASE = 1 << 48
 """First id of the landmarks a job creates (far above any real id)."""

@@ -23,10 +23,7 @@ import cv2
 import numpy as np
 import pycolmap
 
-from vslam.slam.geometry import CHI2_2DOF
-
-CHI2_1DOF = 3.841
-"""95 % quantile of the chi-square distribution with 1 degree of freedom (distance to an epipolar line)."""
+from vslam.slam.geometry import CHI2_1DOF, CHI2_2DOF
 
 GAMMA = CHI2_2DOF
 """Score of a match with no error, for both models."""
