@@ -60,6 +60,34 @@ def triangulate(
         return h[:, :3] / h[:, 3:4]
 
 
+def triangulate_checked(
+    K: np.ndarray,  # noqa: N803
+    pose1: np.ndarray,
+    pose2: np.ndarray,
+    uv1: np.ndarray,
+    uv2: np.ndarray,
+    sigma2_1: np.ndarray,
+    sigma2_2: np.ndarray,
+    max_cos_parallax: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Triangulate matches ``uv1``, ``uv2`` ``(N, 2)`` of two cameras (``cam_from_world`` poses) and check them.
+
+    Returns ``(points (N, 3) in the world frame, zeros where triangulation failed; good (N,): finite, in front of
+    both cameras, reprojection chi-square under ``CHI2_2DOF`` in both images for variances ``sigma2_1``,
+    ``sigma2_2`` ``(N,)`` pixels^2, parallax cosine under ``max_cos_parallax``; parallax cosines (N,))``.
+    """
+    pts = triangulate(K, pose1, pose2, uv1, uv2)
+    good = np.isfinite(pts).all(1)
+    pts = np.where(good[:, None], pts, 0.0)
+    p1, z1 = project(K, pose1, pts)
+    p2, z2 = project(K, pose2, pts)
+    e1 = ((p1 - uv1) ** 2).sum(1) / sigma2_1
+    e2 = ((p2 - uv2) ** 2).sum(1) / sigma2_2
+    cos_par = parallax_cos(camera_center(pose1), camera_center(pose2), pts)
+    good &= (z1 > 0) & (z2 > 0) & (e1 < CHI2_2DOF) & (e2 < CHI2_2DOF) & (cos_par < max_cos_parallax)
+    return pts, good, cos_par
+
+
 def parallax_cos(center1: np.ndarray, center2: np.ndarray, points_w: np.ndarray) -> np.ndarray:
     """Cosine ``(N,)`` of the angle at each point between the rays to two camera centres ``(3,)``."""
     r1 = points_w - center1

@@ -21,7 +21,7 @@ from vslam.camera import Camera
 from vslam.slam import two_view
 from vslam.slam.config import SlamConfig
 from vslam.slam.features import Features, scale_sigma2
-from vslam.slam.geometry import CHI2_2DOF, parallax_cos, project, triangulate
+from vslam.slam.geometry import triangulate_checked
 from vslam.slam.matching import PixelGrid, match_by_radius
 from vslam.transforms import rotation_angle
 
@@ -132,16 +132,8 @@ class Initializer:
 
     def _triangulate(self, kind: str, rel: np.ndarray, inl: np.ndarray, uv1: np.ndarray, uv2: np.ndarray,
                      s1: np.ndarray, s2: np.ndarray) -> _Reconstruction:
-        K = self.camera.K  # noqa: N806
-        pts = triangulate(K, np.eye(4), rel, uv1[inl], uv2[inl])
-        ok = np.isfinite(pts).all(1)
-        pts = np.where(ok[:, None], pts, 0.0)
-        p1, z1 = project(K, np.eye(4), pts)
-        p2, z2 = project(K, rel, pts)
-        e1 = ((p1 - uv1[inl]) ** 2).sum(1) / s1[inl]
-        e2 = ((p2 - uv2[inl]) ** 2).sum(1) / s2[inl]
-        cos_par = parallax_cos(np.zeros(3), -rel[:3, :3].T @ rel[:3, 3], pts)
-        ok &= (z1 > 0) & (z2 > 0) & (e1 < CHI2_2DOF) & (e2 < CHI2_2DOF) & (cos_par < 0.99998)
+        pts, ok, cos_par = triangulate_checked(self.camera.K, np.eye(4), rel, uv1[inl], uv2[inl], s1[inl], s2[inl],
+                                               0.99998)
         return _Reconstruction(kind, rel, inl, pts, ok, cos_par)
 
     def try_initialize(self, f1: Features, f2: Features, min_parallax_deg: float | None = None,

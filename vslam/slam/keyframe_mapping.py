@@ -19,7 +19,13 @@ import numpy as np
 from vslam.camera import Camera
 from vslam.slam.config import SlamConfig
 from vslam.slam.features import Features, scale_sigma2
-from vslam.slam.geometry import CHI2_1DOF, CHI2_2DOF, camera_center, parallax_cos, project, triangulate
+from vslam.slam.geometry import (
+    CHI2_1DOF,
+    CHI2_2DOF,
+    camera_center,
+    project,
+    triangulate_checked,
+)
 from vslam.slam.matching import PixelGrid, hamming_pairs, match_by_radius, mutual_best_pairs
 from vslam.transforms import skew
 
@@ -236,19 +242,12 @@ def _triangulate(work: _Work) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.nd
         i1, i2 = free1[a], free2[b]
         if len(i1) == 0:
             continue
-        pts = triangulate(K, kf.cam_from_world, other.cam_from_world, f1.undistorted[i1], f2.undistorted[i2])
-        good = np.isfinite(pts).all(1)
-        pts = np.where(good[:, None], pts, 0.0)
-        p1, z1 = project(K, kf.cam_from_world, pts)
-        p2, z2 = project(K, other.cam_from_world, pts)
-        e1 = ((p1 - f1.undistorted[i1]) ** 2).sum(1) / sig1[i1]
-        e2 = ((p2 - f2.undistorted[i2]) ** 2).sum(1) / scale_sigma2(cfg, f2.octaves[i2])
-        cos_par = parallax_cos(c1, c2, pts)
+        pts, good, _ = triangulate_checked(K, kf.cam_from_world, other.cam_from_world, f1.undistorted[i1],
+                                           f2.undistorted[i2], sig1[i1], scale_sigma2(cfg, f2.octaves[i2]), 0.9998)
         dist1 = np.linalg.norm(pts - c1, axis=1)
         dist2 = np.linalg.norm(pts - c2, axis=1)
         ratio_dist = dist2 / np.maximum(dist1, 1e-12)
         ratio_oct = cfg.scale_factor ** (f1.octaves[i1] - f2.octaves[i2]).astype(float)
-        good &= (z1 > 0) & (z2 > 0) & (e1 < CHI2_2DOF) & (e2 < CHI2_2DOF) & (cos_par < 0.9998)
         good &= (ratio_dist * 1.5 > ratio_oct) & (ratio_dist < ratio_oct * 1.5)
         if not good.any():
             continue
