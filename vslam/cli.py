@@ -22,6 +22,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "graph": ("vslam.graph.cli", "pose-graph tools (optimize g2o files)"),
     "calibrate": ("vslam.calibration.cli", "calibrate a camera from chessboard / ChArUco images or a video"),
     "camera": ("vslam.calibration.camera_cli", "camera files: convert between formats, show, undistort images"),
+    "vocab": ("vslam.bow.cli", "bag-of-words vocabulary: train one from images, describe a file"),
 }
 
 

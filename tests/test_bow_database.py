@@ -1,0 +1,78 @@
+"""The keyframe database: the planted similar keyframe ranks first; excluded and removed ones never come back."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from vslam.bow import BowVector, KeyframeDatabase, l1_score
+
+
+def random_bow(rng: np.random.Generator, n_words: int = 1000, size: int = 60) -> BowVector:
+    words = np.sort(rng.choice(n_words, size, replace=False)).astype(np.int32)
+    w = rng.random(size) + 0.1
+    return BowVector(words, w / w.sum())
+
+
+def perturbed(rng: np.random.Generator, bow: BowVector, keep: int) -> BowVector:
+    """A vector sharing ``keep`` of ``bow``'s words (weights jittered), the rest new words above 1000."""
+    kept = rng.choice(len(bow), keep, replace=False)
+    new = 1000 + rng.choice(1000, len(bow) - keep, replace=False)
+    words = np.concatenate([bow.words[kept], new]).astype(np.int32)
+    w = np.concatenate([bow.weights[kept] * (1 + 0.1 * rng.random(keep)), rng.random(len(new)) * 0.02])
+    order = np.argsort(words)
+    return BowVector(words[order], w[order] / w.sum())
+
+
+@pytest.fixture
+def db_and_query() -> tuple[KeyframeDatabase, BowVector]:
+    rng = np.random.default_rng(0)
+    db = KeyframeDatabase()
+    for i in range(200):
+        db.add(i, random_bow(rng))
+    query = random_bow(rng)
+    db.add(500, perturbed(rng, query, 45))  # the planted similar keyframe
+    db.add(501, perturbed(rng, query, 30))  # a weaker one
+    return db, query
+
+
+def test_planted_keyframe_ranks_first(db_and_query) -> None:
+    db, query = db_and_query
+    result = db.query(query)
+    assert result[0][0] == 500
+    assert result[0][1] == pytest.approx(l1_score(query, db.vector(500)))
+    scores = [s for _, s in result]
+    assert scores == sorted(scores, reverse=True)
+
+
+def test_only_candidates_with_enough_shared_words_are_scored(db_and_query) -> None:
+    db, query = db_and_query
+    shared = db.shared_words(query)
+    assert shared[500] == 45 and shared[501] == 30
+    returned = {kf for kf, _ in db.query(query)}
+    assert returned == {kf for kf, n in shared.items() if n >= 0.8 * 45}
+    assert 501 not in returned  # 30 < 0.8 * 45
+
+
+def test_exclude_remove_and_limits(db_and_query) -> None:
+    db, query = db_and_query
+    result = db.query(query, exclude={500})
+    assert all(kf != 500 for kf, _ in result) and result[0][0] == 501
+    db.remove(500)
+    db.remove(500)  # twice is fine
+    assert 500 not in db and len(db) == 201
+    assert all(kf != 500 for kf, _ in db.query(query))
+    assert db.query(query, exclude={501})[0][0] != 501
+    assert len(db.query(query, max_results=1)) == 1
+    assert db.query(query, min_score=1.01) == []
+    for kf in db.keyframes():
+        db.remove(kf)
+    assert db.query(query) == [] and db._postings == {}
+
+
+def test_adding_again_replaces(db_and_query) -> None:
+    db, query = db_and_query
+    db.add(7, query)
+    db.add(7, query)
+    assert db.query(query, max_results=1) == [(7, pytest.approx(1.0))]
+    assert db.shared_words(query)[7] == len(query)
