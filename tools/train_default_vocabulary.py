@@ -100,14 +100,19 @@ def timings(path: Path, frames: list[Path]) -> None:
     print(f"load {path.name} ({path.stat().st_size / 1e6:.1f} MB): {time.perf_counter() - t:.3f} s")
     d = next(iter(extract_descriptors(frames[1:2], n_features=2000)))
     d = np.concatenate([d, d])[:2000]
-    vocab.transform(d)
-    best = min(_time(lambda: vocab.transform(d)) for _ in range(20))
-    print(f"transform of {len(d)} descriptors: {1e3 * best:.2f} ms (best of 20)")
+    for n in (1000, 2000):
+        vocab.transform(d[:n])
+        runs = [_time(lambda n=n: vocab.transform(d[:n])) for _ in range(50)]
+        print(f"transform of {n} descriptors: best {1e3 * min(runs):.2f} ms, median {1e3 * np.median(runs):.2f} ms "
+              "(50 runs)")
     if PEER.exists():
         t = time.perf_counter()
         peer = Vocabulary.load_dbow2_text(PEER)
         print(f"DBoW2 text {PEER.name} ({PEER.stat().st_size / 1e6:.0f} MB, {peer.n_nodes} nodes): "
               f"{time.perf_counter() - t:.2f} s")
+        runs = [_time(lambda: peer.transform(d)) for _ in range(50)]
+        print(f"transform of {len(d)} descriptors with it: best {1e3 * min(runs):.2f} ms, "
+              f"median {1e3 * np.median(runs):.2f} ms")
 
 
 def _time(f) -> float:  # noqa: ANN001 - a tiny helper

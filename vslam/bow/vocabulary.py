@@ -131,6 +131,15 @@ class Vocabulary:
                 raise ValueError(f"{name} must have shape {shape}, got {getattr(self, name).shape}")
         for name in ("descriptors", "parents", "children", "node_depth", "node_word", "word_node", "idf"):
             getattr(self, name).flags.writeable = False
+        # derived lookup tables of transform(): each inner node's children and their descriptors side by side
+        inner = np.flatnonzero(self.children[:, 0] >= 0)
+        inner_row = np.full(n, -1, np.int32)
+        inner_row[inner] = np.arange(len(inner), dtype=np.int32)
+        kids = self.children[inner]
+        kid_desc = np.ascontiguousarray(self.descriptors.view(np.uint64)[np.maximum(kids, 0)])
+        for name, value in (("_inner_row", inner_row), ("_kids", kids), ("_kid_desc", kid_desc)):
+            value.flags.writeable = False
+            object.__setattr__(self, name, value)
 
     @staticmethod
     def from_tree(k: int, depth: int, descriptors: np.ndarray, parents: np.ndarray, idf: np.ndarray,
@@ -189,19 +198,22 @@ class Vocabulary:
         if n == 0:
             return node, direct
         q = d.view(np.uint64)  # (n, 4): a descriptor as four 64-bit words
-        table = self.descriptors.view(np.uint64)  # (N, 4)
+        inner_row: np.ndarray = self._inner_row  # type: ignore[attr-defined]  # (N,) row in the tables, -1: leaf
+        kid_table: np.ndarray = self._kids  # type: ignore[attr-defined]  # (inner, k) children ids
+        kid_desc: np.ndarray = self._kid_desc  # type: ignore[attr-defined]  # (inner, k, 4) their descriptors
         active: np.ndarray | None = None  # rows still descending (None: all of them)
         qa = q
         for level in range(1, self.depth + 1):
-            kids = np.take(self.children, node if active is None else node[active], axis=0)  # (a, k)
-            inner = kids[:, 0] >= 0
+            r = np.take(inner_row, node if active is None else node[active])  # (a,)
+            inner = r >= 0
             if not inner.all():
                 active = np.flatnonzero(inner) if active is None else active[inner]
                 if len(active) == 0:
                     break
-                kids = kids[inner]
+                r = r[inner]
                 qa = np.take(q, active, axis=0)
-            x = np.take(table, kids, axis=0)  # (a, k, 4)
+            x = np.take(kid_desc, r, axis=0)  # (a, k, 4)
+            kids = np.take(kid_table, r, axis=0)  # (a, k)
             x ^= np.repeat(qa[:, None, :], self.k, axis=1)
             c = np.bitwise_count(x)  # (a, k, 4) uint8, each at most 64
             dist = np.add(c[..., 0], c[..., 1], dtype=np.uint16)  # (a, k), at most 256
