@@ -187,7 +187,8 @@ class Vocabulary:
         node at depth ``direct_level`` on the descriptor's path (the leaf itself where the path ends shallower),
         ORB-SLAM's direct index (``levelsup`` = 4 on a depth-6 tree is ``direct_level`` = 2). Each level is one
         vectorized step: the children's descriptors ``(n, k, 32)`` are XOR-ed with the queries, popcounted and
-        the least distance taken (padding -1 children are never taken).
+        the least distance taken (padding -1 children are never taken). 2000 descriptors take about 2-3 ms on
+        the default vocabulary (``docs/vocabulary.md``).
         """
         d = np.ascontiguousarray(descriptors, np.uint8)
         if d.ndim != 2 or d.shape[1] != DESCRIPTOR_BYTES:
