@@ -43,6 +43,8 @@ def test_planted_keyframe_ranks_first(db_and_query) -> None:
     assert result[0][1] == pytest.approx(l1_score(query, db.vector(500)))
     scores = [s for _, s in result]
     assert scores == sorted(scores, reverse=True)
+    for kf, s in result:  # the scores accumulated over the postings are the L1 scores
+        assert s == pytest.approx(l1_score(query, db.vector(kf)), abs=1e-12)
 
 
 def test_only_candidates_with_enough_shared_words_are_scored(db_and_query) -> None:
@@ -67,7 +69,7 @@ def test_exclude_remove_and_limits(db_and_query) -> None:
     assert db.query(query, min_score=1.01) == []
     for kf in db.keyframes():
         db.remove(kf)
-    assert db.query(query) == [] and db._postings == {}
+    assert db.query(query) == [] and db._postings == {} and db._arrays == {}
 
 
 def test_adding_again_replaces(db_and_query) -> None:
