@@ -23,9 +23,10 @@ import queue
 import threading
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
+from vslam.bow.vocabulary import Vocabulary, load_any
 from vslam.slam.bundle import BundleProblem, BundleResult, solve_any
 from vslam.slam.keyframe_mapping import KeyframeView, MappingJob, MappingResult, map_keyframe
 from vslam.slam.worker import serve
@@ -37,10 +38,29 @@ Result = MappingResult | BundleResult
 BACKENDS: tuple[str, ...] = ("inline", "thread", "process")
 
 
-def run_job(job: Job, should_stop: Callable[[], bool] | None = None) -> Result:
+class Vocabularies:
+    """The vocabularies of the jobs, each loaded once (by whoever runs the jobs: the worker, or the owner's
+    backend in line), by :attr:`SlamConfig.vocabulary`."""
+
+    def __init__(self) -> None:
+        self._loaded: dict[str | None, Vocabulary | None] = {}
+
+    def get(self, path: str | None) -> Vocabulary | None:
+        """The vocabulary of ``path`` (``None``: the default one; ``""``: no vocabulary)."""
+        if path not in self._loaded:
+            if path is None:
+                from vslam.bow import default_vocabulary
+
+                self._loaded[path] = default_vocabulary()
+            else:
+                self._loaded[path] = None if path == "" else load_any(path)
+        return self._loaded[path]
+
+
+def run_job(job: Job, vocabularies: Vocabularies, should_stop: Callable[[], bool] | None = None) -> Result:
     """Run one job; a bundle adjustment ends early once ``should_stop()`` is true."""
     if isinstance(job, MappingJob):
-        return map_keyframe(job)
+        return map_keyframe(job, vocabularies.get(job.config.vocabulary))
     return solve_any(job, should_stop)
 
 
@@ -67,7 +87,8 @@ class _Counter:
 class Backend:
     """Runs jobs one at a time in submission order; see the module docstring for the kinds."""
 
-    def __init__(self, kind: str = "inline") -> None:
+    def __init__(self, kind: str = "inline", vocabulary: str | None = "") -> None:
+        """``vocabulary``: the jobs' ``SlamConfig.vocabulary``, loaded by the worker before the first job."""
         if kind not in BACKENDS:
             raise ValueError(f"backend '{kind}' is not one of {', '.join(BACKENDS)}")
         self.kind = kind
@@ -79,16 +100,19 @@ class Backend:
         self._results: Any = None
         self._worker: Any = None
         self._mappings: Any = _Counter()
+        self._vocabularies = Vocabularies()
         if kind == "thread":
             self._jobs, self._results = queue.Queue(), queue.Queue()
-            self._worker = threading.Thread(target=serve, args=(self._jobs, self._results, False, self._mappings),
+            self._worker = threading.Thread(target=serve,
+                                            args=(self._jobs, self._results, False, self._mappings, vocabulary),
                                             daemon=True, name="vslam-backend")
             self._worker.start()
         elif kind == "process":
             ctx = multiprocessing.get_context("spawn")
             self._jobs, self._results = ctx.Queue(), ctx.Queue()
             self._mappings = ctx.Value("q", 0, lock=False)
-            self._worker = ctx.Process(target=serve, args=(self._jobs, self._results, True, self._mappings),
+            self._worker = ctx.Process(target=serve,
+                                       args=(self._jobs, self._results, True, self._mappings, vocabulary),
                                        daemon=True, name="vslam-backend")
             self._worker.start()
 
@@ -102,7 +126,7 @@ class Backend:
         """Queue a job (``inline``: run it now)."""
         self._pending.append(job)
         if self.kind == "inline":
-            self._done.append(run_job(job))
+            self._done.append(run_job(job, self._vocabularies))
             return
         send = job
         if self.kind == "process" and isinstance(job, MappingJob):
@@ -162,6 +186,6 @@ class Backend:
     # --------------------------------------------------------------- helpers
     def _strip(self, view: KeyframeView) -> KeyframeView:
         if view.id in self._sent:
-            return KeyframeView(view.id, view.cam_from_world, view.point_ids, None)
+            return replace(view, features=None)
         self._sent.add(view.id)
         return view

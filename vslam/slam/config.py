@@ -99,6 +99,13 @@ class SlamConfig:
     keyframe_min_observations: int = 30
     """A keyframe left with fewer landmark observations after bundle adjustment is removed (its pose is
     no longer supported by the map)."""
+    vocabulary: str | None = None
+    """Vocabulary file (our ``.npz`` or ORB-SLAM's DBoW2 ``ORBvoc.txt``); ``None``: the one shipped with vslam
+    (:func:`vslam.bow.default_vocabulary`); ``""``: none (triangulation then tries every pair near the epipolar
+    line, about 3x slower)."""
+    bow_direct_level: int = 2
+    """Depth of the vocabulary nodes that group features for triangulation (the direct index; ORB-SLAM's
+    ``levelsup`` 4 of a depth-6 tree)."""
     ba_keyframes: int = 20
     """Covisible keyframes optimized with a new keyframe in local bundle adjustment (the rest are fixed)."""
     ba_iterations: int = 10

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from vslam.bow.vocabulary import Vocabulary
 from vslam.camera import Camera
 from vslam.slam.config import SlamConfig
 from vslam.slam.features import Features, scale_sigma2
@@ -26,7 +27,7 @@ from vslam.slam.geometry import (
     project,
     triangulate_checked,
 )
-from vslam.slam.matching import PixelGrid, hamming_pairs, match_by_radius, mutual_best_pairs
+from vslam.slam.matching import PixelGrid, hamming_pairs, match_by_radius, mutual_best_pairs, same_node_pairs
 from vslam.transforms import skew
 
 NEW_ID_BASE = 1 << 48
@@ -49,6 +50,9 @@ class KeyframeView:
     """``(N,)`` landmark id per keypoint (-1: none), a copy."""
     features: Features | None
     """Its features; ``None`` in transit when the worker already holds them (see :mod:`vslam.slam.backend`)."""
+    nodes: np.ndarray | None = None
+    """``(N,)`` int32 vocabulary node of each keypoint at depth ``config.bow_direct_level`` (the direct index);
+    ``None`` when not known yet (the job computes it)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -118,12 +122,16 @@ class MappingResult:
     """``(Q,)`` its keypoint there."""
     ops: np.ndarray
     """``(F, 4)`` fusion operations ``(kind, a, b, c)`` in order (see :data:`OBSERVE`, :data:`MERGE`)."""
+    kf_words: np.ndarray | None = None
+    """``(N,)`` int32 vocabulary word of each keypoint of the keyframe (None without a vocabulary)."""
+    kf_nodes: np.ndarray | None = None
+    """``(N,)`` int32 its direct-index node (see :attr:`KeyframeView.nodes`)."""
 
 
 class _Work:
     """The job's private, mutable copy: views' point ids and the landmark table, growing with new landmarks."""
 
-    def __init__(self, job: MappingJob) -> None:
+    def __init__(self, job: MappingJob, vocabulary: Vocabulary | None) -> None:
         self.job = job
         self.cfg = job.config
         self.K = job.camera.K
@@ -143,6 +151,15 @@ class _Work:
         self.ops: list[tuple[int, int, int, int]] = []
         self._row = {pid: row for row, pid in enumerate(lm.ids.tolist())}
         self._seen: defaultdict[int, dict[int, int]] | None = None
+        self.words: np.ndarray | None = None
+        self.nodes: dict[int, np.ndarray] = {}
+        """View id -> direct-index nodes ``(N,)`` of its keypoints (empty without a vocabulary)."""
+        if vocabulary is not None:
+            level = self.cfg.bow_direct_level
+            self.words, self.nodes[job.kf.id] = vocabulary.transform(self.features(job.kf.id).descriptors, level)
+            for v in job.views:
+                self.nodes[v.id] = v.nodes if v.nodes is not None else \
+                    vocabulary.transform(self.features(v.id).descriptors, level)[1]
 
     def row_of(self, pid: int) -> int:
         """Table row of one landmark id."""
@@ -192,13 +209,16 @@ class _Work:
         return ids
 
 
-def map_keyframe(job: MappingJob) -> MappingResult:
-    """Triangulate new landmarks between the job's keyframe and its partners, then fuse duplicates."""
-    work = _Work(job)
+def map_keyframe(job: MappingJob, vocabulary: Vocabulary | None = None) -> MappingResult:
+    """Triangulate new landmarks between the job's keyframe and its partners, then fuse duplicates. With a
+    vocabulary, the candidate pairs of triangulation are keypoints of the same direct-index node (as ORB-SLAM
+    matches by its vocabulary's feature vectors), and the result carries the keyframe's words and nodes; without
+    one, every pair near the epipolar line is a candidate."""
+    work = _Work(job, vocabulary)
     new = _triangulate(work)
     _fuse(work)
     ops = np.array(work.ops, dtype=np.int64).reshape(-1, 4)
-    return MappingResult(job.kf.id, job.map_version, *new, ops)
+    return MappingResult(job.kf.id, job.map_version, *new, ops, work.words, work.nodes.get(job.kf.id))
 
 
 # ------------------------------------------------------------------------------------------ triangulation
@@ -213,6 +233,7 @@ def _triangulate(work: _Work) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.nd
     own = work.point_ids[kf.id]
     sig1 = scale_sigma2(cfg, f1.octaves)
     c1 = camera_center(kf.cam_from_world)
+    nodes1 = work.nodes.get(kf.id)
     out_pos, out_desc, out_kp1, out_nid, out_kp2 = [], [], [], [], []
     for nid in work.job.partners:
         other = work.views[nid]
@@ -236,7 +257,14 @@ def _triangulate(work: _Work) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.nd
         lines = x1 @ fmat.T  # (n1, 3) lines in image 2, scaled so that line . x2 is a distance in pixels
         lines /= np.maximum(np.hypot(lines[:, 0], lines[:, 1]), 1e-12)[:, None]
         band = np.sqrt(CHI2_1DOF * scale_sigma2(cfg, f2.octaves[free2]))
-        qa, qb = _near_epipolar_lines(lines, x2, band)
+        if nodes1 is None:
+            qa, qb = _near_epipolar_lines(lines, x2, band)
+        else:  # candidates: keypoints of the same vocabulary node, then near the epipolar line
+            qa, qb = same_node_pairs(nodes1[free1], work.nodes[nid][free2])
+            la, lb, lc = lines.T.astype(np.float32)
+            xb, yb = x2[:, 0].astype(np.float32), x2[:, 1].astype(np.float32)
+            near = np.abs(la[qa] * xb[qb] + lb[qa] * yb[qb] + lc[qa]) < band.astype(np.float32)[qb]
+            qa, qb = qa[near], qb[near]
         dist = hamming_pairs(f1.descriptors[free1], f2.descriptors[free2], qa, qb)
         a, b = mutual_best_pairs(qa, qb, dist, cfg.match_threshold_low, 0.6)
         i1, i2 = free1[a], free2[b]

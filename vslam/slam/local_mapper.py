@@ -114,6 +114,8 @@ class LocalMapper:
         kf = m.keyframes.get(result.kf_id)
         if kf is None:
             return
+        if result.kf_words is not None and result.kf_nodes is not None:
+            m.set_words(kf.id, result.kf_words, result.kf_nodes)
         touched = self._apply_mapping(kf, result, job.kf.cam_from_world)
         self._cull_recent(kf.id)
         if self.mapping_pending:
@@ -331,4 +333,4 @@ def build_problem(the_map: Map, camera: Camera, config: SlamConfig, free: list[i
 
 
 def _view(kf: KeyFrame) -> KeyframeView:
-    return KeyframeView(kf.id, kf.cam_from_world.copy(), kf.point_ids.copy(), kf.features)
+    return KeyframeView(kf.id, kf.cam_from_world.copy(), kf.point_ids.copy(), kf.features, kf.nodes)

@@ -50,6 +50,10 @@ class KeyFrame:
     """``(N, 3)`` uint8 RGB image colour at each keypoint."""
     covisibility: dict[int, int] = field(default_factory=dict)
     """Other keyframe id -> number of live landmarks seen by both (no zero entries)."""
+    words: np.ndarray | None = None
+    """``(N,)`` int32 vocabulary word of each keypoint, once local mapping has computed them."""
+    nodes: np.ndarray | None = None
+    """``(N,)`` int32 direct-index vocabulary node of each keypoint (see ``SlamConfig.bow_direct_level``)."""
 
     def best_covisible(self, n: int, min_weight: int = 1) -> list[int]:
         """Ids of the ``n`` keyframes sharing most landmarks with this one (at least ``min_weight``; ties: the
@@ -153,6 +157,12 @@ class Map:
             self.update_landmarks(np.unique(ids))
         self.version += 1
         return kf
+
+    def set_words(self, kf_id: int, words: np.ndarray, nodes: np.ndarray) -> None:
+        """Record a keyframe's vocabulary words and direct-index nodes ``(N,)`` (computed by local mapping)."""
+        kf = self.keyframes[kf_id]
+        kf.words, kf.nodes = words, nodes
+        self.version += 1
 
     def remove_keyframe(self, kf_id: int) -> None:
         """Remove a keyframe and its observations; landmarks left with fewer than 2 observations are removed.

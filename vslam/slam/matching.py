@@ -37,6 +37,20 @@ def hamming_pairs(a: np.ndarray, b: np.ndarray, ia: np.ndarray, ib: np.ndarray) 
     return np.bitwise_count(words_a[ia] ^ words_b[ib]).sum(axis=1, dtype=np.int32)
 
 
+def same_node_pairs(nodes_a: np.ndarray, nodes_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """All pairs ``(ia, ib)`` ``(C,)`` with ``nodes_a[ia] == nodes_b[ib]``: the candidates of a search by
+    vocabulary node (descriptors of one node of a vocabulary tree are alike), sorted by ``ia``."""
+    order = np.argsort(nodes_b, kind="stable")
+    sorted_b = nodes_b[order]
+    lo = np.searchsorted(sorted_b, nodes_a, side="left")
+    counts = np.searchsorted(sorted_b, nodes_a, side="right") - lo
+    total = int(counts.sum())
+    ia = np.repeat(np.arange(len(nodes_a)), counts)
+    starts = np.cumsum(counts) - counts
+    ib = order[np.repeat(lo - starts, counts) + np.arange(total)]
+    return ia, ib
+
+
 def hamming_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """All Hamming distances ``(N, M)`` between descriptors ``(N, 32)`` and ``(M, 32)``."""
     if len(a) == 0 or len(b) == 0:

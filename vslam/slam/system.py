@@ -75,7 +75,7 @@ class Slam:
         self.extractor = OrbExtractor(camera, cfg)
         self.tracker = Tracker(camera, cfg)
         self.records = FrameRecords(camera, cfg)
-        self.backend = Backend(backend or ("process" if asynchronous else "inline"))
+        self.backend = Backend(backend or ("process" if asynchronous else "inline"), cfg.vocabulary)
         self.mapper = LocalMapper(camera, cfg, self.map, self.backend, self._remove_keyframe)
         self._n_frames = 0
         self._last_record = -1

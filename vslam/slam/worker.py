@@ -9,20 +9,25 @@ import sys
 from typing import Any
 
 
-def serve(jobs: Any, results: Any, in_process: bool, mappings: Any) -> None:
+def serve(jobs: Any, results: Any, in_process: bool, mappings: Any, vocabulary: str | None = "") -> None:
     """Run the jobs of queue ``jobs`` until ``None`` arrives, putting each result on ``results``; an exception is
     put there instead and ends the loop (the owner raises it). ``mappings.value`` counts the mapping jobs
-    submitted so far: a bundle adjustment stops early once it exceeds its envelope's ``mappings_before``."""
+    submitted so far: a bundle adjustment stops early once it exceeds its envelope's ``mappings_before``.
+    ``vocabulary`` (a ``SlamConfig.vocabulary``) is loaded before the first job."""
     if in_process:
         _prepare_process()
-    from vslam.slam.backend import run_job
+    from dataclasses import replace
+
+    from vslam.slam.backend import Vocabularies, run_job
     from vslam.slam.keyframe_mapping import KeyframeView, MappingJob
 
     features: dict[int, Any] = {}
+    vocabularies = Vocabularies()
+    vocabularies.get(vocabulary)
 
     def restore(view: KeyframeView) -> KeyframeView:
         if view.features is None:
-            return KeyframeView(view.id, view.cam_from_world, view.point_ids, features[view.id])
+            return replace(view, features=features[view.id])
         features[view.id] = view.features
         return view
 
@@ -36,7 +41,8 @@ def serve(jobs: Any, results: Any, in_process: bool, mappings: Any) -> None:
             job = envelope.job
             if in_process and isinstance(job, MappingJob):
                 job = job.with_views(restore(job.kf), tuple(restore(v) for v in job.views))
-            results.put(run_job(job, lambda before=envelope.mappings_before: bool(mappings.value > before)))
+            stop = lambda before=envelope.mappings_before: bool(mappings.value > before)  # noqa: E731
+            results.put(run_job(job, vocabularies, stop))
         except BaseException as exc:  # noqa: BLE001 - reported to the owner, which raises it
             results.put(exc)
             return
