@@ -226,17 +226,26 @@ class Tracker:
         if result is None:
             return None
         cfg = self.config
-        if wait_for_map is not None and result.n_inliers < cfg.tracking_margin * cfg.min_tracked:
-            wait_for_map()
+        result, counts, visible = self._local_map(the_map, features, grid, result, clock)
+        if wait_for_map is not None and result.n_inliers < cfg.tracking_margin * cfg.min_tracked and wait_for_map():
+            # close to losing tracking: searched again once the keyframes being mapped have their landmarks
             result = TrackResult(result.cam_from_world, the_map.resolve(result.point_ids), result.n_inliers)
+            result, counts, visible = self._local_map(the_map, features, grid, result, clock)
+        if result.n_inliers < cfg.min_tracked:
+            return None
+        return result, counts, visible
+
+    def _local_map(self, the_map: Map, features: Features, grid: PixelGrid, result: TrackResult,
+                   clock: StageClock) -> tuple[TrackResult, dict[int, int], np.ndarray]:
+        """The local-map stage after a first pose: ``(result, landmarks shared per keyframe, landmarks predicted
+        visible)``."""
         counts = the_map.observer_counts(result.point_ids)
-        if not counts and last.ref_kf in the_map.keyframes:
+        last = self._last
+        if not counts and last is not None and last.ref_kf in the_map.keyframes:
             counts[last.ref_kf] = 1
         with clock.stage("local map"):
             local = self.stages.local_keyframes(the_map, counts)
             result, visible = self.stages.track_local_map(the_map, features, grid, result, local)
-        if result.n_inliers < cfg.min_tracked:
-            return None
         return result, counts, visible
 
     def _relocalization_candidates(self, the_map: Map, features: Features) -> list[int]:
