@@ -22,6 +22,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "graph": ("vslam.graph.cli", "pose-graph tools (optimize g2o files)"),
     "calibrate": ("vslam.calibration.cli", "calibrate a camera from chessboard / ChArUco images or a video"),
     "camera": ("vslam.calibration.camera_cli", "camera files: convert between formats, show, undistort images"),
+    "view": ("vslam.view_cli", "show a saved map (a run's output folder) in the browser"),
+    "export": ("vslam.export_cli", "export a saved map: PLY, COLMAP, nerfstudio, TUM / KITTI trajectories"),
     "vocab": ("vslam.bow.cli", "bag-of-words vocabulary: train one from images, describe a file"),
 }
 

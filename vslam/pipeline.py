@@ -57,19 +57,24 @@ import numpy as np
 
 from vslam.camera import Camera
 from vslam.errors import InputError
+from vslam.mapio.model import take_map
 from vslam.pacing import Pacer
 from vslam.trajectory.io import Trajectory
 from vslam.transforms import invert_pose
 
 if TYPE_CHECKING:
+    from vslam.mapio import CheckpointWriter
     from vslam.slam.system import FrameResult
     from vslam.sources import Frame, Sequence
     from vslam.sources.base import FrameRef
     from vslam.trajectory.evaluate import Evaluation
+    from vslam.viewer.live import LiveViewer
 
 log = logging.getLogger(__name__)
 
 MODES: tuple[str, ...] = ("mono",)
+#: the map folder inside the output folder
+MAP_DIR = "map"
 #: alignment and association window of the evaluation against ground truth
 EVAL_ALIGN = "sim3"
 
@@ -102,6 +107,11 @@ class RunConfig:
     realtime: bool = False
     """Live-camera mode: feed frames at the sequence's rate, dropping the ones that arrive while the tracker is
     busy and are superseded before it is free (see the module docstring)."""
+    checkpoint_every: int | None = None
+    """Write the map folder ``out/map`` every this many new keyframes while the run goes on (on a writer
+    thread; ``None``: only at the end)."""
+    save_map: bool = True
+    """Write the map folder ``out/map`` at the end of the run (:func:`vslam.mapio.save_map`)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -150,6 +160,7 @@ def run(
     mode: str = "mono",
     realtime: bool = False,
     backend: str | None = None,
+    checkpoint_every: int | None = None,
 ) -> RunResult:
     """Run SLAM on a sequence; see the module docstring and :class:`RunConfig` for the arguments.
 
@@ -170,6 +181,7 @@ def run(
         mode=mode,
         realtime=realtime,
         backend=backend,
+        checkpoint_every=checkpoint_every,
     )
     return run_config(config)
 
@@ -353,8 +365,9 @@ class _Progress:
 # ------------------------------------------------------------------------------------------------- run
 
 
-def run_config(config: RunConfig) -> RunResult:
-    """Run SLAM as ``config`` says; see :func:`run`."""
+def run_config(config: RunConfig, viewer: LiveViewer | None = None) -> RunResult:
+    """Run SLAM as ``config`` says; see :func:`run`. With a ``viewer``, a map snapshot is handed to it after a
+    frame at most every ``viewer.interval_s``, and the loop waits while the viewer is paused."""
     from vslam.slam.config import SlamConfig
     from vslam.slam.system import Slam, TrackingState
     from vslam.sources import open_sequence
@@ -381,6 +394,15 @@ def run_config(config: RunConfig) -> RunResult:
     feed_end: float | None = None
     finish_s: float | None = None
     slam = Slam(camera, slam_config, asynchronous=config.asynchronous, backend=config.backend)
+    image_paths: dict[int, str] = {}  # feed index -> image file (KeyFrame.frame_index is a feed index)
+    writer: CheckpointWriter | None = None
+    take_ms: list[float] = []
+    snapshot_ms: list[float] = []
+    kf_at_checkpoint = 0
+    if config.checkpoint_every and config.out is not None:
+        from vslam.mapio import CheckpointWriter
+
+        writer = CheckpointWriter(config.out / MAP_DIR)
     try:
         bar = _Progress(config.progress, len(sequence), sequence.name)
         previous: float | None = None
@@ -396,6 +418,10 @@ def run_config(config: RunConfig) -> RunResult:
                             path=frame.path,
                         )
                     previous = frame.timestamp
+                    if viewer is not None:
+                        viewer.gate(lambda: stop.requested)
+                    if frame.path:
+                        image_paths[len(dataset_index)] = str(frame.path)
                     dataset_index.append(frame.index)  # before track: its index counts even if it fails
                     fed_stamps.append(frame.timestamp)
                     if feed_start is None:
@@ -405,6 +431,21 @@ def run_config(config: RunConfig) -> RunResult:
                     feed_end = time.perf_counter()
                     results.append(result)
                     bar.update(frame.index, result.state.value, len(slam.map.keyframes), slam.map.n_landmarks)
+                    n_kf_made = max(slam.map.keyframes, default=-1) + 1  # ids increase: keyframes made so far
+                    if writer is not None and config.checkpoint_every and \
+                            n_kf_made - kf_at_checkpoint >= config.checkpoint_every:
+                        kf_at_checkpoint = n_kf_made
+                        t0 = time.perf_counter()
+                        copy = take_map(slam, image_paths=image_paths)
+                        take_ms.append(1e3 * (time.perf_counter() - t0))
+                        writer.submit(copy)
+                    if viewer is not None and viewer.due():
+                        t0 = time.perf_counter()
+                        snap = slam.snapshot()
+                        snapshot_ms.append(1e3 * (time.perf_counter() - t0))
+                        elapsed = feed_end - (feed_start or feed_end)
+                        viewer.publish(snap, frame.image, state=result.state.value, frame=frame.index,
+                                       fps=f"{len(results) / elapsed:.1f}" if elapsed > 0 else "-")
                     if stop.requested:
                         break
         except KeyboardInterrupt:
@@ -430,6 +471,8 @@ def run_config(config: RunConfig) -> RunResult:
             log.warning("final bundle adjustment skipped: %s", exc or type(exc).__name__)
     finally:
         slam.close()
+        if writer is not None:
+            writer.close()
     wall = time.perf_counter() - start
 
     feed_idx, stamps, cam_from_world = slam.trajectory()
@@ -498,6 +541,15 @@ def run_config(config: RunConfig) -> RunResult:
         "ate_matched": None if ev is None else int(ev.association.matched),
         "scale": None if ev is None else float(ev.alignment.scale),
     }
+    summary.update({
+        "map_checkpoints": None if writer is None else writer.written,
+        "map_checkpoints_skipped": None if writer is None else writer.skipped,
+        "map_take_ms_median": _percentile(take_ms, 50),
+        "map_take_ms_max": max(take_ms, default=None),
+        "map_write_s_median": None if writer is None else _percentile(writer.write_s, 50),
+        "viewer_snapshot_ms_median": _percentile(snapshot_ms, 50),
+        "viewer_snapshot_ms_max": max(snapshot_ms, default=None),
+    })
     if ev is not None:
         log.info("ATE %.4f m (%s, %d poses)", ev.ate.stats.rmse, EVAL_ALIGN, ev.association.matched)
 
@@ -506,6 +558,13 @@ def run_config(config: RunConfig) -> RunResult:
         from vslam.outputs import write_outputs
 
         written = write_outputs(config.out, trajectory, keyframes, landmarks, summary, groundtruth)
+        if config.save_map:
+            from vslam.mapio import save_map
+
+            written.append(save_map(take_map(slam, image_paths=image_paths), config.out / MAP_DIR))
+    if viewer is not None:
+        viewer.close_updates()
+        viewer.show_final(_final_view(slam, trajectory, summary))
     return RunResult(
         config=config,
         summary=summary,
@@ -519,3 +578,21 @@ def run_config(config: RunConfig) -> RunResult:
         interrupted=interrupted,
         written=tuple(written),
     )
+
+
+def _final_view(slam: Any, trajectory: Trajectory, summary: dict[str, Any]) -> Any:
+    """The finished map as :class:`~vslam.viewer.scene.ViewData` (refined trajectory, final landmarks)."""
+    from vslam.viewer.scene import ViewData
+
+    snap = slam.snapshot()
+    return ViewData(
+        kf_ids=snap.kf_ids, kf_cam_from_world=snap.kf_cam_from_world, point_positions=snap.point_positions,
+        point_colors=snap.point_colors, covisibility_edges=snap.covisibility_edges,
+        loop_edges=np.zeros((0, 2), np.int64), trajectory_centers=trajectory.positions,
+        current_cam_from_world=snap.current_cam_from_world,
+        stats={"state": "finished", "fps": _fmt(summary.get("feed_fps")), "keyframes": len(snap.kf_ids),
+               "landmarks": len(snap.point_ids), "loops": 0, "ATE m": _fmt(summary.get("ate_rmse_m"), ".4f")})
+
+
+def _fmt(value: Any, spec: str = ".1f") -> str:
+    return "-" if value is None else format(value, spec)

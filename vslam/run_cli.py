@@ -52,7 +52,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "and frames superseded while it was busy are dropped, never tracked, and counted as frames_dropped in "
         "summary.json (default: every frame, fed as fast as the tracker takes it)",
     )
-    parser.add_argument("--no-viewer", action="store_true", help="do not open the browser viewer")
+    viewer = parser.add_mutually_exclusive_group()
+    viewer.add_argument("--viewer", action="store_true",
+                        help="serve the live map in the browser (viser) while the run goes on, and keep it up at "
+                        "the end until Ctrl-C; the URL is printed")
+    viewer.add_argument("--no-viewer", action="store_true", help="no browser viewer (the default)")
+    from vslam.view_cli import add_viewer_arguments
+
+    add_viewer_arguments(parser)
+    parser.add_argument("--checkpoint-every", type=int, metavar="N",
+                        help="also write the map folder OUT/map every N new keyframes during the run (on a writer "
+                        "thread; a checkpoint due while the previous one is still being written is skipped)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar; print only the last line")
 
 
@@ -72,6 +82,7 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
         progress=not args.quiet,
         mode=args.mode,
         realtime=args.realtime,
+        checkpoint_every=args.checkpoint_every,
     )
 
 
@@ -101,6 +112,8 @@ def summary_lines(result: RunResult) -> list[str]:
         lines.append("interrupted: outputs cover the frames done so far")
     if result.written:
         lines.append(f"wrote {result.written[0].parent}: {' '.join(p.name for p in result.written)}")
+        if any(p.name == "map" and p.is_dir() for p in result.written):
+            lines.append(f"view the map: vslam view {result.written[0].parent}")
     if result.evaluation is not None:
         lines.append(f"ATE {s['ate_rmse_m']:.4f} m (Sim3, {s['ate_matched']} poses)")
     elif s["groundtruth"]:
@@ -109,9 +122,39 @@ def summary_lines(result: RunResult) -> list[str]:
 
 
 def main(args: argparse.Namespace) -> int:
-    """Run ``vslam run``; returns 0, or 130 when interrupted."""
-    result = run_config(config_from_args(args))
+    """Run ``vslam run``; returns 0, or 130 when interrupted. With ``--viewer`` the viewer stays up after the
+    run until Ctrl-C."""
+    from vslam.errors import InputError
+
+    if args.checkpoint_every is not None and args.checkpoint_every < 1:
+        raise InputError(f"--checkpoint-every must be at least 1, got {args.checkpoint_every}")
+    config = config_from_args(args)
+    viewer = None
+    if args.viewer:
+        from vslam.sources import open_sequence
+        from vslam.viewer.live import LiveViewer
+
+        camera = open_sequence(config.path, None if config.camera is None else _camera(config.camera),
+                               config.fps, 1).camera
+        viewer = LiveViewer(camera, host=args.host, port=args.port)
+        print(f"viewer: {viewer.url}", flush=True)
+        log.warning("viewer at %s", viewer.url)
+    try:
+        result = run_config(config, viewer=viewer)
+    except BaseException:
+        if viewer is not None:
+            viewer.stop()
+        raise
     lines = summary_lines(result)
     for line in lines[-1:] if args.quiet else lines:
         print(line, flush=True)
+    if viewer is not None:
+        print(f"viewer: {viewer.url} shows the finished map; Ctrl-C stops it", flush=True)
+        viewer.serve_until_interrupt()
     return EXIT_INTERRUPTED if result.interrupted else 0
+
+
+def _camera(path: Any) -> Any:
+    from vslam.camera import Camera
+
+    return Camera.load(path)

@@ -1,0 +1,1 @@
+"""The browser viewer (viser): live during ``vslam run --viewer`` and for saved maps (``vslam view``)."""
