@@ -10,11 +10,13 @@ different frames from run to run; what is asserted is that tracking holds and th
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import pytest
 
 import vslam
+import vslam.sources
 
 SAMPLE = Path(__file__).resolve().parents[1] / "datasets" / "tum_fr3_teddy_sample"
 MAX_ATE_M = 0.015
@@ -32,3 +34,28 @@ def test_sample_run_meets_the_same_bounds_in_both_modes(asynchronous: bool) -> N
     assert summary["lost_events"] == 0, summary
     assert result.ate_rmse_m is not None and result.ate_rmse_m <= MAX_ATE_M, summary
     assert summary["keyframes"] >= 5, summary  # the worker's results did come back and make a map
+
+
+@pytest.mark.slow
+def test_initialization_in_the_worker_tries_the_same_frames_as_in_line() -> None:
+    """Attempts run in the worker once it is ready (in line before), one frame at a time and in order, so the
+    initial map comes from the same frame pair, with the same seeded RANSAC, in both modes."""
+    frames = list(vslam.sources.open_sequence(SAMPLE))[:40]
+    camera = vslam.sources.open_sequence(SAMPLE).camera
+    first: dict[str, tuple[int | None, int]] = {}
+    for backend in ("inline", "process"):
+        slam = vslam.Slam(camera, vslam.SlamConfig.for_image(camera.width, camera.height, seed=0), backend=backend)
+        try:
+            deadline = time.monotonic() + 60.0
+            while not slam.backend.ready and time.monotonic() < deadline:  # every attempt in the worker
+                time.sleep(0.01)
+            assert slam.backend.ready
+            for f in frames:
+                slam.track(f.image, f.timestamp)
+                if slam.initialized_at_frame is not None:
+                    break
+            first[backend] = (slam.initialized_at_frame, slam.map.n_landmarks)
+        finally:
+            slam.close()
+    assert first["inline"][0] is not None
+    assert first["process"] == first["inline"]

@@ -28,13 +28,14 @@ from typing import Any
 
 from vslam.bow.vocabulary import Vocabulary, load_any
 from vslam.slam.bundle import BundleProblem, BundleResult, solve_any
+from vslam.slam.initializer import InitJob, InitOutcome, attempt_initialization
 from vslam.slam.keyframe_mapping import KeyframeView, MappingJob, MappingResult, map_keyframe
 from vslam.slam.worker import serve
 
 log = logging.getLogger(__name__)
 
-Job = MappingJob | BundleProblem
-Result = MappingResult | BundleResult
+Job = MappingJob | BundleProblem | InitJob
+Result = MappingResult | BundleResult | InitOutcome
 BACKENDS: tuple[str, ...] = ("inline", "thread", "process")
 
 
@@ -61,6 +62,8 @@ def run_job(job: Job, vocabularies: Vocabularies, should_stop: Callable[[], bool
     """Run one job; a bundle adjustment ends early once ``should_stop()`` is true."""
     if isinstance(job, MappingJob):
         return map_keyframe(job, vocabularies.get(job.config.vocabulary))
+    if isinstance(job, InitJob):
+        return attempt_initialization(job)
     return solve_any(job, should_stop)
 
 
@@ -101,22 +104,32 @@ class Backend:
         self._worker: Any = None
         self._mappings: Any = _Counter()
         self._vocabularies = Vocabularies()
+        self._ready: Any = None
         if kind == "thread":
-            self._jobs, self._results = queue.Queue(), queue.Queue()
+            self._jobs, self._results, self._ready = queue.Queue(), queue.Queue(), threading.Event()
             self._worker = threading.Thread(target=serve,
-                                            args=(self._jobs, self._results, False, self._mappings, vocabulary),
+                                            args=(self._jobs, self._results, False, self._mappings, vocabulary,
+                                                  self._ready),
                                             daemon=True, name="vslam-backend")
             self._worker.start()
         elif kind == "process":
             ctx = multiprocessing.get_context("spawn")
             self._jobs, self._results = ctx.Queue(), ctx.Queue()
             self._mappings = ctx.Value("q", 0, lock=False)
+            self._ready = ctx.Event()
             self._worker = ctx.Process(target=serve,
-                                       args=(self._jobs, self._results, True, self._mappings, vocabulary),
+                                       args=(self._jobs, self._results, True, self._mappings, vocabulary,
+                                             self._ready),
                                        daemon=True, name="vslam-backend")
             self._worker.start()
 
     # ------------------------------------------------------------------- API
+    @property
+    def ready(self) -> bool:
+        """Whether the worker has started and loaded what it needs (a job submitted before waits for that;
+        ``inline``: always)."""
+        return self._ready is None or self._ready.is_set()
+
     @property
     def pending(self) -> tuple[Job, ...]:
         """Jobs submitted whose results have not been collected yet, oldest first."""

@@ -11,12 +11,15 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
-import gtsam
 import numpy as np
 
 from vslam.slam.geometry import CHI2_2DOF
 from vslam.transforms import invert_pose
+
+if TYPE_CHECKING:
+    import gtsam
 
 
 @dataclass(frozen=True)
@@ -75,6 +78,7 @@ class BundleResult:
 
 
 def _graph(problem: BundleProblem, k: gtsam.Cal3_S2) -> gtsam.NonlinearFactorGraph:
+    import gtsam
     """The factor graph: observation ``m`` is factor ``m``, then the priors of the fixed keyframes."""
     graph = gtsam.NonlinearFactorGraph()
     huber = gtsam.noiseModel.mEstimator.Huber.Create(float(np.sqrt(CHI2_2DOF)))
@@ -107,7 +111,11 @@ def _residual_test(problem: BundleProblem, poses: np.ndarray, points: np.ndarray
 
 
 def solve(problem: BundleProblem) -> BundleResult:
-    """Run the bundle adjustment; keyframes or points without observations keep their values."""
+    """Run the bundle adjustment; keyframes or points without observations keep their values. (gtsam is
+    imported here: the default solver, :mod:`vslam.slam.bundle_schur`, does without it, and a worker process
+    starts faster.)"""
+    import gtsam
+
     X, L = gtsam.symbol_shorthand.X, gtsam.symbol_shorthand.L  # noqa: N806
     fx, fy, cx, cy = problem.intrinsics
     k = gtsam.Cal3_S2(fx, fy, 0.0, cx, cy)

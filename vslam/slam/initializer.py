@@ -18,7 +18,7 @@ import numpy as np
 import pycolmap
 
 from vslam.camera import Camera
-from vslam.slam import two_view
+from vslam.slam import bundle, two_view
 from vslam.slam.config import SlamConfig
 from vslam.slam.features import Features, scale_sigma2
 from vslam.slam.geometry import triangulate_checked
@@ -182,3 +182,105 @@ class Initializer:
                  "parallax of point %d %.1f deg", found.kind, n_ok, len(i1), len(inl), median_parallax,
                  cfg.init_parallax_rank, ranked)
         return TwoViewInit(rel, i1[inl][ok], i2[inl][ok], pts * scale, found.kind)
+
+
+@dataclass(frozen=True, eq=False)
+class InitialMap:
+    """A verified two-frame initialization, ready to be written into an empty map."""
+
+    frames: tuple[tuple[int, float, Features], tuple[int, float, Features]]
+    """``(frame index, timestamp, features)`` of the first and the second frame."""
+    cam_from_world: tuple[np.ndarray, np.ndarray]
+    """``(4, 4)`` poses of the two frames (the first is the identity; median depth 1 there)."""
+    points: np.ndarray
+    """``(P, 3)`` landmark positions, world frame."""
+    keypoints: tuple[np.ndarray, np.ndarray]
+    """``(P,)`` keypoint of each landmark in the first and the second frame."""
+
+
+InitFrame = tuple[int, float, Features]
+"""``(frame index, timestamp, features)`` of a frame in initialization."""
+
+
+@dataclass(frozen=True, eq=False)
+class InitJob:
+    """One initialization attempt of a frame against the reference frame, for the back end (idle until there
+    is a map): the attempt runs while the tracking thread extracts the next frame's features."""
+
+    reference: InitFrame
+    """The reference frame."""
+    current: InitFrame
+    """The frame tried against it."""
+    centres: np.ndarray
+    """``(N_ref, 2)`` where each reference keypoint is expected in the current frame (the matching window's
+    centre), undistorted pixels."""
+    camera: Camera
+    """The camera."""
+    config: SlamConfig
+    """The run's settings."""
+
+
+@dataclass(frozen=True, eq=False)
+class InitOutcome:
+    """What an :class:`InitJob` found."""
+
+    matches: tuple[np.ndarray, np.ndarray]
+    """``(M,)`` keypoint indices of the matches in the reference and the current frame."""
+    initial: InitialMap | None
+    """The initial map, or None when the pair does not support one."""
+    rejected_after_ba: bool
+    """A two-view model was found but did not survive the bundle adjustment of its map."""
+
+
+def attempt_initialization(job: InitJob) -> InitOutcome:
+    """Match the two frames and try to initialize from them (a pure function of the job)."""
+    cfg = job.config
+    initializer = Initializer(job.camera, cfg)
+    (ref_index, ref_ts, f1), (index, timestamp, f2) = job.reference, job.current
+    patient = timestamp - ref_ts < cfg.init_patience_s
+    matches = initializer.match(f1, f2, job.centres)
+    init = initializer.try_initialize(f1, f2, cfg.init_good_parallax_deg if patient else cfg.init_min_parallax_deg,
+                                      matches)
+    if init is None:
+        return InitOutcome(matches, None, False)
+    refined = refine_initial(job.camera, cfg, init.points, init.idx1, init.idx2, f1, f2, init.cam2_from_cam1)
+    if refined is None:
+        log.info("initialization rejected after bundle adjustment")
+        return InitOutcome(matches, None, True)
+    points, kp1, kp2, pose2 = refined
+    initial = InitialMap(((ref_index, ref_ts, f1), (index, timestamp, f2)), (np.eye(4), pose2), points, (kp1, kp2))
+    return InitOutcome(matches, initial, False)
+
+
+def refine_initial(camera: Camera, config: SlamConfig, points: np.ndarray, kp1: np.ndarray, kp2: np.ndarray,
+                   f1: Features, f2: Features, pose2: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+    """Bundle-adjust a two-view map (``points (P, 3)`` in the first camera, seen at keypoints ``kp1``, ``kp2``)
+    with the first frame fixed; drop points with an outlier observation; rescale to median depth 1. Returns
+    ``(points, kp1, kp2, cam2_from_cam1)``, or None when too few points are left or the depth is not positive."""
+    n = len(points)
+    K = camera.K  # noqa: N806
+    problem = bundle.BundleProblem(
+        intrinsics=(K[0, 0], K[1, 1], K[0, 2], K[1, 2]),
+        kf_ids=np.array([1, 0]),
+        cam_from_world=np.stack([pose2, np.eye(4)]),
+        fixed=np.array([False, True]),
+        point_ids=np.arange(n),
+        points=points,
+        obs_kf=np.r_[np.zeros(n, np.int64), np.ones(n, np.int64)],  # index 0: the second frame
+        obs_point=np.r_[np.arange(n), np.arange(n)],
+        obs_uv=np.r_[f2.undistorted[kp2], f1.undistorted[kp1]],
+        obs_sigma=np.sqrt(scale_sigma2(config, np.r_[f2.octaves[kp2], f1.octaves[kp1]])),
+        iterations=20,
+        solver=config.ba_solver,
+    )
+    result = bundle.solve_any(problem)
+    keep = result.obs_inlier[:n] & result.obs_inlier[n:]
+    pts = result.points[keep]
+    depth = pts[:, 2]
+    median = float(np.median(depth)) if len(depth) else 0.0
+    if median <= 0 or len(pts) < config.init_min_triangulated // 2:
+        return None
+    pose = result.cam_from_world[0].copy()
+    pose[:3, 3] /= median
+    return pts / median, kp1[keep], kp2[keep], pose

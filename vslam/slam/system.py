@@ -20,15 +20,16 @@ from threadpoolctl import ThreadpoolController
 
 from vslam.camera import Camera
 from vslam.slam import bundle
-from vslam.slam.backend import Backend
+from vslam.slam.backend import Backend, Job, Result
 from vslam.slam.clock import StageClock
 from vslam.slam.config import SlamConfig
 from vslam.slam.features import Features, OrbExtractor
+from vslam.slam.initializer import InitialMap, InitJob, InitOutcome, attempt_initialization
 from vslam.slam.local_mapper import LocalMapper, build_problem
 from vslam.slam.map import Map
 from vslam.slam.records import FrameRecords
 from vslam.slam.snapshot import MapSnapshot
-from vslam.slam.tracker import InitialMap, Tracked, Tracker, TrackingState
+from vslam.slam.tracker import Tracked, Tracker, TrackingState
 from vslam.transforms import invert_pose
 
 log = logging.getLogger(__name__)
@@ -62,6 +63,34 @@ class FrameResult:
     a keyframe and queueing its jobs (with ``inline``, the jobs themselves)."""
 
 
+@dataclass(frozen=True, eq=False)
+class _Frame:
+    """A frame's features on their way through the facade."""
+
+    index: int
+    """Index of the frame in the order it was given."""
+    timestamp: float
+    """Time of the frame, seconds."""
+    features: Features
+    """Its ORB features."""
+    colors: np.ndarray
+    """``(N, 3)`` uint8 image colour at each keypoint."""
+
+
+@dataclass(frozen=True)
+class _Step:
+    """What tracking one frame against the map did."""
+
+    pose: np.ndarray | None
+    """``(4, 4)`` cam_from_world, None when lost."""
+    inliers: int
+    """Pose inliers."""
+    keyframe: bool
+    """Whether the frame became a keyframe."""
+    map_s: float
+    """Seconds of map work on the tracking thread (waiting for the mapper, keyframe insertion)."""
+
+
 class Slam:
     """Monocular visual SLAM. Feed frames in time order with :meth:`track`; call :meth:`finish` at the end."""
 
@@ -83,6 +112,7 @@ class Slam:
         self._finished = False
         self._blas = ThreadpoolController()
         self._waited_s = 0.0
+        self._init_colors = np.zeros((0, 3), np.uint8)
 
     # ------------------------------------------------------------------ API
     @property
@@ -120,42 +150,71 @@ class Slam:
         self._n_frames += 1
         clock = StageClock()
         t0 = time.perf_counter()
-        with clock.stage("back-end results"):
-            self._apply_backend(wait=False)
+        if self.tracker.state != TrackingState.NOT_INITIALIZED:
+            with clock.stage("back-end results"):
+                self._apply_backend(wait=False)
         t1 = time.perf_counter()
         with clock.stage("extraction"):
             features = self.extractor(image)
             colors = _colors_at(image, features.pixels)
-        keyframe = False
-        pose: np.ndarray | None = None
-        inliers = 0
         map_s = t1 - t0
         if self.tracker.state == TrackingState.NOT_INITIALIZED:
             with clock.stage("initialization"):
-                initial = self.tracker.initialize(index, timestamp, features)
-            track_s = time.perf_counter() - t1
-            if initial is not None:
-                with clock.stage("initial map"):
-                    pose, inliers = self._write_initial_map(initial, colors)
-                keyframe = True
+                step = self._initialize(_Frame(index, timestamp, features, colors))
         else:
-            self._waited_s = 0.0
-            tracked = self.tracker.track(self.map, index, features, self._wait_for_map, clock)
-            t2 = time.perf_counter()
-            track_s = t2 - t1 - self._waited_s
-            map_s += self._waited_s
-            clock.add("waiting for the mapper", self._waited_s)
-            if tracked is not None:
-                pose, inliers = tracked.result.cam_from_world, tracked.result.n_inliers
-                with clock.stage("keyframe" if tracked.wants_keyframe else "bookkeeping"):
-                    keyframe = self._after_tracking(index, timestamp, features, colors, tracked)
-                map_s += time.perf_counter() - t2
+            step = self._track_frame(_Frame(index, timestamp, features, colors), clock)
+        if step is None:
+            step = _Step(None, 0, False, 0.0)
+        pose, inliers, keyframe = step.pose, step.inliers, step.keyframe
+        track_s, map_s = time.perf_counter() - t1 - step.map_s, map_s + step.map_s
         if pose is not None:
             self._last_pose = pose
         if track_s + map_s > SLOW_FRAME_S:
             log.info("frame %d took %.0f ms: %s", index, 1000 * (track_s + map_s), clock.describe())
         return FrameResult(index, timestamp, self.tracker.state, None if pose is None else pose.copy(), inliers,
                            keyframe, track_s * 1000, map_s * 1000)
+
+    def _track_frame(self, frame: _Frame, clock: StageClock) -> _Step:
+        """Track a frame against the map (and make it a keyframe when it should be one)."""
+        self._waited_s = 0.0
+        tracked = self.tracker.track(self.map, frame.index, frame.features, self._wait_for_map, clock)
+        map_s = self._waited_s
+        clock.add("waiting for the mapper", self._waited_s)
+        if tracked is None:
+            return _Step(None, 0, False, map_s)
+        t0 = time.perf_counter()
+        with clock.stage("keyframe" if tracked.wants_keyframe else "bookkeeping"):
+            keyframe = self._after_tracking(frame.index, frame.timestamp, frame.features, frame.colors, tracked)
+        return _Step(tracked.result.cam_from_world, tracked.result.n_inliers, keyframe,
+                     map_s + time.perf_counter() - t0)
+
+    def _initialize(self, frame: _Frame) -> _Step | None:
+        """Initialization attempts in the back end while it has no map to work on (in line until the worker is
+        ready): the attempt of a frame runs while the next frame's features are extracted; that frame then waits
+        for it (so every frame is tried, in order, as in line) and, when it succeeded, is tracked against the new
+        map. Returns what became of this frame once there is a map (None while there is none)."""
+        for job, outcome in self.backend.drain():  # the attempt of the previous frame
+            assert isinstance(job, InitJob) and isinstance(outcome, InitOutcome)
+            if self._take_init_outcome(job, outcome):
+                return self._track_frame(frame, StageClock())
+        job = self.tracker.init_job(frame.index, frame.timestamp, frame.features)
+        if job is None:
+            return None
+        self._init_colors = frame.colors
+        if not self.backend.ready:  # the worker is still starting: the attempt runs here (as it would in line)
+            made = self._take_init_outcome(job, attempt_initialization(job))
+        else:
+            self.backend.submit(job)
+            done = self.backend.poll()  # in line: done already
+            made = self._take_init_outcome(*done[0]) if done else None
+        return None if made is None else _Step(made[0], made[1], True, 0.0)
+
+    def _take_init_outcome(self, job: Job, outcome: Result) -> tuple[np.ndarray, int] | None:
+        """Apply an attempt's outcome; on success write the initial map: ``(pose, inliers)`` of its second
+        keyframe."""
+        assert isinstance(job, InitJob) and isinstance(outcome, InitOutcome)
+        initial = self.tracker.init_outcome(job, outcome)
+        return None if initial is None else self._write_initial_map(initial, self._init_colors)
 
     def finish(self, final_ba: bool = True) -> None:
         """Wait for background work, then refine all keyframes and landmarks with a global bundle adjustment."""
@@ -165,6 +224,9 @@ class Slam:
             self._finish(final_ba)
 
     def _finish(self, final_ba: bool) -> None:
+        if self.tracker.state == TrackingState.NOT_INITIALIZED:
+            for job, outcome in self.backend.drain():  # the last attempt (it may still initialize)
+                self._take_init_outcome(job, outcome)
         self._apply_backend(wait=True)
         self.backend.close()
         kf_ids = sorted(self.map.keyframes)

@@ -14,11 +14,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from vslam.camera import Camera
-from vslam.slam import bundle
 from vslam.slam.clock import StageClock
 from vslam.slam.config import SlamConfig
-from vslam.slam.features import Features, scale_sigma2
-from vslam.slam.initializer import Initializer
+from vslam.slam.features import Features
+from vslam.slam.initializer import InitialMap, InitJob, InitOutcome
 from vslam.slam.map import Map
 from vslam.slam.matching import PixelGrid, hamming_matrix
 from vslam.slam.tracking import GRID_CELL_PX, FrameTracker, TrackResult
@@ -33,20 +32,6 @@ class TrackingState(enum.Enum):
     NOT_INITIALIZED = "NOT_INITIALIZED"
     OK = "OK"
     LOST = "LOST"
-
-
-@dataclass(frozen=True, eq=False)
-class InitialMap:
-    """A verified two-frame initialization, ready to be written into an empty map."""
-
-    frames: tuple[tuple[int, float, Features], tuple[int, float, Features]]
-    """``(frame index, timestamp, features)`` of the first and the second frame."""
-    cam_from_world: tuple[np.ndarray, np.ndarray]
-    """``(4, 4)`` poses of the two frames (the first is the identity; median depth 1 there)."""
-    points: np.ndarray
-    """``(P, 3)`` landmark positions, world frame."""
-    keypoints: tuple[np.ndarray, np.ndarray]
-    """``(P,)`` keypoint of each landmark in the first and the second frame."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -81,7 +66,6 @@ class Tracker:
     def __init__(self, camera: Camera, config: SlamConfig) -> None:
         self.camera = camera
         self.config = config
-        self.initializer = Initializer(camera, config)
         self.stages = FrameTracker(camera, config)
         self.state = TrackingState.NOT_INITIALIZED
         self.initialized_at_frame: int | None = None
@@ -101,70 +85,37 @@ class Tracker:
         return None if self._last is None else self._last.ref_kf
 
     # -------------------------------------------------------- initialization
-    def initialize(self, index: int, timestamp: float, features: Features) -> InitialMap | None:
-        """Try to initialize against the reference frame; the two-view map is bundle-adjusted in line.
+    def init_job(self, index: int, timestamp: float, features: Features) -> InitJob | None:
+        """The initialization attempt of a frame against the reference frame, or None when the frame becomes the
+        reference (the first frame, or a reference with too few features).
 
         The matching window of each reference keypoint follows it: it is centred where the keypoint was matched
         in the last frame that matched it, so a motion larger than the window over several frames is followed."""
+        if self._init_ref is None or len(self._init_ref[2]) < self.config.init_min_matches:
+            self._new_init_ref(index, timestamp, features)
+            return None
+        return InitJob(self._init_ref, (index, timestamp, features), self._init_centres.copy(), self.camera,
+                       self.config)
+
+    def init_outcome(self, job: InitJob, outcome: InitOutcome) -> InitialMap | None:
+        """Take the outcome of an attempt: the initial map, or None after choosing the next reference (the tried
+        frame when the reference matches too little or is too old, else the same one with the window centres
+        moved)."""
+        if outcome.initial is not None:
+            return outcome.initial
         cfg = self.config
-        if self._init_ref is None or len(self._init_ref[2]) < cfg.init_min_matches:
+        index, timestamp, features = job.current
+        i1, i2 = outcome.matches
+        if outcome.rejected_after_ba or len(i1) < cfg.init_min_matches or \
+                index - job.reference[0] > cfg.init_max_frames_apart:
             self._new_init_ref(index, timestamp, features)
-            return None
-        ref_index, ref_ts, ref_features = self._init_ref
-        patient = timestamp - ref_ts < cfg.init_patience_s
-        matches = self.initializer.match(ref_features, features, self._init_centres)
-        init = self.initializer.try_initialize(
-            ref_features, features, cfg.init_good_parallax_deg if patient else cfg.init_min_parallax_deg, matches)
-        if init is None:
-            if len(matches[0]) < cfg.init_min_matches or index - ref_index > cfg.init_max_frames_apart:
-                self._new_init_ref(index, timestamp, features)
-            else:
-                self._init_centres[matches[0]] = features.undistorted[matches[1]]
-            return None
-        initial = self._refine_initial(init.points, init.idx1, init.idx2, ref_features, features,
-                                       init.cam2_from_cam1)
-        if initial is None:
-            log.info("initialization rejected after bundle adjustment")
-            self._new_init_ref(index, timestamp, features)
-            return None
-        points, kp1, kp2, pose2 = initial
-        return InitialMap(((ref_index, ref_ts, ref_features), (index, timestamp, features)), (np.eye(4), pose2),
-                          points, (kp1, kp2))
+        else:
+            self._init_centres[i1] = features.undistorted[i2]
+        return None
 
     def _new_init_ref(self, index: int, timestamp: float, features: Features) -> None:
         self._init_ref = (index, timestamp, features)
         self._init_centres = features.undistorted.copy()
-
-    def _refine_initial(self, points: np.ndarray, kp1: np.ndarray, kp2: np.ndarray, f1: Features, f2: Features,
-                        pose2: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
-        """Bundle-adjust the two-view map with the first frame fixed; drop points with an outlier observation;
-        rescale to median depth 1. None when too few points are left or the depth is not positive."""
-        n = len(points)
-        K = self.camera.K  # noqa: N806
-        problem = bundle.BundleProblem(
-            intrinsics=(K[0, 0], K[1, 1], K[0, 2], K[1, 2]),
-            kf_ids=np.array([1, 0]),
-            cam_from_world=np.stack([pose2, np.eye(4)]),
-            fixed=np.array([False, True]),
-            point_ids=np.arange(n),
-            points=points,
-            obs_kf=np.r_[np.zeros(n, np.int64), np.ones(n, np.int64)],  # index 0: the second frame
-            obs_point=np.r_[np.arange(n), np.arange(n)],
-            obs_uv=np.r_[f2.undistorted[kp2], f1.undistorted[kp1]],
-            obs_sigma=np.sqrt(scale_sigma2(self.config, np.r_[f2.octaves[kp2], f1.octaves[kp1]])),
-            iterations=20,
-            solver=self.config.ba_solver,
-        )
-        result = bundle.solve_any(problem)
-        keep = result.obs_inlier[:n] & result.obs_inlier[n:]
-        pts = result.points[keep]
-        depth = pts[:, 2]
-        median = float(np.median(depth)) if len(depth) else 0.0
-        if median <= 0 or len(pts) < self.config.init_min_triangulated // 2:
-            return None
-        pose = result.cam_from_world[0].copy()
-        pose[:3, 3] /= median
-        return pts / median, kp1[keep], kp2[keep], pose
 
     def initialized(self, index: int, ref_index: int, features: Features, kf1_id: int,
                     cam_from_world: np.ndarray, point_ids: np.ndarray) -> None:

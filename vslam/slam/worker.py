@@ -9,11 +9,13 @@ import sys
 from typing import Any
 
 
-def serve(jobs: Any, results: Any, in_process: bool, mappings: Any, vocabulary: str | None = "") -> None:
+def serve(jobs: Any, results: Any, in_process: bool, mappings: Any, vocabulary: str | None = "",
+          ready: Any = None) -> None:
     """Run the jobs of queue ``jobs`` until ``None`` arrives, putting each result on ``results``; an exception is
     put there instead and ends the loop (the owner raises it). ``mappings.value`` counts the mapping jobs
     submitted so far: a bundle adjustment stops early once it exceeds its envelope's ``mappings_before``.
-    ``vocabulary`` (a ``SlamConfig.vocabulary``) is loaded before the first job."""
+    ``vocabulary`` (a ``SlamConfig.vocabulary``) is loaded before the first job; then ``ready`` (an event) is
+    set."""
     if in_process:
         _prepare_process()
     from dataclasses import replace
@@ -24,6 +26,8 @@ def serve(jobs: Any, results: Any, in_process: bool, mappings: Any, vocabulary: 
     features: dict[int, Any] = {}
     vocabularies = Vocabularies()
     vocabularies.get(vocabulary)
+    if ready is not None:
+        ready.set()
 
     def restore(view: KeyframeView) -> KeyframeView:
         if view.features is None:
@@ -51,8 +55,7 @@ def serve(jobs: Any, results: Any, in_process: bool, mappings: Any, vocabulary: 
 def _prepare_process() -> None:
     """A freshly spawned worker: Ctrl-C belongs to the main process (which finishes the run and writes the
     outputs); one thread for the maths libraries; pinned to the last CPU it may use, so that gtsam's thread pool
-    (sized from the affinity when it loads) leaves the other cores to tracking. Then gtsam is loaded, before the
-    first job.
+    (sized from the affinity when it loads, with the gtsam solver) leaves the other cores to tracking.
 
     Spawning re-imports the main module of the owner's process first: a script that imports numpy or OpenCV at
     its top has started their thread pools here before this runs. Every thread already started is therefore
@@ -73,7 +76,6 @@ def _prepare_process() -> None:
     threadpool_limits(limits=1)  # kept for the process's life
     if "cv2" in sys.modules:
         sys.modules["cv2"].setNumThreads(1)
-    import gtsam  # noqa: F401
 
 
 def _thread_ids() -> list[int]:
