@@ -36,6 +36,8 @@ def test_relocalizes_on_an_old_keyframe_at_the_first_pass_pose() -> None:
     finally:
         slam.close()
     assert first[5].cam_from_world is not None and newest_before > 10
+    # every keyframe is in the keyframe database that relocalization queries, and nothing else is
+    assert set(slam.map.database.keyframes()) == set(slam.map.keyframes)
     assert replay[0][1].state == vslam.TrackingState.LOST  # the jump back cannot be tracked by the motion model
     ok = [(i, r) for i, r in replay if r.state == vslam.TrackingState.OK]
     assert ok and ok[0][0] <= 7, [r.state for _, r in replay]

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from vslam.bow.vocabulary import Vocabulary
+from vslam.bow.vocabulary import BowVector, Vocabulary
 from vslam.camera import Camera
 from vslam.slam.config import SlamConfig
 from vslam.slam.features import Features, scale_sigma2
@@ -126,6 +126,8 @@ class MappingResult:
     """``(N,)`` int32 vocabulary word of each keypoint of the keyframe (None without a vocabulary)."""
     kf_nodes: np.ndarray | None = None
     """``(N,)`` int32 its direct-index node (see :attr:`KeyframeView.nodes`)."""
+    kf_bow: BowVector | None = None
+    """The keyframe's bag-of-words vector (for the keyframe database)."""
 
 
 class _Work:
@@ -218,7 +220,8 @@ def map_keyframe(job: MappingJob, vocabulary: Vocabulary | None = None) -> Mappi
     new = _triangulate(work)
     _fuse(work)
     ops = np.array(work.ops, dtype=np.int64).reshape(-1, 4)
-    return MappingResult(job.kf.id, job.map_version, *new, ops, work.words, work.nodes.get(job.kf.id))
+    bow = None if vocabulary is None or work.words is None else vocabulary.bow_from_words(work.words)
+    return MappingResult(job.kf.id, job.map_version, *new, ops, work.words, work.nodes.get(job.kf.id), bow)
 
 
 # ------------------------------------------------------------------------------------------ triangulation

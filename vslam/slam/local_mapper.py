@@ -114,8 +114,8 @@ class LocalMapper:
         kf = m.keyframes.get(result.kf_id)
         if kf is None:
             return
-        if result.kf_words is not None and result.kf_nodes is not None:
-            m.set_words(kf.id, result.kf_words, result.kf_nodes)
+        if result.kf_words is not None and result.kf_nodes is not None and result.kf_bow is not None:
+            m.set_words(kf.id, result.kf_words, result.kf_nodes, result.kf_bow)
         touched = self._apply_mapping(kf, result, job.kf.cam_from_world)
         self._cull_recent(kf.id)
         if self.mapping_pending:

@@ -22,6 +22,8 @@ from itertools import chain
 
 import numpy as np
 
+from vslam.bow.database import KeyframeDatabase
+from vslam.bow.vocabulary import BowVector
 from vslam.slam.bundle import BundleProblem, BundleResult
 from vslam.slam.features import Features
 from vslam.slam.geometry import camera_center
@@ -73,6 +75,8 @@ class Map:
         """Weight from which a covisibility edge counts as strong (:meth:`neighbours`, snapshots)."""
         self.keyframes: dict[int, KeyFrame] = {}
         """Keyframe id -> keyframe (read only outside this class)."""
+        self.database = KeyframeDatabase()
+        """The keyframes' bag-of-words vectors, for place recognition (read only outside this class)."""
         self.points = LandmarkArrays()
         """Landmark attributes by id (read only outside this class)."""
         self.observations: dict[int, dict[int, int]] = {}
@@ -158,10 +162,13 @@ class Map:
         self.version += 1
         return kf
 
-    def set_words(self, kf_id: int, words: np.ndarray, nodes: np.ndarray) -> None:
-        """Record a keyframe's vocabulary words and direct-index nodes ``(N,)`` (computed by local mapping)."""
+    def set_words(self, kf_id: int, words: np.ndarray, nodes: np.ndarray, bow: BowVector | None = None) -> None:
+        """Record a keyframe's vocabulary words and direct-index nodes ``(N,)`` (computed by local mapping) and
+        index its bag-of-words vector, when given, in :attr:`database`."""
         kf = self.keyframes[kf_id]
         kf.words, kf.nodes = words, nodes
+        if bow is not None:
+            self.database.add(kf_id, bow)
         self.version += 1
 
     def remove_keyframe(self, kf_id: int) -> None:
@@ -175,6 +182,7 @@ class Map:
                 self._remove_landmark(pid)
         assert not kf.covisibility, "covisibility of a keyframe without observations"
         self._reparent_children(kf_id)
+        self.database.remove(kf_id)
         del self.keyframes[kf_id]
         self.version += 1
 

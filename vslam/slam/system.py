@@ -20,7 +20,7 @@ from threadpoolctl import ThreadpoolController
 
 from vslam.camera import Camera
 from vslam.slam import bundle
-from vslam.slam.backend import Backend, Job, Result
+from vslam.slam.backend import Backend, Job, Result, Vocabularies
 from vslam.slam.clock import StageClock
 from vslam.slam.config import SlamConfig
 from vslam.slam.features import Features, OrbExtractor
@@ -102,7 +102,7 @@ class Slam:
         cfg = self.config
         self.map = Map(cfg.scale_factor, cfg.n_levels, cfg.covisibility_min_weight)
         self.extractor = OrbExtractor(camera, cfg)
-        self.tracker = Tracker(camera, cfg)
+        self.tracker = Tracker(camera, cfg, Vocabularies().get(cfg.vocabulary))
         self.records = FrameRecords(camera, cfg)
         self.backend = Backend(backend or ("process" if asynchronous else "inline"), cfg.vocabulary)
         self.mapper = LocalMapper(camera, cfg, self.map, self.backend, self._remove_keyframe)
@@ -276,6 +276,11 @@ class Slam:
         kf1 = m.insert_keyframe(i1, t1, f1, initial.cam_from_world[1], point_ids, colors)
         self.records.add(i0, t0, kf0.id, np.eye(4))
         self._last_record = self.records.add(i1, t1, kf1.id, np.eye(4))
+        vocabulary = self.tracker.vocabulary
+        if vocabulary is not None:  # later keyframes get theirs from local mapping
+            for kf in (kf0, kf1):
+                words, nodes = vocabulary.transform(kf.features.descriptors, self.config.bow_direct_level)
+                m.set_words(kf.id, words, nodes, vocabulary.bow_from_words(words))
         self.tracker.initialized(i1, i0, f1, kf1.id, kf1.cam_from_world, kf1.point_ids)
         return kf1.cam_from_world, len(ids)
 

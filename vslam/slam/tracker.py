@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from vslam.bow.vocabulary import Vocabulary
 from vslam.camera import Camera
 from vslam.slam.clock import StageClock
 from vslam.slam.config import SlamConfig
@@ -63,9 +64,11 @@ class _LastFrame:
 class Tracker:
     """Tracks frames against the map; see the module docstring."""
 
-    def __init__(self, camera: Camera, config: SlamConfig) -> None:
+    def __init__(self, camera: Camera, config: SlamConfig, vocabulary: Vocabulary | None = None) -> None:
+        """``vocabulary``: for relocalization through the map's keyframe database (None: descriptor votes)."""
         self.camera = camera
         self.config = config
+        self.vocabulary = vocabulary
         self.stages = FrameTracker(camera, config)
         self.state = TrackingState.NOT_INITIALIZED
         self.initialized_at_frame: int | None = None
@@ -200,10 +203,17 @@ class Tracker:
         return result, counts, visible
 
     def _relocalization_candidates(self, the_map: Map, features: Features) -> list[int]:
-        """Keyframes to try for relocalization, at most ``relocalization_candidates``: those that observe the
-        most landmarks whose descriptors match a sample of the frame's (``relocalization_sample`` keypoints
-        spread over the frame), most first (until the vocabulary's keyframe database ranks them)."""
+        """Keyframes to try for relocalization, at most ``relocalization_candidates``: the keyframe database's
+        best matches of the frame's bag of words, or without a vocabulary those that observe the most landmarks
+        whose descriptors match a sample of the frame's (``relocalization_sample`` keypoints spread over the
+        frame), most first."""
         cfg = self.config
+        if self.vocabulary is not None and len(the_map.database) and len(features):
+            found = the_map.database.query(self.vocabulary.bow_vector(features.descriptors),
+                                           max_results=cfg.relocalization_candidates)
+            ranked = [k for k, _ in found if k in the_map.keyframes]
+            if ranked:
+                return ranked
         ids = the_map.live_ids()
         if len(ids) == 0 or len(features) == 0:
             return []
