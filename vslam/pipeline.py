@@ -473,6 +473,8 @@ def run_config(config: RunConfig, viewer: LiveViewer | None = None) -> RunResult
         slam.close()
         if writer is not None:
             writer.close()
+        if viewer is not None:
+            viewer.close_updates()
     wall = time.perf_counter() - start
 
     feed_idx, stamps, cam_from_world = slam.trajectory()
@@ -549,6 +551,9 @@ def run_config(config: RunConfig, viewer: LiveViewer | None = None) -> RunResult
         "map_write_s_median": None if writer is None else _percentile(writer.write_s, 50),
         "viewer_snapshot_ms_median": _percentile(snapshot_ms, 50),
         "viewer_snapshot_ms_max": max(snapshot_ms, default=None),
+        "viewer_snapshots": None if viewer is None else viewer.published,
+        "viewer_drawn": None if viewer is None else viewer.drawn,
+        "viewer_thread_cpu_s": None if viewer is None else viewer.cpu_s,
     })
     if ev is not None:
         log.info("ATE %.4f m (%s, %d poses)", ev.ate.stats.rmse, EVAL_ALIGN, ev.association.matched)
@@ -563,7 +568,6 @@ def run_config(config: RunConfig, viewer: LiveViewer | None = None) -> RunResult
 
             written.append(save_map(take_map(slam, image_paths=image_paths), config.out / MAP_DIR))
     if viewer is not None:
-        viewer.close_updates()
         viewer.show_final(_final_view(slam, trajectory, summary))
     return RunResult(
         config=config,

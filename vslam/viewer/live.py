@@ -37,6 +37,8 @@ class LiveViewer:
         """Snapshots handed over."""
         self.drawn = 0
         """Snapshots drawn (the others were superseded first)."""
+        self.cpu_s = 0.0
+        """CPU time of the viewer thread building and sending the updates, seconds."""
         self._cond = threading.Condition()
         self._slot: tuple[MapSnapshot, np.ndarray | None, dict[str, Any]] | None = None
         self._closed = False
@@ -103,9 +105,11 @@ class LiveViewer:
                 if self._slot is None:
                     return
                 item, self._slot = self._slot, None
+            start = time.thread_time()
             try:
                 self.scene.show(self._view_data(*item))
                 self.drawn += 1
+                self.cpu_s += time.thread_time() - start
             except Exception:  # the viewer must never stop the run
                 log.exception("viewer update failed")
 
@@ -124,7 +128,7 @@ class LiveViewer:
             point_colors=snap.point_colors, covisibility_edges=snap.covisibility_edges,
             loop_edges=np.zeros((0, 2), np.int64),
             trajectory_centers=np.array(self._centers).reshape(-1, 3), current_cam_from_world=current,
-            image=image, stats=stats)
+            image=image, stats=stats, map_version=snap.version)
 
     def close_updates(self) -> None:
         """Draw what is pending and stop the viewer thread (the server stays up: :meth:`serve_until_interrupt`)."""
@@ -132,6 +136,8 @@ class LiveViewer:
             self._closed = True
             self._cond.notify_all()
         self._thread.join()
+        log.info("viewer: %d snapshots published, %d drawn, %.2f s CPU in the viewer thread", self.published,
+                 self.drawn, self.cpu_s)
 
     def show_final(self, data: ViewData) -> None:
         """Draw the finished map (after :meth:`close_updates`; on the calling thread)."""

@@ -57,6 +57,9 @@ class ViewData:
     """``(H, W)`` gray or ``(H, W, 3)`` RGB current image, or None."""
     stats: dict[str, Any] = field(default_factory=dict)
     """Panel lines: name -> value (state, fps, keyframes, landmarks, loops, ...)."""
+    map_version: int | None = None
+    """The map version drawn (``MapSnapshot.version``): when it equals the one drawn last, only the current
+    camera, the trajectory, the image and the panel are sent again. None: always draw everything."""
 
 
 def free_port(host: str, port: int, tries: int = 50) -> int:
@@ -155,6 +158,7 @@ class MapScene:
         self.image = gui.add_image(np.zeros((48, 64, 3), np.uint8), label="current image")
         self._handles: dict[str, Any] = {}
         self._framed = False
+        self._drawn_version: int | None = None
         for box in self.layer_boxes.values():
             box.on_update(lambda _: self.redraw())
         self.point_size.on_update(lambda _: self._set_point_size())
@@ -173,20 +177,33 @@ class MapScene:
     def show(self, data: ViewData) -> None:
         """Draw ``data`` (replacing what was drawn)."""
         self._data = data
-        self.redraw()
+        self._redraw(force=False)
 
     def redraw(self) -> None:
         """Draw the last :class:`ViewData` again with the current controls."""
+        self._redraw(force=True)
+
+    def _redraw(self, force: bool) -> None:
         data = self._data
         if data is None:
             return
         with self.server.atomic():
-            self._draw(data)
+            self._draw(data, force)
 
-    def _draw(self, d: ViewData) -> None:
-        scene = self.server.scene
+    def _draw(self, d: ViewData, force: bool = True) -> None:
         on = {name: bool(box.value) for name, box in self.layer_boxes.items()}
         centers = invert_pose(d.kf_cam_from_world)[:, :3, 3] if len(d.kf_ids) else np.zeros((0, 3))
+        map_changed = force or d.map_version is None or d.map_version != self._drawn_version
+        self._drawn_version = d.map_version
+        if map_changed:
+            self._draw_map(d, on, centers)
+        current = d.current_cam_from_world
+        if current is None and len(d.kf_ids):
+            current = d.kf_cam_from_world[-1]
+        self._draw_current(d, on, centers, current)
+
+    def _draw_map(self, d: ViewData, on: dict[str, bool], centers: np.ndarray) -> None:
+        scene = self.server.scene
         if len(centers) > 1:
             self._scale = float(0.05 * np.linalg.norm(np.ptp(centers, axis=0)) + 1e-3)
         colors = d.point_colors if self.color_mode.value == "image" else height_colors(d.point_positions)
@@ -197,21 +214,6 @@ class MapScene:
         if len(d.kf_ids):
             scene.add_line_segments("/keyframes", frustum_segments(d.kf_cam_from_world, self.camera, self._scale),
                                     KEYFRAME_RGB, thickness=2.0, thickness_units="screen", visible=on["keyframes"])
-        current = d.current_cam_from_world
-        if current is None and len(d.kf_ids):
-            current = d.kf_cam_from_world[-1]
-        if current is not None:
-            world_from_cam = invert_pose(current)
-            scene.add_camera_frustum("/current", fov=2 * np.arctan2(self.camera.height / 2, self.camera.fy),
-                                     aspect=self.camera.width / self.camera.height, scale=2 * self._scale,
-                                     color=CURRENT_RGB, wxyz=_wxyz(world_from_cam),
-                                     position=world_from_cam[:3, 3], visible=on["current"])
-            if self.follow.value:
-                self._follow(world_from_cam)
-        t = d.trajectory_centers
-        if len(t) > 1:
-            scene.add_line_segments("/trajectory", np.stack([t[:-1], t[1:]], axis=1), TRAJECTORY_RGB,
-                                    thickness=2.0, thickness_units="screen", visible=on["trajectory"])
         for name, edges, rgb in (("covisibility", d.covisibility_edges, COVIS_RGB),
                                  ("loops", d.loop_edges, LOOP_RGB)):
             seg = _edge_segments(edges, d.kf_ids, centers)
@@ -227,6 +229,22 @@ class MapScene:
                 centers[0] - target)
             self.server.initial_camera.position = tuple(float(v) for v in eye)
             self.server.initial_camera.look_at = tuple(float(v) for v in target)
+
+    def _draw_current(self, d: ViewData, on: dict[str, bool], centers: np.ndarray,
+                      current: np.ndarray | None) -> None:
+        scene = self.server.scene
+        if current is not None:
+            world_from_cam = invert_pose(current)
+            scene.add_camera_frustum("/current", fov=2 * np.arctan2(self.camera.height / 2, self.camera.fy),
+                                     aspect=self.camera.width / self.camera.height, scale=2 * self._scale,
+                                     color=CURRENT_RGB, wxyz=_wxyz(world_from_cam),
+                                     position=world_from_cam[:3, 3], visible=on["current"])
+            if self.follow.value:
+                self._follow(world_from_cam)
+        t = d.trajectory_centers
+        if len(t) > 1:
+            scene.add_line_segments("/trajectory", np.stack([t[:-1], t[1:]], axis=1), TRAJECTORY_RGB,
+                                    thickness=2.0, thickness_units="screen", visible=on["trajectory"])
         self.image.visible = d.image is not None
         if d.image is not None:
             pts = d.point_positions if self.show_features.value else np.zeros((0, 3))
