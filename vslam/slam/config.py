@@ -70,6 +70,9 @@ class SlamConfig:
     shared landmark descriptors; bounds the cost of a lost frame."""
     relocalization_sample: int = 200
     """Keypoints of a lost frame whose descriptors rank the keyframes (against every landmark's)."""
+    new_map_after_s: float = 1.0
+    """Seconds of lost frames (relocalization failing) after which a new map is started; the old map is kept
+    (``maps/<k>/`` in the output folder)."""
     keyframe_min_interval: int = 0
     """Frames after a keyframe before the next one may be inserted (0: a tenth of a second of frames)."""
     keyframe_tracked_ratio: float = 0.9

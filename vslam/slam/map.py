@@ -68,7 +68,10 @@ class KeyFrame:
 class Map:
     """Keyframes and landmarks, with one writer (see the module docstring)."""
 
-    def __init__(self, scale_factor: float, n_levels: int, covisibility_min_weight: int = 15) -> None:
+    def __init__(self, scale_factor: float, n_levels: int, covisibility_min_weight: int = 15,
+                 first_keyframe_id: int = 0) -> None:
+        """``first_keyframe_id``: the id of the first keyframe (a later map of a run continues the ids, so that
+        keyframe ids stay unique over the run's maps and the back end)."""
         self.scale_factor = scale_factor
         self.n_levels = n_levels
         self.covisibility_min_weight = covisibility_min_weight
@@ -91,7 +94,7 @@ class Map:
         """Bumped by every change."""
         self.epoch = 0
         """Bumped by every similarity correction: a bundle result computed on an older epoch is stale."""
-        self._next_kf = 0
+        self._next_kf = first_keyframe_id
 
     # ------------------------------------------------------------ properties
     @property
@@ -161,6 +164,11 @@ class Map:
             self.update_landmarks(np.unique(ids))
         self.version += 1
         return kf
+
+    @property
+    def next_keyframe_id(self) -> int:
+        """The id the next keyframe will get."""
+        return self._next_kf
 
     def set_words(self, kf_id: int, words: np.ndarray, nodes: np.ndarray, bow: BowVector | None = None) -> None:
         """Record a keyframe's vocabulary words and direct-index nodes ``(N,)`` (computed by local mapping) and

@@ -113,6 +113,10 @@ class Slam:
         self._blas = ThreadpoolController()
         self._waited_s = 0.0
         self._init_colors = np.zeros((0, 3), np.uint8)
+        self._done_maps: list[tuple[Map, FrameRecords]] = []
+        """The maps left behind when tracking stayed lost, with their frame records, oldest first."""
+        self._lost_since: float | None = None
+        """Timestamp of the first frame of the current run of lost frames."""
 
     # ------------------------------------------------------------------ API
     @property
@@ -181,7 +185,8 @@ class Slam:
         map_s = self._waited_s
         clock.add("waiting for the mapper", self._waited_s)
         if tracked is None:
-            return _Step(None, 0, False, map_s)
+            return self._after_lost(frame) or _Step(None, 0, False, map_s)
+        self._lost_since = None
         t0 = time.perf_counter()
         with clock.stage("keyframe" if tracked.wants_keyframe else "bookkeeping"):
             keyframe = self._after_tracking(frame.index, frame.timestamp, frame.features, frame.colors, tracked)
@@ -229,30 +234,50 @@ class Slam:
                 self._take_init_outcome(job, outcome)
         self._apply_backend(wait=True)
         self.backend.close()
-        kf_ids = sorted(self.map.keyframes)
-        if final_ba and self.config.final_ba_iterations > 0 and len(kf_ids) >= 2:
-            n_fixed = 2 if len(kf_ids) > 2 else 1  # two fix the scale of a monocular map too
-            problem = build_problem(self.map, self.camera, self.config, kf_ids[n_fixed:], kf_ids[:n_fixed],
-                                    self.map.live_ids(), self.config.final_ba_iterations)
-            self.map.apply_bundle(problem, bundle.solve_any(problem))
-            self.records.refine(self.map)
+        if final_ba and self.config.final_ba_iterations > 0:
+            for the_map, records in self._maps():
+                kf_ids = sorted(the_map.keyframes)
+                if len(kf_ids) < 2:
+                    continue
+                n_fixed = 2 if len(kf_ids) > 2 else 1  # two fix the scale of a monocular map too
+                problem = build_problem(the_map, self.camera, self.config, kf_ids[n_fixed:], kf_ids[:n_fixed],
+                                        the_map.live_ids(), self.config.final_ba_iterations)
+                the_map.apply_bundle(problem, bundle.solve_any(problem))
+                records.refine(the_map)
         self._finished = True
 
     def close(self) -> None:
         """Stop the back-end worker without a final bundle adjustment."""
         self.backend.close()
 
+    @property
+    def n_maps(self) -> int:
+        """Maps of the run: a new one is started when tracking stays lost (``SlamConfig.new_map_after_s``)."""
+        return len(self._done_maps) + 1
+
+    @property
+    def main_map(self) -> Map:
+        """The map with the most tracked frames (the one the outputs describe)."""
+        return self._main()[0]
+
     def trajectory(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Every tracked frame: ``(frame indices (T,), timestamps (T,), cam_from_world (T, 4, 4))``.
+        """Every tracked frame of the main map (:attr:`main_map`): ``(frame indices (T,), timestamps (T,),
+        cam_from_world (T, 4, 4))``.
 
         Each frame's pose is stored relative to its reference keyframe, so the returned poses include all
         keyframe refinements made since the frame was tracked.
         """
-        return self.records.trajectory(self.map)
+        the_map, records = self._main()
+        return records.trajectory(the_map)
+
+    def map_trajectories(self) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """:meth:`trajectory` of every map, in the order the maps were started (each in its own frame)."""
+        return [records.trajectory(the_map) for the_map, records in self._maps()]
 
     def keyframe_poses(self) -> tuple[np.ndarray, np.ndarray]:
-        """``(timestamps (K,), cam_from_world (K, 4, 4))`` of the keyframes in time order."""
-        kfs = [self.map.keyframes[k] for k in sorted(self.map.keyframes)]
+        """``(timestamps (K,), cam_from_world (K, 4, 4))`` of the main map's keyframes in time order."""
+        the_map = self.main_map
+        kfs = [the_map.keyframes[k] for k in sorted(the_map.keyframes)]
         if not kfs:
             return np.zeros(0), np.zeros((0, 4, 4))
         return np.array([k.timestamp for k in kfs]), np.stack([k.cam_from_world for k in kfs])
@@ -263,6 +288,38 @@ class Slam:
         return self.map.snapshot(self._last_pose)
 
     # -------------------------------------------------------------- helpers
+    def _maps(self) -> list[tuple[Map, FrameRecords]]:
+        return [*self._done_maps, (self.map, self.records)]
+
+    def _main(self) -> tuple[Map, FrameRecords]:
+        """The map with the most tracked frames (the latest of equals) and its records."""
+        maps = self._maps()
+        return max(reversed(maps), key=lambda mr: len(mr[1].records))
+
+    def _after_lost(self, frame: _Frame) -> _Step | None:
+        """Tracking failed on ``frame``: after ``new_map_after_s`` of failed relocalization, start a new map
+        (the old one is kept, its pending jobs applied first) and try ``frame`` as its first frame."""
+        if self._lost_since is None:
+            self._lost_since = frame.timestamp
+        if frame.timestamp - self._lost_since < self.config.new_map_after_s:
+            return None
+        self._apply_backend(wait=True)
+        old = self.map
+        log.info("tracking lost for %.1f s at frame %d: map %d kept (%d keyframes, %d frames), a new map starts",
+                 frame.timestamp - self._lost_since, frame.index, self.n_maps - 1, len(old.keyframes),
+                 len(self.records.records))
+        for kf_id in old.keyframes:
+            self.backend.forget(kf_id)
+        self._done_maps.append((old, self.records))
+        cfg = self.config
+        self.map = Map(cfg.scale_factor, cfg.n_levels, cfg.covisibility_min_weight, old.next_keyframe_id)
+        self.records = FrameRecords(self.camera, cfg)
+        self.mapper = LocalMapper(self.camera, cfg, self.map, self.backend, self._remove_keyframe)
+        self.tracker.reset()
+        self._last_record = -1
+        self._lost_since = None
+        return self._initialize(frame)
+
     def _write_initial_map(self, initial: InitialMap, colors: np.ndarray) -> tuple[np.ndarray, int]:
         m = self.map
         (i0, t0, f0), (i1, t1, f1) = initial.frames

@@ -70,9 +70,14 @@ class Tracker:
         self.config = config
         self.vocabulary = vocabulary
         self.stages = FrameTracker(camera, config)
-        self.state = TrackingState.NOT_INITIALIZED
         self.initialized_at_frame: int | None = None
+        """The frame of the first initialization of the run."""
         self.lost_events = 0
+        self.reset()
+
+    def reset(self) -> None:
+        """Back to NOT_INITIALIZED, for a new map (the run's counters stay)."""
+        self.state = TrackingState.NOT_INITIALIZED
         self._init_ref: tuple[int, float, Features] | None = None
         self._init_centres = np.zeros((0, 2))
         """``(N, 2)`` where each keypoint of the initialization reference was last matched, undistorted pixels."""
@@ -124,7 +129,8 @@ class Tracker:
                     cam_from_world: np.ndarray, point_ids: np.ndarray) -> None:
         """The initial map was written: the second keyframe is the last frame."""
         self.state = TrackingState.OK
-        self.initialized_at_frame = index
+        if self.initialized_at_frame is None:
+            self.initialized_at_frame = index
         self._last = _LastFrame(features, cam_from_world.copy(), point_ids.copy(), kf1_id, True)
         self._last_kf_inliers = int((point_ids >= 0).sum())
         # the motion between the two frames, per frame, predicts the next one
