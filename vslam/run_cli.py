@@ -138,7 +138,6 @@ def main(args: argparse.Namespace) -> int:
                                config.fps, 1).camera
         viewer = LiveViewer(camera, host=args.host, port=args.port)
         print(f"viewer: {viewer.url}", flush=True)
-        log.warning("viewer at %s", viewer.url)
     try:
         result = run_config(config, viewer=viewer)
     except BaseException:

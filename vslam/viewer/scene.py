@@ -9,6 +9,8 @@ The world frame is the first keyframe's camera (OpenCV axes: y down), so the sce
 
 from __future__ import annotations
 
+import contextlib
+import io
 import logging
 import socket
 from dataclasses import dataclass, field
@@ -140,7 +142,11 @@ class MapScene:
         self.camera = camera
         self.port = free_port(host, port)
         self.host = host
-        self.server: viser.ViserServer = viser.ViserServer(host=host, port=self.port, label=title, verbose=False)
+        with contextlib.redirect_stdout(io.StringIO()):  # viser prints a banner; the callers print the URL
+            self.server: viser.ViserServer = viser.ViserServer(host=host, port=self.port, label=title,
+                                                               verbose=False)
+        self.port = int(self.server.get_port())
+        log.info("viewer serving on %s", self.url)
         self.server.scene.set_up_direction("-y")
         self._data: ViewData | None = None
         self._scale = 0.1
