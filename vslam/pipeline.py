@@ -431,7 +431,7 @@ def run_config(config: RunConfig, viewer: LiveViewer | None = None) -> RunResult
                     feed_end = time.perf_counter()
                     results.append(result)
                     bar.update(frame.index, result.state.value, len(slam.map.keyframes), slam.map.n_landmarks)
-                    n_kf_made = max(slam.map.keyframes, default=-1) + 1  # ids increase: keyframes made so far
+                    n_kf_made = slam.map.next_keyframe_id  # ids increase over the run's maps: keyframes so far
                     if writer is not None and config.checkpoint_every and \
                             n_kf_made - kf_at_checkpoint >= config.checkpoint_every:
                         kf_at_checkpoint = n_kf_made

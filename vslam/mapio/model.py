@@ -236,7 +236,8 @@ def take_map(source: Slam | Map, camera: Camera | None = None, config: SlamConfi
              image_paths: dict[int, str] | None = None) -> MapCopy:
     """Copy what a save needs from a live map, on its owner's thread (cheap: no keypoint array is copied).
 
-    ``source`` is a :class:`~vslam.slam.system.Slam` (its camera and config are used) or a bare
+    ``source`` is a :class:`~vslam.slam.system.Slam` (its main map, the one its trajectory describes, with its
+    camera and config) or a bare
     :class:`~vslam.slam.map.Map` with ``camera`` and ``config``. ``image_paths`` maps a keyframe's
     ``frame_index`` to its image file.
     """
@@ -247,7 +248,7 @@ def take_map(source: Slam | Map, camera: Camera | None = None, config: SlamConfi
             raise ValueError("a bare Map needs its camera and config")
         m = source
     else:
-        m = source.map
+        m = getattr(source, "main_map", source.map)  # a run's later maps: the one with the most frames
         camera = camera or source.camera
         config = config or source.config
     ids = sorted(m.keyframes)

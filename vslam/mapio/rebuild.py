@@ -12,7 +12,10 @@ What the map recomputes instead of taking the saved values (the public methods g
   normals, which the rebuilt one refreshes);
 * the spanning tree: each keyframe's parent is its strongest covisible keyframe among those inserted before it
   (what ``Map.insert_keyframe`` does), not the saved ``tree_edges`` (which also reflect later re-parenting);
-* the tracking counters (``visible`` / ``found``) start again at 1.
+* the tracking counters (``visible`` / ``found``) start again at 1;
+* the keyframe database (``Map.database``) stays empty: ``Map.set_words`` indexes a keyframe only with its
+  bag-of-words vector, which is not saved (it follows from the words and the vocabulary: localization should
+  transform each keyframe's descriptors, or its words, with the run's vocabulary and call ``set_words`` again).
 
 Ids are kept: gaps of removed keyframes are filled by empty keyframes inserted and removed at once, dead
 landmark ids by landmarks created and removed at once.
@@ -35,11 +38,12 @@ def rebuild_map(saved: SavedMap) -> Map:
     from vslam.slam.map import Map
 
     cfg = saved.slam_config()
-    m = Map(cfg.scale_factor, cfg.n_levels, cfg.covisibility_min_weight)
+    first_id = int(saved.kf_ids[0]) if saved.n_keyframes else 0  # a run's later map continues the ids
+    m = Map(cfg.scale_factor, cfg.n_levels, cfg.covisibility_min_weight, first_keyframe_id=first_id)
     _add_landmarks(m, saved)
     empty = Features(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0, np.int64), np.zeros(0, np.float32),
                      np.zeros((0, 32), np.uint8))
-    next_id = 0
+    next_id = first_id
     off = saved.kf_offsets
     for i, kf_id in enumerate(saved.kf_ids.tolist()):
         while next_id < kf_id:  # a removed keyframe's id
