@@ -127,3 +127,21 @@ def test_live_viewer_during_a_run(tmp_path: Path) -> None:
     assert code == 0
     summary = (tmp_path / "out" / "summary.json").read_text()
     assert '"viewer_snapshot_ms_median": null' not in summary
+
+
+def test_overlay_marks_the_landmarks_in_view(run_dir: Path) -> None:
+    import cv2
+
+    from vslam.mapio import load_map
+    from vslam.viewer.scene import frustum_segments, height_colors, overlay_features
+
+    saved = load_map(run_dir)
+    gray = cv2.imread(str(saved.kf_image_paths[-1]), cv2.IMREAD_GRAYSCALE)
+    rgb = overlay_features(gray, saved.camera, saved.kf_cam_from_world[-1], saved.point_positions)
+    assert rgb.shape == (360, 480, 3)
+    green = (rgb[..., 1] == 255) & (rgb[..., 0] == 0) & (rgb[..., 2] == 0)
+    assert green.sum() > 500
+    seg = frustum_segments(saved.kf_cam_from_world[:3], saved.camera, 0.1)
+    assert seg.shape == (24, 2, 3)
+    assert np.allclose(seg[0, 0], -saved.kf_cam_from_world[0][:3, :3].T @ saved.kf_cam_from_world[0][:3, 3])
+    assert height_colors(saved.point_positions).shape == (saved.n_landmarks, 3)
