@@ -348,6 +348,15 @@ def test_missing_path(tmp_path: Path) -> None:
     assert_one_line_error(vslam_run(tmp_path / "nothing", "--out", tmp_path / "o"), "no such file")
 
 
+def test_bad_vocabulary_file(tmp_path: Path) -> None:
+    bad = tmp_path / "ORBvoc.txt"
+    bad.write_text("10 6 0\n")  # a DBoW2 header with a field missing
+    assert_one_line_error(vslam_run(SAMPLE, "--out", tmp_path / "o", "--vocabulary", bad), str(bad), "header")
+    missing = tmp_path / "none.npz"
+    assert_one_line_error(vslam_run(SAMPLE, "--out", tmp_path / "o", "--vocabulary", missing), str(missing),
+                          "no such file")
+
+
 def test_empty_folder(tmp_path: Path) -> None:
     (tmp_path / "empty").mkdir()
     assert_one_line_error(vslam_run(tmp_path / "empty", "--out", tmp_path / "o"), "empty")

@@ -58,3 +58,29 @@ def test_a_blackout_starts_a_second_map_and_both_match_the_ground_truth() -> Non
         estimate = Trajectory(stamps, invert_pose(cam_from_world))
         ev = evaluate(groundtruth, estimate, EvalOptions(align="sim3"))
         assert ev.ate.stats.rmse <= MAX_ATE_M, ev.ate.stats.rmse
+
+
+@pytest.mark.slow
+def test_a_run_with_two_maps_writes_each_map_trajectory(tmp_path: Path) -> None:
+    """The same blackout as an image folder through ``vslam.run``: ``summary.json`` counts the maps and their
+    frames, ``trajectory.tum`` is the main map's and ``maps/<k>/trajectory.tum`` each map's."""
+    import cv2
+
+    frames = list(open_sequence(SAMPLE))
+    images = tmp_path / "images"
+    images.mkdir()
+    dark = np.zeros_like(frames[0].image)
+    sequence = [f.image for f in frames[:60]] + [dark] * 45 + [f.image for f in frames[60:]]
+    for i, image in enumerate(sequence):
+        cv2.imwrite(str(images / f"{i:04d}.png"), image)
+    out = tmp_path / "out"
+    result = vslam.run(images, out=out, camera=open_sequence(SAMPLE).camera, fps=30.0, asynchronous=False, seed=0)
+    summary = result.summary
+    assert summary["maps"] == 2
+    assert summary["map_frames"][0] == summary["frames_tracked"] >= 55
+    assert 30 <= summary["map_frames"][1] < summary["map_frames"][0]
+    assert summary["frames_tracked_all_maps"] == sum(summary["map_frames"])
+    for k, n in enumerate(summary["map_frames"]):
+        lines = (out / "maps" / str(k) / "trajectory.tum").read_text().splitlines()
+        assert len([ln for ln in lines if ln and not ln.startswith("#")]) == n
+    assert (out / "trajectory.tum").read_text() == (out / "maps" / "0" / "trajectory.tum").read_text()

@@ -14,6 +14,7 @@ naming the file.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
@@ -28,6 +29,8 @@ from vslam.trajectory.io import Trajectory, write_trajectory
 log = logging.getLogger(__name__)
 
 TRAJECTORY_FILE = "trajectory.tum"
+MAPS_DIR = "maps"
+"""Folder of the per-map trajectories of a run with several maps (``maps/<k>/trajectory.tum``)."""
 KEYFRAMES_FILE = "keyframes.tum"
 POINTS_FILE = "points.ply"
 SUMMARY_FILE = "summary.json"
@@ -133,9 +136,18 @@ def write_outputs(
     points: np.ndarray,
     summary: dict[str, Any],
     groundtruth: Trajectory | None = None,
+    map_trajectories: list[Trajectory] | None = None,
 ) -> list[Path]:
-    """Write every file of the output folder ``out`` (created if needed); returns the paths written."""
+    """Write every file of the output folder ``out`` (created if needed); returns the paths written.
+    ``map_trajectories``: the trajectory of each map of a run with several, written as ``maps/<k>/trajectory.tum``
+    (those of an earlier run in the folder are removed)."""
     out = make_out_dir(out)
+    for old in sorted(out.glob(f"{MAPS_DIR}/*/{TRAJECTORY_FILE}")):
+        old.unlink()
+        with contextlib.suppress(OSError):  # the folder holds something else too: kept
+            old.parent.rmdir()
+    with contextlib.suppress(OSError):
+        (out / MAPS_DIR).rmdir()
     written = [out / TRAJECTORY_FILE, out / KEYFRAMES_FILE, out / POINTS_FILE]
     write_tum(written[0], trajectory)
     write_tum(written[1], keyframes)
@@ -145,6 +157,11 @@ def write_outputs(
         write_tum(written[-1], groundtruth)
     elif (out / GROUNDTRUTH_FILE).is_file():
         (out / GROUNDTRUTH_FILE).unlink()  # a previous run's: it would be taken for this sequence's
+    for k, traj in enumerate(map_trajectories or []):
+        path = out / MAPS_DIR / str(k) / TRAJECTORY_FILE
+        path.parent.mkdir(parents=True, exist_ok=True)
+        write_tum(path, traj)
+        written.append(path)
     written.append(out / SUMMARY_FILE)
     write_summary(written[-1], summary)
     log.info("wrote %s", ", ".join(str(p) for p in written))

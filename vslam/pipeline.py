@@ -31,7 +31,10 @@ to ``Slam.track``), ``frames_listed`` (frames of the sequence's list), ``frames_
 through: fed, dropped or unreadable; ``frames_listed`` unless interrupted), ``frames_dropped`` (live-camera
 mode; 0 otherwise), ``realtime``, ``frames_tracked`` (poses in ``trajectory.tum``), ``initialized_at_frame``
 (0-based, counted in frames fed; ``null`` when never initialized), ``keyframes``, ``landmarks``,
-``lost_events``, ``wall_s`` (the whole run: opening, feeding, final refinement) and ``fps`` (frames / wall_s),
+``lost_events``, ``maps`` (a new map starts when tracking stays lost; the outputs describe the one with the most
+frames, ``maps/<k>/trajectory.tum`` each map's frames when there are several), ``map_frames`` (frames of each),
+``frames_tracked_all_maps``, ``wall_s`` (the whole run: opening, feeding, final refinement) and ``fps`` (frames /
+wall_s),
 ``feed_s`` (wall time from the first frame fed to the return of the last track call) and ``feed_fps`` (frames /
 feed_s), ``finish_s`` (the final refinement, ``Slam.finish``), ``track_ms_median``, ``track_ms_p95``,
 ``mapping_ms_median``, ``peak_rss_mb``, ``skipped_frames`` (unreadable images), ``states`` (frames per tracking
@@ -112,6 +115,9 @@ class RunConfig:
     thread; ``None``: only at the end)."""
     save_map: bool = True
     """Write the map folder ``out/map`` at the end of the run (:func:`vslam.mapio.save_map`)."""
+    vocabulary: Path | None = None
+    """Bag-of-words vocabulary file (our ``.npz`` or ORB-SLAM's DBoW2 ``ORBvoc.txt``); ``None``: the one shipped
+    with vslam."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -161,6 +167,7 @@ def run(
     realtime: bool = False,
     backend: str | None = None,
     checkpoint_every: int | None = None,
+    vocabulary: str | Path | None = None,
 ) -> RunResult:
     """Run SLAM on a sequence; see the module docstring and :class:`RunConfig` for the arguments.
 
@@ -182,6 +189,7 @@ def run(
         realtime=realtime,
         backend=backend,
         checkpoint_every=checkpoint_every,
+        vocabulary=None if vocabulary is None else Path(vocabulary),
     )
     return run_config(config)
 
@@ -381,7 +389,8 @@ def run_config(config: RunConfig, viewer: LiveViewer | None = None) -> RunResult
         from vslam.outputs import make_out_dir
 
         make_out_dir(config.out)  # fail before the run, not after it
-    slam_config = SlamConfig.for_image(camera.width, camera.height, seed=config.seed)
+    slam_config = SlamConfig.for_image(camera.width, camera.height, seed=config.seed,
+                                       vocabulary=None if config.vocabulary is None else str(config.vocabulary))
     log.info("running %r (%s, seed %d)", sequence, "asynchronous" if config.asynchronous else "synchronous",
              config.seed)
     results: list[FrameResult] = []
@@ -481,8 +490,10 @@ def run_config(config: RunConfig, viewer: LiveViewer | None = None) -> RunResult
     trajectory = _world_from_cam(stamps, cam_from_world)
     kf_stamps, kf_cam_from_world = slam.keyframe_poses()
     keyframes = _world_from_cam(kf_stamps, kf_cam_from_world)
-    live = slam.map.live_ids()
-    landmarks = np.array(slam.map.positions[live], dtype=float).reshape(-1, 3)
+    main_map = slam.main_map
+    live = main_map.live_ids()
+    landmarks = np.array(main_map.positions[live], dtype=float).reshape(-1, 3)
+    map_trajectories = [_world_from_cam(t, poses) for _, t, poses in slam.map_trajectories()]
     frame_indices = np.array([dataset_index[i] for i in feed_idx], dtype=int)
 
     groundtruth = None
@@ -522,6 +533,9 @@ def run_config(config: RunConfig, viewer: LiveViewer | None = None) -> RunResult
         "keyframes": len(keyframes),
         "landmarks": int(len(landmarks)),
         "lost_events": slam.lost_events,
+        "maps": slam.n_maps,
+        "map_frames": [len(t) for t in map_trajectories],
+        "frames_tracked_all_maps": sum(len(t) for t in map_trajectories),
         "states": states,
         "interrupted": interrupted,
         "wall_s": wall,
@@ -562,7 +576,8 @@ def run_config(config: RunConfig, viewer: LiveViewer | None = None) -> RunResult
     if config.out is not None:
         from vslam.outputs import write_outputs
 
-        written = write_outputs(config.out, trajectory, keyframes, landmarks, summary, groundtruth)
+        written = write_outputs(config.out, trajectory, keyframes, landmarks, summary, groundtruth,
+                                map_trajectories if len(map_trajectories) > 1 else [])
         if config.save_map:
             from vslam.mapio import save_map
 

@@ -63,6 +63,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint-every", type=int, metavar="N",
                         help="also write the map folder OUT/map every N new keyframes during the run (on a writer "
                         "thread; a checkpoint due while the previous one is still being written is skipped)")
+    parser.add_argument("--vocabulary", metavar="FILE",
+                        help="bag-of-words vocabulary: a vslam .npz (vslam vocab train) or ORB-SLAM's DBoW2 "
+                        "ORBvoc.txt (default: the one shipped with vslam)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar; print only the last line")
 
 
@@ -83,6 +86,7 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
         mode=args.mode,
         realtime=args.realtime,
         checkpoint_every=args.checkpoint_every,
+        vocabulary=None if args.vocabulary is None else Path(args.vocabulary),
     )
 
 
