@@ -46,9 +46,6 @@ class LocalMapper:
         self.backend = backend
         self._remove_keyframe = remove_keyframe
         self._recent = np.zeros(0, dtype=np.int64)
-        self._ba_due: int | None = None
-        """Keyframe whose local bundle adjustment is made at the next :meth:`step` (beside tracking, applying a
-        mapping result and packing its adjustment are two frames' work)."""
         self.applied_stale = 0
         """Bundle results dropped because a similarity correction came after their problem."""
 
@@ -68,12 +65,6 @@ class LocalMapper:
         ``inline`` every job and the jobs they lead to; with ``wait``, everything queued. ``protected``
         keyframes are not culled. Returns the jobs applied."""
         inline = self.backend.kind == "inline"
-        if self._ba_due is not None and not wait:
-            kf_id, self._ba_due = self._ba_due, None
-            kf = self.map.keyframes.get(kf_id)
-            if kf is not None and not self.mapping_pending:
-                self._submit_local_ba(kf)
-                return 0
         applied = 0
         while True:
             done = self.backend.drain() if wait else self.backend.poll(limit=None if inline else 1)
@@ -127,19 +118,13 @@ class LocalMapper:
             m.set_words(kf.id, result.kf_words, result.kf_nodes, result.kf_bow)
         touched = self._apply_mapping(kf, result, job.kf.cam_from_world)
         self._cull_recent(kf.id)
-        if len(touched):
-            log.debug("keyframe %d: %d landmarks touched by mapping", kf.id, len(touched))
         if self.mapping_pending:
             return  # a newer keyframe's bundle adjustment will cover this one
-        if self.backend.kind == "inline":
-            self._submit_local_ba(kf)
-        else:
-            self._ba_due = kf.id
-
-    def _submit_local_ba(self, kf: KeyFrame) -> None:
         problem = self.local_problem(kf)
         if problem is not None:
             self.backend.submit(problem)
+        if len(touched):
+            log.debug("keyframe %d: %d landmarks touched by mapping", kf.id, len(touched))
 
     def _apply_mapping(self, kf: KeyFrame, result: MappingResult, job_pose: np.ndarray) -> np.ndarray:
         """Create the new landmarks whose keypoints are still free, then the fusion operations that still make
