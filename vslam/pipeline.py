@@ -526,8 +526,10 @@ def run_config(config: RunConfig, viewer: LiveViewer | None = None) -> RunResult
         "realtime": config.realtime,
         "skipped_frames": feed.skipped,
         "frames_tracked": len(trajectory),
+        # frames with a pose in any map (an initialization attempt that succeeds in the worker makes its frame a
+        # keyframe after that frame's result was returned as not initialized)
         "frames_tracked_after_init": None if slam.initialized_at_frame is None else int(
-            sum(1 for r in results if r.index >= slam.initialized_at_frame and r.state == TrackingState.OK)),
+            sum(int((idx >= slam.initialized_at_frame).sum()) for idx, _, _ in slam.map_trajectories())),
         "tracked_fraction": len(trajectory) / n_fed if n_fed else None,
         "initialized_at_frame": slam.initialized_at_frame,
         "keyframes": len(keyframes),
