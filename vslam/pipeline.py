@@ -67,6 +67,7 @@ from vslam.transforms import invert_pose
 
 if TYPE_CHECKING:
     from vslam.mapio import CheckpointWriter
+    from vslam.slam.map import Map
     from vslam.slam.system import FrameResult
     from vslam.sources import Frame, Sequence
     from vslam.sources.base import FrameRef
@@ -118,6 +119,11 @@ class RunConfig:
     vocabulary: Path | None = None
     """Bag-of-words vocabulary file (our ``.npz`` or ORB-SLAM's DBoW2 ``ORBvoc.txt``); ``None``: the one shipped
     with vslam."""
+    map: Path | None = None
+    """A map folder of an earlier run (``OUT/map``, or ``OUT``): tracking starts by relocalizing in it, and
+    mapping continues into it (the extended map is what this run saves)."""
+    localize: bool = False
+    """With :attr:`map`: localization mode, tracking against the map without adding keyframes or changing it."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -168,6 +174,8 @@ def run(
     backend: str | None = None,
     checkpoint_every: int | None = None,
     vocabulary: str | Path | None = None,
+    map: str | Path | None = None,  # noqa: A002 - the option's name
+    localize: bool = False,
 ) -> RunResult:
     """Run SLAM on a sequence; see the module docstring and :class:`RunConfig` for the arguments.
 
@@ -190,6 +198,8 @@ def run(
         backend=backend,
         checkpoint_every=checkpoint_every,
         vocabulary=None if vocabulary is None else Path(vocabulary),
+        map=None if map is None else Path(map),
+        localize=localize,
     )
     return run_config(config)
 
@@ -253,6 +263,23 @@ def _peak_rss_mb() -> float:
 
 def _percentile(values: list[float], q: float) -> float | None:
     return float(np.percentile(values, q)) if values else None
+
+
+def _initial_map(config: RunConfig, camera: Camera) -> Map | None:
+    """The map of ``config.map`` rebuilt (checked: readable, of the same image size), or None."""
+    if config.map is None:
+        if config.localize:
+            raise InputError("--localize needs the map to localize in: --map DIR")
+        return None
+    from vslam.mapio import find_map_dir, load_map
+
+    saved = load_map(config.map)
+    size, ours = (saved.camera.width, saved.camera.height), (camera.width, camera.height)
+    if size != ours:
+        raise InputError(f"the map was made with {size[0]}x{size[1]} images, the sequence has {ours[0]}x{ours[1]}",
+                         path=find_map_dir(config.map))
+    log.info("loaded the map %s: %d keyframes, %d landmarks", config.map, saved.n_keyframes, saved.n_landmarks)
+    return saved.to_map()
 
 
 def _load_camera(camera: Camera | Path | None) -> Camera | None:
@@ -402,7 +429,8 @@ def run_config(config: RunConfig, viewer: LiveViewer | None = None) -> RunResult
     feed_start: float | None = None
     feed_end: float | None = None
     finish_s: float | None = None
-    slam = Slam(camera, slam_config, asynchronous=config.asynchronous, backend=config.backend)
+    slam = Slam(camera, slam_config, asynchronous=config.asynchronous, backend=config.backend,
+                initial_map=_initial_map(config, camera), localize=config.localize)
     image_paths: dict[int, str] = {}  # feed index -> image file (KeyFrame.frame_index is a feed index)
     writer: CheckpointWriter | None = None
     take_ms: list[float] = []
@@ -535,6 +563,8 @@ def run_config(config: RunConfig, viewer: LiveViewer | None = None) -> RunResult
         "keyframes": len(keyframes),
         "landmarks": int(len(landmarks)),
         "lost_events": slam.lost_events,
+        "localize": config.localize,
+        "map_loaded": None if config.map is None else str(config.map),
         "maps": slam.n_maps,
         "map_frames": [len(t) for t in map_trajectories],
         "frames_tracked_all_maps": sum(len(t) for t in map_trajectories),

@@ -66,6 +66,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--vocabulary", metavar="FILE",
                         help="bag-of-words vocabulary: a vslam .npz (vslam vocab train) or ORB-SLAM's DBoW2 "
                         "ORBvoc.txt (default: the one shipped with vslam)")
+    parser.add_argument("--map", metavar="DIR", help="start on the map of an earlier run (its OUT or OUT/map "
+                        "folder): relocalize in it, then keep mapping into it")
+    parser.add_argument("--localize", action="store_true", help="with --map: localization mode, tracking against "
+                        "the map without adding keyframes or changing it (lost frames relocalize)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar; print only the last line")
 
 
@@ -87,6 +91,8 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
         realtime=args.realtime,
         checkpoint_every=args.checkpoint_every,
         vocabulary=None if args.vocabulary is None else Path(args.vocabulary),
+        map=None if args.map is None else Path(args.map),
+        localize=args.localize,
     )
 
 

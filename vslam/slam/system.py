@@ -95,8 +95,11 @@ class Slam:
     """Monocular visual SLAM. Feed frames in time order with :meth:`track`; call :meth:`finish` at the end."""
 
     def __init__(self, camera: Camera, config: SlamConfig | None = None, asynchronous: bool = False,
-                 backend: str | None = None) -> None:
-        """``backend``: ``inline``, ``thread`` or ``process`` (default: ``process`` when ``asynchronous``)."""
+                 backend: str | None = None, initial_map: Map | None = None, localize: bool = False) -> None:
+        """``backend``: ``inline``, ``thread`` or ``process`` (default: ``process`` when ``asynchronous``).
+        ``initial_map``: a map made before (e.g. :meth:`vslam.mapio.SavedMap.to_map`): the first frame
+        relocalizes in it, and mapping continues into it; with ``localize`` the map is only tracked against
+        (localization mode: no keyframe is added, nothing of the map changes, a lost frame relocalizes)."""
         self.camera = camera
         self.config = config or SlamConfig.for_image(camera.width, camera.height)
         cfg = self.config
@@ -117,6 +120,12 @@ class Slam:
         """The maps left behind when tracking stayed lost, with their frame records, oldest first."""
         self._lost_since: float | None = None
         """Timestamp of the first frame of the current run of lost frames."""
+        self.localize = localize
+        """Localization mode: track against :attr:`map` without changing it."""
+        if localize and initial_map is None:
+            raise ValueError("localization needs a map (initial_map)")
+        if initial_map is not None:
+            self._use_map(initial_map)
 
     # ------------------------------------------------------------------ API
     @property
@@ -234,7 +243,9 @@ class Slam:
                 self._take_init_outcome(job, outcome)
         self._apply_backend(wait=True)
         self.backend.close()
-        if final_ba and self.config.final_ba_iterations > 0:
+        if self.localize:  # the map stays as it was: only the frames are refined on it
+            self.records.refine(self.map)
+        elif final_ba and self.config.final_ba_iterations > 0:
             for the_map, records in self._maps():
                 kf_ids = sorted(the_map.keyframes)
                 if len(kf_ids) < 2:
@@ -288,6 +299,21 @@ class Slam:
         return self.map.snapshot(self._last_pose)
 
     # -------------------------------------------------------------- helpers
+    def _use_map(self, the_map: Map) -> None:
+        """Start on a map made before: its keyframes join the keyframe database (from their words, or their
+        descriptors), and the tracker relocalizes in it."""
+        vocabulary = self.tracker.vocabulary
+        if vocabulary is not None:
+            for kf in the_map.keyframes.values():
+                words = kf.words
+                nodes = kf.nodes
+                if words is None or nodes is None:
+                    words, nodes = vocabulary.transform(kf.features.descriptors, self.config.bow_direct_level)
+                the_map.set_words(kf.id, words, nodes, vocabulary.bow_from_words(words))
+        self.map = the_map
+        self.mapper = LocalMapper(self.camera, self.config, self.map, self.backend, self._remove_keyframe)
+        self.tracker.start_lost(0)
+
     def _maps(self) -> list[tuple[Map, FrameRecords]]:
         return [*self._done_maps, (self.map, self.records)]
 
@@ -301,7 +327,7 @@ class Slam:
         (the old one is kept, its pending jobs applied first) and try ``frame`` as its first frame."""
         if self._lost_since is None:
             self._lost_since = frame.timestamp
-        if frame.timestamp - self._lost_since < self.config.new_map_after_s:
+        if self.localize or frame.timestamp - self._lost_since < self.config.new_map_after_s:
             return None
         self._apply_backend(wait=True)
         old = self.map
@@ -345,8 +371,9 @@ class Slam:
                         tracked: Tracked) -> bool:
         m = self.map
         r = tracked.result
-        m.count_tracking(tracked.visible, r.point_ids[r.point_ids >= 0])
-        if tracked.wants_keyframe and self.mapper.mapping_pending == 0:
+        if not self.localize:
+            m.count_tracking(tracked.visible, r.point_ids[r.point_ids >= 0])
+        if tracked.wants_keyframe and not self.localize and self.mapper.mapping_pending == 0:
             kf = m.insert_keyframe(index, timestamp, features, r.cam_from_world, r.point_ids, colors)
             self._last_record = self.records.add(index, timestamp, kf.id, np.eye(4))
             self.tracker.keyframe_made(index, features, kf.id, kf.cam_from_world, kf.point_ids)

@@ -75,6 +75,14 @@ class Tracker:
         self.lost_events = 0
         self.reset()
 
+    def start_lost(self, index: int) -> None:
+        """Track against a map made before (loaded): the first frame relocalizes in it; initialization counts as
+        done at frame ``index``."""
+        self.reset()
+        self.state = TrackingState.LOST
+        if self.initialized_at_frame is None:
+            self.initialized_at_frame = index
+
     def reset(self) -> None:
         """Back to NOT_INITIALIZED, for a new map (the run's counters stay)."""
         self.state = TrackingState.NOT_INITIALIZED
@@ -163,10 +171,9 @@ class Tracker:
                  clock: StageClock) -> tuple[TrackResult, dict[int, int], np.ndarray] | None:
         """``(result, landmarks shared per keyframe, landmarks predicted visible)``, or None; no state changes."""
         last = self._last
-        assert last is not None
         grid = PixelGrid(features.undistorted, GRID_CELL_PX, features.octaves)
         result: TrackResult | None = None
-        if self.state == TrackingState.OK:
+        if self.state == TrackingState.OK and last is not None:
             predicted = last.cam_from_world
             if self._velocity is not None:
                 predicted = np.linalg.matrix_power(self._velocity, self._weak + 1) @ last.cam_from_world
@@ -241,16 +248,16 @@ class Tracker:
                 visible: np.ndarray) -> Tracked:
         """A tracked frame: the state, the motion model and the keyframe decision."""
         last = self._last
-        assert last is not None
         cfg = self.config
         self.state = TrackingState.OK
-        ref = max(counts, key=lambda k: (counts[k], k)) if counts else last.ref_kf
+        assert counts or last is not None, "a tracked frame shares landmarks with some keyframe"
+        ref = max(counts, key=lambda k: (counts[k], k)) if counts else last.ref_kf  # type: ignore[union-attr]
         streak = self._weak
         weak = result.n_inliers < cfg.weak_inliers and streak < cfg.max_weak_frames
         if weak:
             self._weak += 1
         else:
-            if streak == 0:
+            if streak == 0 and last is not None:
                 self._velocity = orthonormalize_pose(result.cam_from_world @ invert_pose(last.cam_from_world))
             self._weak = 0
         # after a run of weak frames the matches are dwindling, not blurred away for a frame: a keyframe with
