@@ -10,21 +10,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import vslam
 from vslam.mapio import load_map
 from vslam.outputs import read_ply_points
 from vslam.trajectory.io import read_trajectory
 from vslam.transforms import invert_pose
 
 ROOT = Path(__file__).resolve().parents[1]
-SAMPLE = ROOT / "datasets" / "tum_fr3_teddy_sample"
 
 
 @pytest.fixture(scope="module")
-def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("export") / "teddy"
-    vslam.run(SAMPLE, out=out, asynchronous=False, seed=0)
-    return out
+def run_dir(sample_run_dir: Path) -> Path:
+    """A synchronous run of the sample (shared, read only)."""
+    return sample_run_dir
 
 
 def _export(run_dir: Path, *args: object) -> subprocess.CompletedProcess[str]:

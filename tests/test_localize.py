@@ -8,6 +8,7 @@ the end of the sample."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -20,24 +21,18 @@ from vslam.mapio import load_map
 SAMPLE = Path(__file__).resolve().parents[1] / "datasets" / "tum_fr3_teddy_sample"
 
 
-@pytest.fixture(scope="module")
-def mapped(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, vslam.RunResult]:
-    out = tmp_path_factory.mktemp("mapped")
-    return out, vslam.run(SAMPLE, out=out, asynchronous=False, seed=0)
-
-
 @pytest.mark.slow
-def test_localization_tracks_the_same_frames_without_changing_the_map(
-        mapped: tuple[Path, vslam.RunResult], tmp_path: Path) -> None:
-    first_out, first = mapped
+def test_localization_tracks_the_same_frames_without_changing_the_map(sample_run_dir: Path, tmp_path: Path) -> None:
+    first_out = sample_run_dir
+    first_ate = json.loads((first_out / "summary.json").read_text())["ate_rmse_m"]
     saved = load_map(first_out)
     result = vslam.run(SAMPLE, out=tmp_path / "loc", asynchronous=False, seed=0, map=first_out, localize=True)
     s = result.summary
     assert s["localize"] and s["maps"] == 1
     assert s["frames_tracked"] >= 0.95 * s["frames"], s
     assert s["keyframes"] == saved.n_keyframes
-    assert first.ate_rmse_m is not None and result.ate_rmse_m is not None
-    assert result.ate_rmse_m <= 1.2 * first.ate_rmse_m, (result.ate_rmse_m, first.ate_rmse_m)
+    assert first_ate is not None and result.ate_rmse_m is not None
+    assert result.ate_rmse_m <= 1.2 * first_ate, (result.ate_rmse_m, first_ate)
     again = load_map(tmp_path / "loc")  # the map this run saved is the one it loaded
     assert np.array_equal(again.kf_ids, saved.kf_ids)
     assert np.allclose(again.kf_cam_from_world, saved.kf_cam_from_world)

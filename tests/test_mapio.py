@@ -24,10 +24,9 @@ SAMPLE = ROOT / "datasets" / "tum_fr3_teddy_sample"
 
 
 @pytest.fixture(scope="module")
-def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("mapio") / "teddy"
-    vslam.run(SAMPLE, out=out, asynchronous=False, seed=0)
-    return out
+def run_dir(sample_run_dir: Path) -> Path:
+    """A synchronous run of the sample (shared, read only)."""
+    return sample_run_dir
 
 
 def _cli(*args: object) -> subprocess.CompletedProcess[str]:

@@ -17,7 +17,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import vslam
 from vslam.viewer.scene import LAYERS, free_port
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -26,10 +25,9 @@ CHROMIUM = "/usr/bin/chromium"
 
 
 @pytest.fixture(scope="module")
-def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("viewer") / "teddy"
-    vslam.run(SAMPLE, out=out, asynchronous=False, seed=0)
-    return out
+def run_dir(sample_run_dir: Path) -> Path:
+    """A synchronous run of the sample (shared, read only)."""
+    return sample_run_dir
 
 
 def _wait_for_line(proc: subprocess.Popen[str], prefix: str, timeout: float) -> str:
