@@ -61,9 +61,11 @@ def test_to_map_gives_the_same_snapshot(run_dir: Path) -> None:
     assert np.array_equal(snap.point_colors, saved.point_colors)
     assert np.array_equal(snap.covisibility_edges, saved.covisibility_edges)
     assert np.array_equal(snap.covisibility_weights, saved.covisibility_weights)
-    # the spanning tree is rebuilt by insertion (no public way to set a parent): still a tree over the same ids
-    assert len(snap.tree_edges) == len(saved.kf_ids) - 1
-    assert set(snap.tree_edges[:, 1].tolist()) == set(saved.kf_ids[1:].tolist())
+    assert np.array_equal(snap.tree_edges, saved.tree_edges)
+    p = m.points
+    assert np.array_equal(p.descriptors[saved.point_ids], saved.point_descriptors)
+    assert np.array_equal(p.normals[saved.point_ids], saved.point_normals)
+    assert np.array_equal(p.max_distance[saved.point_ids], saved.point_max_distance)
     for kf_id, start in zip(saved.kf_ids.tolist(), saved.kf_offsets[:-1].tolist(), strict=True):
         kf = m.keyframes[kf_id]
         n = len(kf.features)

@@ -8,6 +8,7 @@ and a snapshot is a consistent copy that later changes leave untouched.
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -217,3 +218,17 @@ def test_spanning_tree_reattaches_children_to_the_strongest_covisible() -> None:
     _check(m)
     assert m.parent == {0: None, 2: 0, 3: 2}
     assert m.keyframes[2].covisibility == {0: 5, 3: 3}
+
+
+def test_set_tree_rejects_what_is_not_a_tree() -> None:
+    """A saved map's spanning tree is set as given; two parents, a cycle or an unknown keyframe are refused."""
+    m = Map(1.2, 8)
+    empty = Features(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0, np.int64), np.zeros(0, np.float32),
+                     np.zeros((0, 32), np.uint8))
+    ids = [m.insert_keyframe(i, float(i), empty, np.eye(4), np.zeros(0, np.int64)).id for i in range(4)]
+    m.set_tree(np.array([[ids[0], ids[2]], [ids[2], ids[1]], [ids[0], ids[3]]]))
+    assert m.parent == {ids[0]: None, ids[1]: ids[2], ids[2]: ids[0], ids[3]: ids[0]}
+    assert m.children[ids[0]] == {ids[2], ids[3]} and m.children[ids[2]] == {ids[1]}
+    for bad in ([[ids[0], ids[1]], [ids[2], ids[1]]], [[ids[1], ids[2]], [ids[2], ids[1]]], [[ids[0], 99]]):
+        with pytest.raises(ValueError):
+            m.set_tree(np.array(bad))

@@ -5,17 +5,15 @@ What comes back as saved: keyframe ids, frame indices, timestamps, poses, featur
 nodes; landmark ids, positions, colours and creating keyframes; every observation (so the covisibility graph,
 which the map derives from them, is the saved one).
 
-What the map recomputes instead of taking the saved values (the public methods give no way to set them):
+What the map sets from the saved values after the keyframes are in: the spanning tree (``Map.set_tree``) and
+each landmark's normal, distance range and representative descriptor (``Map.set_landmark_attributes``).
 
-* each landmark's normal, distance range and representative descriptor (``Map.update_landmarks`` from the
-  observations and the saved poses; a saved map written after a final bundle adjustment has slightly stale
-  normals, which the rebuilt one refreshes);
-* the spanning tree: each keyframe's parent is its strongest covisible keyframe among those inserted before it
-  (what ``Map.insert_keyframe`` does), not the saved ``tree_edges`` (which also reflect later re-parenting);
+What it does not restore:
+
 * the tracking counters (``visible`` / ``found``) start again at 1;
 * the keyframe database (``Map.database``) stays empty: ``Map.set_words`` indexes a keyframe only with its
-  bag-of-words vector, which is not saved (it follows from the words and the vocabulary: localization should
-  transform each keyframe's descriptors, or its words, with the run's vocabulary and call ``set_words`` again).
+  bag-of-words vector, which is not saved (it follows from the words and the run's vocabulary:
+  ``Slam(initial_map=...)`` indexes every keyframe again).
 
 Ids are kept: gaps of removed keyframes are filled by empty keyframes inserted and removed at once, dead
 landmark ids by landmarks created and removed at once.
@@ -61,6 +59,9 @@ def rebuild_map(saved: SavedMap) -> Map:
         if saved.kf_has_words[i]:
             m.set_words(kf.id, saved.kp_words[rows].copy(), saved.kp_nodes[rows].copy())
         next_id += 1
+    m.set_tree(saved.tree_edges)
+    m.set_landmark_attributes(saved.point_ids, saved.point_normals, saved.point_min_distance,
+                              saved.point_max_distance, saved.point_descriptors)
     return m
 
 

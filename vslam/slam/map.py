@@ -165,6 +165,46 @@ class Map:
         self.version += 1
         return kf
 
+    def set_tree(self, edges: np.ndarray) -> None:
+        """Replace the spanning tree by ``edges`` ``(E, 2)`` ``(parent, child)`` over the map's keyframes (a saved
+        map's tree); a keyframe that is no edge's child is a root. Raises ``ValueError`` for an unknown keyframe,
+        a keyframe with two parents, or a cycle."""
+        edges = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
+        parent: dict[int, int | None] = dict.fromkeys(self.keyframes)
+        for p, c in edges.tolist():
+            if p not in self.keyframes or c not in self.keyframes:
+                raise ValueError(f"tree edge ({p}, {c}) names a keyframe the map does not have")
+            if parent[c] is not None:
+                raise ValueError(f"keyframe {c} has two parents in the tree")
+            parent[c] = p
+        for start in parent:
+            seen = {start}
+            up = parent[start]
+            while up is not None:
+                if up in seen:
+                    raise ValueError(f"the tree has a cycle through keyframe {up}")
+                seen.add(up)
+                up = parent[up]
+        self.parent = {}
+        self.children = {k: set() for k in self.keyframes}
+        for k, p in parent.items():
+            self._attach(k, p)
+        self.version += 1
+
+    def set_landmark_attributes(self, ids: np.ndarray, normals: np.ndarray, min_distance: np.ndarray,
+                                max_distance: np.ndarray, descriptors: np.ndarray) -> None:
+        """Set the normal ``(P, 3)``, distance range ``(P,)`` and representative descriptor ``(P, 32)`` of live
+        landmarks ``ids`` ``(P,)`` (a saved map's values, instead of :meth:`update_landmarks` recomputing them)."""
+        ids = np.asarray(ids, dtype=np.int64)
+        if len(ids) and not self.points.alive[ids].all():
+            raise ValueError("attributes given for landmarks that are not live")
+        p = self.points
+        p.normals[ids] = normals
+        p.min_distance[ids] = min_distance
+        p.max_distance[ids] = max_distance
+        p.descriptors[ids] = descriptors
+        self.version += 1
+
     @property
     def next_keyframe_id(self) -> int:
         """The id the next keyframe will get."""
