@@ -158,8 +158,7 @@ def main(args: argparse.Namespace) -> int:
     for line in lines[-1:] if args.quiet else lines:
         print(line, flush=True)
     if viewer is not None:
-        print(f"viewer: {viewer.url} shows the finished map; Ctrl-C stops it", flush=True)
-        viewer.serve_until_interrupt()
+        viewer.serve_until_interrupt(f"viewer: {viewer.url} shows the finished map; Ctrl-C stops it")
     return EXIT_INTERRUPTED if result.interrupted else 0
 
 

@@ -33,9 +33,9 @@ def main(args: argparse.Namespace) -> int:
     traj = trajectory_beside(folder)
     viewer = SavedMapViewer(saved, None if traj is None else traj[0], None if traj is None else traj[1],
                             host=args.host, port=args.port)
-    print(f"viewer: {viewer.url} ({saved.n_keyframes} keyframes, {saved.n_landmarks} landmarks; Ctrl-C stops)",
-          flush=True)
-    try:
+    try:  # the line inside: a Ctrl-C right after it stops the viewer, and the command exits 0
+        print(f"viewer: {viewer.url} ({saved.n_keyframes} keyframes, {saved.n_landmarks} landmarks; Ctrl-C stops)",
+              flush=True)
         while True:
             time.sleep(0.5)
     except KeyboardInterrupt:

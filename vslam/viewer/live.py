@@ -143,9 +143,12 @@ class LiveViewer:
         """Draw the finished map (after :meth:`close_updates`; on the calling thread)."""
         self.scene.show(data)
 
-    def serve_until_interrupt(self) -> None:
-        """Keep the server up until Ctrl-C, then stop it."""
+    def serve_until_interrupt(self, announce: str | None = None) -> None:
+        """Keep the server up until Ctrl-C, then stop it. ``announce`` is printed once Ctrl-C is caught here (a
+        Ctrl-C right after the line then stops the viewer, never the command)."""
         try:
+            if announce is not None:
+                print(announce, flush=True)
             while True:
                 time.sleep(0.5)
         except KeyboardInterrupt:
