@@ -521,7 +521,8 @@ def run_config(config: RunConfig, viewer: LiveViewer | None = None) -> RunResult
     main_map = slam.main_map
     live = main_map.live_ids()
     landmarks = np.array(main_map.positions[live], dtype=float).reshape(-1, 3)
-    map_trajectories = [_world_from_cam(t, poses) for _, t, poses in slam.map_trajectories()]
+    per_map = slam.map_trajectories()
+    map_trajectories = [_world_from_cam(t, poses) for _, t, poses in per_map]
     frame_indices = np.array([dataset_index[i] for i in feed_idx], dtype=int)
 
     groundtruth = None
@@ -557,7 +558,7 @@ def run_config(config: RunConfig, viewer: LiveViewer | None = None) -> RunResult
         # frames with a pose in any map (an initialization attempt that succeeds in the worker makes its frame a
         # keyframe after that frame's result was returned as not initialized)
         "frames_tracked_after_init": None if slam.initialized_at_frame is None else int(
-            sum(int((idx >= slam.initialized_at_frame).sum()) for idx, _, _ in slam.map_trajectories())),
+            sum(int((idx >= slam.initialized_at_frame).sum()) for idx, _, _ in per_map)),
         "tracked_fraction": len(trajectory) / n_fed if n_fed else None,
         "initialized_at_frame": slam.initialized_at_frame,
         "keyframes": len(keyframes),

@@ -90,8 +90,10 @@ class _Counter:
 class Backend:
     """Runs jobs one at a time in submission order; see the module docstring for the kinds."""
 
-    def __init__(self, kind: str = "inline", vocabulary: str | None = "") -> None:
-        """``vocabulary``: the jobs' ``SlamConfig.vocabulary``, loaded by the worker before the first job."""
+    def __init__(self, kind: str = "inline", vocabulary: str | None = "",
+                 vocabularies: Vocabularies | None = None) -> None:
+        """``vocabulary``: the jobs' ``SlamConfig.vocabulary``, loaded by the worker before the first job;
+        ``vocabularies``: the owner's loaded ones, used in line and by a thread (a process loads its own)."""
         if kind not in BACKENDS:
             raise ValueError(f"backend '{kind}' is not one of {', '.join(BACKENDS)}")
         self.kind = kind
@@ -103,13 +105,13 @@ class Backend:
         self._results: Any = None
         self._worker: Any = None
         self._mappings: Any = _Counter()
-        self._vocabularies = Vocabularies()
+        self._vocabularies = vocabularies or Vocabularies()
         self._ready: Any = None
         if kind == "thread":
             self._jobs, self._results, self._ready = queue.Queue(), queue.Queue(), threading.Event()
             self._worker = threading.Thread(target=serve,
                                             args=(self._jobs, self._results, False, self._mappings, vocabulary,
-                                                  self._ready),
+                                                  self._ready, self._vocabularies),
                                             daemon=True, name="vslam-backend")
             self._worker.start()
         elif kind == "process":

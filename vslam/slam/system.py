@@ -26,7 +26,7 @@ from vslam.slam.config import SlamConfig
 from vslam.slam.features import Features, OrbExtractor
 from vslam.slam.initializer import InitialMap, InitJob, InitOutcome, attempt_initialization
 from vslam.slam.local_mapper import LocalMapper, build_problem
-from vslam.slam.map import Map
+from vslam.slam.map import KeyFrame, Map
 from vslam.slam.records import FrameRecords
 from vslam.slam.snapshot import MapSnapshot
 from vslam.slam.tracker import Tracked, Tracker, TrackingState
@@ -103,12 +103,11 @@ class Slam:
         self.camera = camera
         self.config = config or SlamConfig.for_image(camera.width, camera.height)
         cfg = self.config
-        self.map = Map(cfg.scale_factor, cfg.n_levels, cfg.covisibility_min_weight)
         self.extractor = OrbExtractor(camera, cfg)
-        self.tracker = Tracker(camera, cfg, Vocabularies().get(cfg.vocabulary))
-        self.records = FrameRecords(camera, cfg)
-        self.backend = Backend(backend or ("process" if asynchronous else "inline"), cfg.vocabulary)
-        self.mapper = LocalMapper(camera, cfg, self.map, self.backend, self._remove_keyframe)
+        vocabularies = Vocabularies()  # one load of the file, shared with a back end in this process
+        self.tracker = Tracker(camera, cfg, vocabularies.get(cfg.vocabulary))
+        self.backend = Backend(backend or ("process" if asynchronous else "inline"), cfg.vocabulary, vocabularies)
+        self._start_map(Map(cfg.scale_factor, cfg.n_levels, cfg.covisibility_min_weight))
         self._n_frames = 0
         self._last_record = -1
         self._last_pose: np.ndarray | None = None
@@ -208,7 +207,6 @@ class Slam:
         for it (so every frame is tried, in order, as in line) and, when it succeeded, is tracked against the new
         map. Returns what became of this frame once there is a map (None while there is none)."""
         for job, outcome in self.backend.drain():  # the attempt of the previous frame
-            assert isinstance(job, InitJob) and isinstance(outcome, InitOutcome)
             if self._take_init_outcome(job, outcome):
                 return self._track_frame(frame, StageClock())
         job = self.tracker.init_job(frame.index, frame.timestamp, frame.features)
@@ -302,17 +300,27 @@ class Slam:
     def _use_map(self, the_map: Map) -> None:
         """Start on a map made before: its keyframes join the keyframe database (from their words, or their
         descriptors), and the tracker relocalizes in it."""
-        vocabulary = self.tracker.vocabulary
-        if vocabulary is not None:
-            for kf in the_map.keyframes.values():
-                words = kf.words
-                nodes = kf.nodes
-                if words is None or nodes is None:
-                    words, nodes = vocabulary.transform(kf.features.descriptors, self.config.bow_direct_level)
-                the_map.set_words(kf.id, words, nodes, vocabulary.bow_from_words(words))
-        self.map = the_map
-        self.mapper = LocalMapper(self.camera, self.config, self.map, self.backend, self._remove_keyframe)
+        self._index_words(the_map, list(the_map.keyframes.values()))
+        self._start_map(the_map)
         self.tracker.start_lost(0)
+
+    def _start_map(self, the_map: Map) -> None:
+        """Make ``the_map`` the one tracked and mapped into, with new frame records and a local mapper."""
+        self.map = the_map
+        self.records = FrameRecords(self.camera, self.config)
+        self.mapper = LocalMapper(self.camera, self.config, the_map, self.backend, self._remove_keyframe)
+
+    def _index_words(self, the_map: Map, kfs: list[KeyFrame]) -> None:
+        """Put keyframes in the map's keyframe database, from their words (computed from their descriptors where
+        they have none yet); local mapping does it for every other keyframe."""
+        vocabulary = self.tracker.vocabulary
+        if vocabulary is None:
+            return
+        for kf in kfs:
+            words, nodes = kf.words, kf.nodes
+            if words is None or nodes is None:
+                words, nodes = vocabulary.transform(kf.features.descriptors, self.config.bow_direct_level)
+            the_map.set_words(kf.id, words, nodes, vocabulary.bow_from_words(words))
 
     def _maps(self) -> list[tuple[Map, FrameRecords]]:
         return [*self._done_maps, (self.map, self.records)]
@@ -338,9 +346,7 @@ class Slam:
             self.backend.forget(kf_id)
         self._done_maps.append((old, self.records))
         cfg = self.config
-        self.map = Map(cfg.scale_factor, cfg.n_levels, cfg.covisibility_min_weight, old.next_keyframe_id)
-        self.records = FrameRecords(self.camera, cfg)
-        self.mapper = LocalMapper(self.camera, cfg, self.map, self.backend, self._remove_keyframe)
+        self._start_map(Map(cfg.scale_factor, cfg.n_levels, cfg.covisibility_min_weight, old.next_keyframe_id))
         self.tracker.reset()
         self._last_record = -1
         self._lost_since = None
@@ -359,11 +365,7 @@ class Slam:
         kf1 = m.insert_keyframe(i1, t1, f1, initial.cam_from_world[1], point_ids, colors)
         self.records.add(i0, t0, kf0.id, np.eye(4))
         self._last_record = self.records.add(i1, t1, kf1.id, np.eye(4))
-        vocabulary = self.tracker.vocabulary
-        if vocabulary is not None:  # later keyframes get theirs from local mapping
-            for kf in (kf0, kf1):
-                words, nodes = vocabulary.transform(kf.features.descriptors, self.config.bow_direct_level)
-                m.set_words(kf.id, words, nodes, vocabulary.bow_from_words(words))
+        self._index_words(m, [kf0, kf1])
         self.tracker.initialized(i1, i0, f1, kf1.id, kf1.cam_from_world, kf1.point_ids)
         return kf1.cam_from_world, len(ids)
 

@@ -10,12 +10,13 @@ from typing import Any
 
 
 def serve(jobs: Any, results: Any, in_process: bool, mappings: Any, vocabulary: str | None = "",
-          ready: Any = None) -> None:
+          ready: Any = None, vocabularies: Any = None) -> None:
     """Run the jobs of queue ``jobs`` until ``None`` arrives, putting each result on ``results``; an exception is
     put there instead and ends the loop (the owner raises it). ``mappings.value`` counts the mapping jobs
     submitted so far: a bundle adjustment stops early once it exceeds its envelope's ``mappings_before``.
-    ``vocabulary`` (a ``SlamConfig.vocabulary``) is loaded before the first job; then ``ready`` (an event) is
-    set."""
+    ``vocabulary`` (a ``SlamConfig.vocabulary``) is loaded before the first job (into ``vocabularies``, a
+    thread's share of the owner's :class:`~vslam.slam.backend.Vocabularies`; a process makes its own); then
+    ``ready`` (an event) is set."""
     if in_process:
         _prepare_process()
     from dataclasses import replace
@@ -24,7 +25,7 @@ def serve(jobs: Any, results: Any, in_process: bool, mappings: Any, vocabulary: 
     from vslam.slam.keyframe_mapping import KeyframeView, MappingJob
 
     features: dict[int, Any] = {}
-    vocabularies = Vocabularies()
+    vocabularies = vocabularies or Vocabularies()
     vocabularies.get(vocabulary)
     if ready is not None:
         ready.set()
