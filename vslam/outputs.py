@@ -59,6 +59,16 @@ def write_tum(path: Path, trajectory: Trajectory) -> None:
         raise InputError(f"cannot write: {exc.strerror}", path=path) from None
 
 
+def write_text(path: Path, text: str) -> None:
+    """A UTF-8 text file, its folder created; a one-line :class:`InputError` naming the file when it cannot be
+    written."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(text, encoding="utf-8")
+    except OSError as exc:
+        raise InputError(f"cannot write: {exc.strerror}", path=path) from None
+
+
 def write_ply(path: Path, points: np.ndarray, colors: np.ndarray | None = None) -> None:
     """Points ``(P, 3)`` (and colours ``(P, 3)`` uint8, RGB) as a binary little-endian PLY file."""
     xyz = np.asarray(points, dtype=float).reshape(-1, 3)

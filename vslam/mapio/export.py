@@ -11,6 +11,7 @@ import numpy as np
 
 from vslam.errors import InputError
 from vslam.mapio.model import SavedMap
+from vslam.outputs import write_text
 from vslam.trajectory.io import Trajectory, write_trajectory
 from vslam.transforms import invert_pose
 
@@ -35,15 +36,7 @@ def write_ply_points(path: str | Path, points: np.ndarray, colors: np.ndarray, b
               "property uchar green", "property uchar blue", "end_header"]
     lines = [f"{x:.7g} {y:.7g} {z:.7g} {r} {g} {b}" for (x, y, z), (r, g, b) in zip(xyz.tolist(), rgb.tolist(),
                                                                                     strict=True)]
-    _write_text(path, "\n".join(header + lines) + "\n")
-
-
-def _write_text(path: Path, text: str) -> None:
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(text, encoding="utf-8")
-    except OSError as exc:
-        raise InputError(f"cannot write: {exc.strerror}", path=path) from None
+    write_text(path, "\n".join(header + lines) + "\n")
 
 
 def keyframe_trajectory(saved: SavedMap) -> Trajectory:
@@ -175,6 +168,6 @@ def export_nerfstudio(saved: SavedMap, directory: str | Path) -> Path:
     path = out / "transforms.json"
     data = nerfstudio_transforms(saved)
     data["ply_file_path"] = "sparse_pc.ply"
-    _write_text(path, json.dumps(data, indent=2) + "\n")
+    write_text(path, json.dumps(data, indent=2) + "\n")
     write_ply_points(out / "sparse_pc.ply", saved.point_positions, saved.point_colors)
     return path

@@ -109,7 +109,9 @@ def main(args: argparse.Namespace) -> int:
     for line in result.summary_lines():
         print(line)
     if args.json:
-        _write(Path(args.json), json.dumps(result.to_json(), indent=2) + "\n")
+        from vslam.outputs import write_text
+
+        write_text(Path(args.json), json.dumps(result.to_json(), indent=2) + "\n")
         print(f"wrote {args.json}")
     if args.plot:
         from vslam.trajectory.plot import plot_evaluation
@@ -121,9 +123,3 @@ def main(args: argparse.Namespace) -> int:
     return 0
 
 
-def _write(path: Path, text: str) -> None:
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(text, encoding="utf-8")
-    except OSError as exc:
-        raise InputError(f"cannot write: {exc.strerror}", path=path) from None
