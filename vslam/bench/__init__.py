@@ -25,14 +25,21 @@ paces only the peer. A peer run that fails is counted in its row's failures and 
 Where things are looked up: the root is the repository checkout the bench is run from (the working directory,
 or ``--root DIR``); see :mod:`vslam.bench.cli`.
 
+Batch runs on Ray (``--ray [ADDRESS]``): every run is a Ray task declaring 2 CPUs, on a local Ray instance or a
+cluster; the driver writes the run folders from what the tasks return, so the outputs are a serial bench's. A
+sweep (``--sweep KEY=V1,V2,...``) runs the suite over values of a ``SlamConfig`` field, with one table column
+per value. :func:`bench` is the whole bench from Python.
+
 Modules: :mod:`.suite` (suite files), :mod:`.records` (run records, evaluation, aggregation into rows),
-:mod:`.peer` (the ORB-SLAM3 peer), :mod:`.runner` (the run processes), :mod:`.table` (the Markdown table and
-``docs/benchmarks.md``), :mod:`.cli` (the options and the whole bench).
+:mod:`.peer` (the ORB-SLAM3 peer), :mod:`.runner` (the run processes), :mod:`.sweep` (``--sweep`` and its
+table), :mod:`.launch` (the command of a run with a setting, or tied to its Ray worker), :mod:`.ray_runner` (runs
+as Ray tasks), :mod:`.table` (the Markdown table and ``docs/benchmarks.md``), :mod:`.cli` (the options and the
+whole bench).
 """
 
 from __future__ import annotations
 
-from vslam.bench.cli import DEFAULT_OUT, DEFAULT_TABLE, add_arguments, bench_root, main, peer_config
+from vslam.bench.cli import DEFAULT_OUT, DEFAULT_TABLE, BenchResult, add_arguments, bench, bench_root, main, peer_config
 from vslam.bench.peer import (
     DEFAULT_PEER_SCRIPT,
     PEER_NAME,
@@ -46,8 +53,9 @@ from vslam.bench.peer import (
     ratios,
 )
 from vslam.bench.records import RUN_TIMEOUT_S, BenchRow, RunRecord, aggregate, collect_run, evaluate_estimate
-from vslam.bench.runner import DEFAULT_RUNS, execute_run, run_command, run_suite, select
+from vslam.bench.runner import DEFAULT_RUNS, RunSpec, execute_run, plan, run_command, run_dir, run_suite, select
 from vslam.bench.suite import DEFAULT_SUITE, SuiteEntry, default_suite, load_suite
+from vslam.bench.sweep import Setting, Sweep, parse_sweep, sweep_table
 from vslam.bench.table import PEER_COLUMN, benchmarks_markdown, git_commit, markdown_table
 
 __all__ = [
@@ -60,13 +68,18 @@ __all__ = [
     "PEER_NAME",
     "PEER_SEQUENCES",
     "RUN_TIMEOUT_S",
+    "BenchResult",
     "BenchRow",
     "PeerConfig",
     "RunRecord",
+    "RunSpec",
+    "Setting",
     "SuiteEntry",
+    "Sweep",
     "add_arguments",
     "aggregate",
     "aggregate_peer",
+    "bench",
     "bench_root",
     "benchmarks_markdown",
     "collect_peer_run",
@@ -79,11 +92,15 @@ __all__ = [
     "load_suite",
     "main",
     "markdown_table",
+    "parse_sweep",
     "peer_command",
     "peer_config",
     "peer_sequence",
+    "plan",
     "ratios",
     "run_command",
+    "run_dir",
     "run_suite",
     "select",
+    "sweep_table",
 ]
