@@ -78,3 +78,13 @@ def test_adding_again_replaces(db_and_query) -> None:
     db.add(7, query)
     assert db.query(query, max_results=1) == [(7, pytest.approx(1.0))]
     assert db.shared_words(query)[7] == len(query)
+
+
+def test_ratio_zero_ranks_every_sharing_keyframe_but_never_excluded_or_removed_ones(db_and_query) -> None:
+    db, query = db_and_query
+    db.min_common_ratio = 0.0  # an offline search (vslam revisits) ranks all keyframes sharing a word
+    db.remove(3)  # a free slot must not come back as keyframe -1
+    shared = db.shared_words(query, exclude={500})
+    result = db.query(query, exclude={500})
+    assert {kf for kf, _ in result} == set(shared) and 500 not in shared and 3 not in shared
+    assert len(result) > len(db.query(query, exclude={500, 501})) and all(kf >= 0 for kf, _ in result)

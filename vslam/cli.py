@@ -25,6 +25,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "view": ("vslam.view_cli", "show a saved map (a run's output folder) in the browser"),
     "export": ("vslam.export_cli", "export a saved map: PLY, COLMAP, nerfstudio, TUM / KITTI trajectories"),
     "vocab": ("vslam.bow.cli", "bag-of-words vocabulary: train one from images, describe a file"),
+    "revisits": ("vslam.bow.revisits", "the image pairs of a folder that show the same place (BoW + geometry)"),
 }
 
 

@@ -136,7 +136,7 @@ class KeyframeDatabase:
         most = int(count.max(initial=0))
         if most == 0:
             return []
-        cand = np.flatnonzero((count >= self.min_common_ratio * most) & (score >= min_score))
+        cand = np.flatnonzero((count > 0) & (count >= self.min_common_ratio * most) & (score >= min_score))
         scored = [(self._keyframe_of_slot[i], float(score[i])) for i in cand.tolist()]
         scored.sort(key=lambda item: (-item[1], item[0]))
         return scored if max_results is None else scored[:max_results]

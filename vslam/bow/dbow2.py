@@ -51,7 +51,10 @@ def _header(line: str, path: Path) -> tuple[int, int]:
 def _line_problem(tokens: list[str], node: int) -> str | None:
     """What is wrong with the tokens of node ``node``'s line, or None."""
     if len(tokens) != COLUMNS:
-        return f"expected {COLUMNS} numbers (parent is_leaf 32 bytes weight), got {len(tokens)}"
+        hint = ""
+        if node == 1 and len(tokens) > 3:  # the first node line: the whole file has another descriptor size
+            hint = f": a vocabulary of {len(tokens) - 3}-byte descriptors? vslam's ORB descriptors have 32"
+        return f"expected {COLUMNS} numbers (parent is_leaf 32 bytes weight), got {len(tokens)}{hint}"
     try:
         ints = [int(t) for t in tokens[:-1]]
         weight = float(tokens[-1])
@@ -118,7 +121,11 @@ def read_dbow2_text(path: str | Path) -> Vocabulary:
     has_children[parents[1:]] = True
     wrong = np.flatnonzero(has_children[1:] == leaf_flag)
     if len(wrong):
-        raise VocabularyError("is_leaf does not match the children of the node", path=path, line=int(wrong[0]) + 2)
+        node = int(wrong[0]) + 1
+        if not has_children[node] and np.all(~has_children[node:]):  # inner nodes without children at the end
+            raise VocabularyError(f"is_leaf 0 but no children for node {node} and after: truncated file?",
+                                  path=path, line=node + 1)
+        raise VocabularyError("is_leaf does not match the children of the node", path=path, line=node + 1)
     vocab = Vocabulary.from_tree(k, depth, descriptors, parents, table[leaf_flag, -1],
                                  provenance=f"DBoW2 text {path.name}", source=path)
     logger.info("read DBoW2 vocabulary %s: k=%d L=%d, %d nodes, %d words", path, k, depth, n, vocab.n_words)
