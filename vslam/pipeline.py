@@ -31,8 +31,10 @@ to ``Slam.track``), ``frames_listed`` (frames of the sequence's list), ``frames_
 through: fed, dropped or unreadable; ``frames_listed`` unless interrupted), ``frames_dropped`` (live-camera
 mode; 0 otherwise), ``realtime``, ``frames_tracked`` (poses in ``trajectory.tum``), ``initialized_at_frame``
 (0-based, counted in frames fed; ``null`` when never initialized), ``keyframes``, ``landmarks``,
-``lost_events``, ``maps`` (a new map starts when tracking stays lost; the outputs describe the one with the most
-frames, ``maps/<k>/trajectory.tum`` each map's frames when there are several), ``map_frames`` (frames of each),
+``lost_events``, ``relocalizations`` (lost frames that found their place again in the map), ``loops_closed``,
+``maps_merged`` (always 0 for now: maps are not merged yet), ``loop_closure``, ``maps`` (a new map starts when
+tracking stays lost; the outputs describe the one with the most frames, ``maps/<k>/trajectory.tum`` each map's
+frames when there are several), ``map_frames`` (frames of each),
 ``frames_tracked_all_maps``, ``wall_s`` (the whole run: opening, feeding, final refinement) and ``fps`` (frames /
 wall_s),
 ``feed_s`` (wall time from the first frame fed to the return of the last track call) and ``feed_fps`` (frames /
@@ -124,6 +126,8 @@ class RunConfig:
     mapping continues into it (the extended map is what this run saves)."""
     localize: bool = False
     """With :attr:`map`: localization mode, tracking against the map without adding keyframes or changing it."""
+    loop_closure: bool = True
+    """Detect revisited places and correct the map by them (``SlamConfig.loop_closure``)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -176,6 +180,7 @@ def run(
     vocabulary: str | Path | None = None,
     map: str | Path | None = None,  # noqa: A002 - the option's name
     localize: bool = False,
+    loop_closure: bool = True,
 ) -> RunResult:
     """Run SLAM on a sequence; see the module docstring and :class:`RunConfig` for the arguments.
 
@@ -200,6 +205,7 @@ def run(
         vocabulary=None if vocabulary is None else Path(vocabulary),
         map=None if map is None else Path(map),
         localize=localize,
+        loop_closure=loop_closure,
     )
     return run_config(config)
 
@@ -417,7 +423,8 @@ def run_config(config: RunConfig, viewer: LiveViewer | None = None) -> RunResult
 
         make_out_dir(config.out)  # fail before the run, not after it
     slam_config = SlamConfig.for_image(camera.width, camera.height, seed=config.seed,
-                                       vocabulary=None if config.vocabulary is None else str(config.vocabulary))
+                                       vocabulary=None if config.vocabulary is None else str(config.vocabulary),
+                                       loop_closure=config.loop_closure)
     log.info("running %r (%s, seed %d)", sequence, "asynchronous" if config.asynchronous else "synchronous",
              config.seed)
     results: list[FrameResult] = []
@@ -564,6 +571,10 @@ def run_config(config: RunConfig, viewer: LiveViewer | None = None) -> RunResult
         "keyframes": len(keyframes),
         "landmarks": int(len(landmarks)),
         "lost_events": slam.lost_events,
+        "relocalizations": slam.relocalizations,
+        "loops_closed": slam.loops_closed,
+        "maps_merged": 0,  # map merging is not implemented yet: maps stay apart
+        "loop_closure": config.loop_closure,
         "localize": config.localize,
         "map_loaded": None if config.map is None else str(config.map),
         "maps": slam.n_maps,

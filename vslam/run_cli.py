@@ -70,6 +70,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "folder): relocalize in it, then keep mapping into it")
     parser.add_argument("--localize", action="store_true", help="with --map: localization mode, tracking against "
                         "the map without adding keyframes or changing it (lost frames relocalize)")
+    parser.add_argument("--no-loop-closure", action="store_true",
+                        help="do not detect revisited places or correct the map by them (for comparison)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar; print only the last line")
 
 
@@ -93,6 +95,7 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
         vocabulary=None if args.vocabulary is None else Path(args.vocabulary),
         map=None if args.map is None else Path(args.map),
         localize=args.localize,
+        loop_closure=not args.no_loop_closure,
     )
 
 
@@ -111,7 +114,9 @@ def summary_lines(result: RunResult) -> list[str]:
     lines = [
         f"{s['sequence']}: tracked {s['frames_tracked']} of {s['frames']} frames{skipped}, "
         + ("never initialized" if init is None else f"initialized at frame {init}")
-        + f", {s['lost_events']} lost event{'s' if s['lost_events'] != 1 else ''}",
+        + f", {s['lost_events']} lost event{'s' if s['lost_events'] != 1 else ''}"
+        + f", {s['relocalizations']} relocalization{'s' if s['relocalizations'] != 1 else ''}"
+        + f", {s['loops_closed']} loop{'s' if s['loops_closed'] != 1 else ''} closed",
         f"{s['keyframes']} keyframes, {s['landmarks']} landmarks",
         f"feed {_num(s.get('feed_fps'), '.1f')} frames/s{finish}; "
         f"wall {s['wall_s']:.1f} s ({_num(s['fps'], '.1f')} frames/s), track ms median "

@@ -28,14 +28,18 @@ from typing import Any
 
 from vslam.bow.vocabulary import Vocabulary, load_any
 from vslam.slam.bundle import BundleProblem, BundleResult, solve_any
+from vslam.slam.essential_graph import EssentialGraphJob, EssentialGraphResult, optimize_essential_graph
 from vslam.slam.initializer import InitJob, InitOutcome, attempt_initialization
 from vslam.slam.keyframe_mapping import KeyframeView, MappingJob, MappingResult, map_keyframe
+from vslam.slam.loop_closing import LoopJob, LoopOutcome, verify_loop
 from vslam.slam.worker import serve
 
 log = logging.getLogger(__name__)
 
-Job = MappingJob | BundleProblem | InitJob
-Result = MappingResult | BundleResult | InitOutcome
+Job = MappingJob | BundleProblem | InitJob | LoopJob | EssentialGraphJob
+Result = MappingResult | BundleResult | InitOutcome | LoopOutcome | EssentialGraphResult
+ViewJobs = (MappingJob, LoopJob)
+"""Jobs that carry keyframe views (whose features travel to the worker once)."""
 BACKENDS: tuple[str, ...] = ("inline", "thread", "process")
 
 
@@ -64,6 +68,10 @@ def run_job(job: Job, vocabularies: Vocabularies, should_stop: Callable[[], bool
         return map_keyframe(job, vocabularies.get(job.config.vocabulary))
     if isinstance(job, InitJob):
         return attempt_initialization(job)
+    if isinstance(job, LoopJob):
+        return verify_loop(job)
+    if isinstance(job, EssentialGraphJob):
+        return optimize_essential_graph(job)
     return solve_any(job, should_stop)
 
 
@@ -144,7 +152,7 @@ class Backend:
             self._done.append(run_job(job, self._vocabularies))
             return
         send = job
-        if self.kind == "process" and isinstance(job, MappingJob):
+        if self.kind == "process" and isinstance(job, ViewJobs):
             send = job.with_views(self._strip(job.kf), tuple(self._strip(v) for v in job.views))
         before = self._mappings.value
         if isinstance(job, MappingJob):

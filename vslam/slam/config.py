@@ -109,6 +109,12 @@ class SlamConfig:
     bow_direct_level: int = 2
     """Depth of the vocabulary nodes that group features for triangulation (the direct index; ORB-SLAM's
     ``levelsup`` 4 of a depth-6 tree)."""
+    loop_closure: bool = True
+    """Detect revisited places and correct the map by them (``vslam run --no-loop-closure`` turns it off); needs
+    a vocabulary."""
+    loop_consistency: int = 3
+    """Consecutive keyframes whose loop candidates must agree (overlapping covisibility groups) before one is
+    verified geometrically."""
     ba_keyframes: int = 20
     """Covisible keyframes optimized with a new keyframe in local bundle adjustment (the rest are fixed)."""
     ba_iterations: int = 10

@@ -95,11 +95,13 @@ class MappingJob:
     """The run's settings."""
     map_version: int
     """The map's version when the job was made."""
+    kf_scale: float = 1.0
+    """:attr:`~vslam.slam.map.KeyFrame.scale` of the keyframe when the job was made."""
 
     def with_views(self, kf: KeyframeView, views: tuple[KeyframeView, ...]) -> MappingJob:
         """The same job with other views (features stripped or restored in transit)."""
         return MappingJob(kf, views, self.partners, self.targets, self.landmarks, self.camera, self.config,
-                          self.map_version)
+                          self.map_version, self.kf_scale)
 
 
 @dataclass(frozen=True, eq=False)

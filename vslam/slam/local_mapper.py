@@ -28,6 +28,7 @@ from vslam.slam.keyframe_mapping import (
     MappingJob,
     MappingResult,
 )
+from vslam.slam.loop_closer import LoopCloser
 from vslam.slam.map import KeyFrame, Map
 from vslam.transforms import invert_pose
 
@@ -48,6 +49,8 @@ class LocalMapper:
         self._recent = np.zeros(0, dtype=np.int64)
         self.applied_stale = 0
         """Bundle results dropped because a similarity correction came after their problem."""
+        self.loops = LoopCloser(camera, config, the_map, backend, self._apply_ops, _view, self._table)
+        """Loop detection and correction in this map."""
 
     # ------------------------------------------------------------------ state
     @property
@@ -83,7 +86,9 @@ class LocalMapper:
                 self._apply(job, result, protected)
 
     def _apply(self, job: Job, result: Result, protected: set[int]) -> None:
-        if isinstance(job, MappingJob):
+        if self.loops.handles(job):
+            self.loops.apply(job, result)
+        elif isinstance(job, MappingJob):
             assert isinstance(result, MappingResult)
             self._after_mapping(job, result)
         else:
@@ -102,7 +107,8 @@ class LocalMapper:
         view_ids = list(dict.fromkeys(partners + targets))
         views = tuple(_view(m.keyframes[k]) for k in view_ids)
         table = self._table(m.landmarks_of([kf.id, *view_ids]))
-        return MappingJob(_view(kf), views, tuple(partners), tuple(targets), table, self.camera, cfg, m.version)
+        return MappingJob(_view(kf), views, tuple(partners), tuple(targets), table, self.camera, cfg, m.version,
+                          kf.scale)
 
     def _table(self, ids: np.ndarray) -> LandmarkTable:
         p = self.map.points
@@ -116,23 +122,25 @@ class LocalMapper:
             return
         if result.kf_words is not None and result.kf_nodes is not None and result.kf_bow is not None:
             m.set_words(kf.id, result.kf_words, result.kf_nodes, result.kf_bow)
-        touched = self._apply_mapping(kf, result, job.kf.cam_from_world)
+        touched = self._apply_mapping(kf, result, job.kf.cam_from_world, kf.scale / job.kf_scale)
         self._cull_recent(kf.id)
-        if self.mapping_pending:
-            return  # a newer keyframe's bundle adjustment will cover this one
-        problem = self.local_problem(kf)
-        if problem is not None:
-            self.backend.submit(problem)
+        if not self.mapping_pending:  # else a newer keyframe's bundle adjustment will cover this one
+            problem = self.local_problem(kf)
+            if problem is not None:
+                self.backend.submit(problem)
+        self.loops.keyframe_mapped(kf)
         if len(touched):
             log.debug("keyframe %d: %d landmarks touched by mapping", kf.id, len(touched))
 
-    def _apply_mapping(self, kf: KeyFrame, result: MappingResult, job_pose: np.ndarray) -> np.ndarray:
+    def _apply_mapping(self, kf: KeyFrame, result: MappingResult, job_pose: np.ndarray,
+                       scale: float = 1.0) -> np.ndarray:
         """Create the new landmarks whose keypoints are still free, then the fusion operations that still make
         sense in the map as it is now. Returns the ids of the landmarks touched.
 
         The new landmarks were triangulated with the keyframe at ``job_pose``; when a bundle adjustment has moved
         it since, they move with it (rigidly), as the landmarks of newer keyframes do in
-        :meth:`Map.apply_bundle`."""
+        :meth:`Map.apply_bundle`, and when a loop correction has scaled its camera frame by ``scale`` since, they
+        are scaled with it."""
         m = self.map
         q = len(result.positions)
         new_ids = np.full(q, -1, dtype=np.int64)
@@ -143,8 +151,9 @@ class LocalMapper:
             ok &= kf.point_ids[result.kf_keypoints] < 0
             sel = np.flatnonzero(ok)
             positions = result.positions[sel]
-            if not np.array_equal(job_pose, kf.cam_from_world):
-                world_correction = invert_pose(kf.cam_from_world) @ job_pose  # new_world_from_job_world
+            if scale != 1.0 or not np.array_equal(job_pose, kf.cam_from_world):
+                # new_world_from_job_world: into the job's camera frame, scaled, out of the current one
+                world_correction = invert_pose(kf.cam_from_world) @ np.diag([scale, scale, scale, 1.0]) @ job_pose
                 positions = positions @ world_correction[:3, :3].T + world_correction[:3, 3]
             ids = m.add_landmarks(positions, result.descriptors[sel], kf.id,
                                   kf.colors[result.kf_keypoints[sel]])
@@ -155,16 +164,25 @@ class LocalMapper:
                 m.add_observation(pid, kf.id, kp1)
                 m.add_observation(pid, nid, kp2)
             self._recent = np.concatenate([self._recent, ids])
-        touched: list[int] = new_ids[new_ids >= 0].tolist()
+        ids = np.union1d(new_ids[new_ids >= 0], self._apply_ops(result.ops, new_ids, update=False))
+        m.update_landmarks(ids)
+        return ids
+
+    def _apply_ops(self, ops: np.ndarray, new_ids: np.ndarray | None = None, update: bool = True) -> np.ndarray:
+        """Apply a job's fusion operations (``(F, 4)``, see :data:`OBSERVE` and :data:`MERGE`) that still make
+        sense in the map as it is now; ``new_ids`` maps the job's new landmark ids (from :data:`NEW_ID_BASE`) to
+        the map's (-1: not created). Returns the landmarks touched (their attributes updated with ``update``)."""
+        m = self.map
 
         def resolve(pid: int) -> int:
             if pid >= NEW_ID_BASE:
-                pid = int(new_ids[pid - NEW_ID_BASE])
+                pid = -1 if new_ids is None else int(new_ids[pid - NEW_ID_BASE])
                 if pid < 0:
                     return -1
             return m.resolve_one(pid)
 
-        for kind, a, b, c in result.ops.tolist():
+        touched: list[int] = []
+        for kind, a, b, c in ops.tolist():
             if kind == OBSERVE:
                 pid = resolve(a)
                 view = m.keyframes.get(b)
@@ -178,7 +196,8 @@ class LocalMapper:
                     m.merge_landmarks(old, new)
                     touched.append(new)
         ids = np.unique(np.array(touched, dtype=np.int64))
-        m.update_landmarks(ids)
+        if update:
+            m.update_landmarks(ids)
         return ids
 
     def _cull_recent(self, current_kf: int) -> None:
@@ -235,7 +254,7 @@ class LocalMapper:
         if len(m.keyframes) <= 2:
             return
         newest = max(m.keyframes)
-        protected = protected | {min(m.keyframes), newest}
+        protected = protected | {min(m.keyframes), newest} | {k for edge in m.loop_edges for k in edge}
         doomed = []
         for i, kf_id in enumerate(problem.kf_ids.tolist()):
             kf = m.keyframes.get(kf_id)

@@ -56,6 +56,9 @@ class KeyFrame:
     """``(N,)`` int32 vocabulary word of each keypoint, once local mapping has computed them."""
     nodes: np.ndarray | None = None
     """``(N,)`` int32 direct-index vocabulary node of each keypoint (see ``SlamConfig.bow_direct_level``)."""
+    scale: float = 1.0
+    """Product of the scales of the similarity corrections applied to the keyframe: lengths in its camera frame
+    now are ``scale`` times those of when it was made (a job made before a correction uses it to catch up)."""
 
     def best_covisible(self, n: int, min_weight: int = 1) -> list[int]:
         """Ids of the ``n`` keyframes sharing most landmarks with this one (at least ``min_weight``; ties: the
@@ -94,6 +97,8 @@ class Map:
         """Bumped by every change."""
         self.epoch = 0
         """Bumped by every similarity correction: a bundle result computed on an older epoch is stale."""
+        self.loop_edges: set[tuple[int, int]] = set()
+        """Loop-closure edges ``(a, b)``, ``a < b``, between keyframe ids (read only outside this class)."""
         self._next_kf = first_keyframe_id
 
     # ------------------------------------------------------------ properties
@@ -230,6 +235,7 @@ class Map:
                 self._remove_landmark(pid)
         assert not kf.covisibility, "covisibility of a keyframe without observations"
         self._reparent_children(kf_id)
+        self.loop_edges = {e for e in self.loop_edges if kf_id not in e}
         self.database.remove(kf_id)
         del self.keyframes[kf_id]
         self.version += 1
@@ -314,8 +320,9 @@ class Map:
             out[i] = self.resolve_one(int(out[i]))
         return out
 
-    def update_landmarks(self, ids: np.ndarray) -> None:
-        """Recompute normal, distance range and representative descriptor of live landmarks ``ids`` ``(P,)``.
+    def update_landmarks(self, ids: np.ndarray, descriptors: bool = True) -> None:
+        """Recompute normal, distance range and (with ``descriptors``) representative descriptor of live landmarks
+        ``ids`` ``(P,)``.
 
         The representative descriptor is the observation with the smallest median Hamming distance to the
         others; the distance range comes from the first keyframe's observation and its pyramid level.
@@ -339,7 +346,6 @@ class Map:
         offset = np.cumsum([0] + [len(f.features) for f in frames[:-1]])
         at = offset[kf_pos] + kp_a
         octaves = np.concatenate([f.features.octaves for f in frames])[at].astype(np.int64)
-        descs = np.concatenate([f.features.descriptors for f in frames])[at]
         rays = self.points.positions[ids[row_a]] - centers[kf_pos]
         dists = np.sqrt((rays**2).sum(1))
         unit = rays / np.maximum(dists, 1e-12)[:, None]
@@ -357,28 +363,40 @@ class Map:
         level = octaves[ref]
         self.points.max_distance[ids] = dists[ref] * self.scale_factor**level
         self.points.min_distance[ids] = self.points.max_distance[ids] / self.scale_factor ** (self.n_levels - 1)
-        self.points.descriptors[ids] = representative_descriptors(descs, starts, counts)
+        if descriptors:
+            descs = np.concatenate([f.features.descriptors for f in frames])[at]
+            self.points.descriptors[ids] = representative_descriptors(descs, starts, counts)
+        self.version += 1
+
+    def add_loop_edge(self, a: int, b: int) -> None:
+        """Record a loop closure between keyframes ``a`` and ``b``."""
+        if a == b or a not in self.keyframes or b not in self.keyframes:
+            raise ValueError(f"a loop edge needs two existing keyframes, got {a} and {b}")
+        self.loop_edges.add((min(a, b), max(a, b)))
         self.version += 1
 
     # ------------------------------------------------------- bulk corrections
-    def transform_by_similarity(self, corrections: Mapping[int, np.ndarray]) -> None:
+    def transform_by_similarity(self, corrections: Mapping[int, np.ndarray]) -> dict[int, float]:
         """Correct keyframes and their landmarks by similarity transforms (what loop closing calls).
 
         ``corrections[kf_id]`` is a ``(4, 4)`` similarity ``new_world_from_old_world`` (``[s R | t]``) for each
         keyframe to correct. A keyframe's pose becomes ``cam_from_world @ inv(S)`` with its camera frame scaled by
         ``s`` (so it stays a rigid pose); each landmark observed by a corrected keyframe moves with the
         correction of its creating keyframe when that one is corrected, else with the one of the lowest id among
-        its corrected observers. Bumps :attr:`epoch`: bundle results computed before are stale.
+        its corrected observers. Bumps :attr:`epoch`: bundle results computed before are stale. Returns the scale
+        ``s`` of each keyframe's correction (its :attr:`KeyFrame.scale` is multiplied by it).
         """
-        moved: dict[int, int] = {}
-        for kf_id in sorted(corrections):
-            kf = self.keyframes[kf_id]
-            for pid in kf.point_ids[kf.point_ids >= 0].tolist():
-                first = int(self.points.first_kf[pid])
-                if first in corrections:
-                    moved[pid] = first
-                else:
-                    moved.setdefault(pid, kf_id)
+        scales: dict[int, float] = {}
+        order = sorted(corrections)
+        seen = [self.keyframes[k].point_ids for k in order]
+        pids = np.concatenate(seen) if seen else np.zeros(0, np.int64)
+        by = np.repeat(np.array(order, dtype=np.int64), [len(p) for p in seen])
+        by, pids = by[pids >= 0], pids[pids >= 0]
+        pids, first_seen = np.unique(pids, return_index=True)  # the lowest corrected observer of each
+        by = by[first_seen]
+        creator = self.points.first_kf[pids]
+        corrected = np.isin(creator, np.array(order, dtype=np.int64))
+        by[corrected] = creator[corrected]
         for kf_id, sim in corrections.items():
             kf = self.keyframes[kf_id]
             s = float(np.cbrt(np.linalg.det(sim[:3, :3])))
@@ -387,16 +405,17 @@ class Map:
             pose[:3, :3] = kf.cam_from_world[:3, :3] @ rot_t.T
             pose[:3, 3] = s * kf.cam_from_world[:3, 3] - pose[:3, :3] @ sim[:3, 3]
             kf.cam_from_world = pose
-        if moved:
-            pids = np.fromiter(moved.keys(), dtype=np.int64, count=len(moved))
-            by = np.fromiter(moved.values(), dtype=np.int64, count=len(moved))
+            kf.scale *= s
+            scales[kf_id] = s
+        if len(pids):
             for kf_id in np.unique(by).tolist():
                 sel = pids[by == kf_id]
                 sim = corrections[kf_id]
                 self.points.positions[sel] = self.points.positions[sel] @ sim[:3, :3].T + sim[:3, 3]
-            self.update_landmarks(pids)
+            self.update_landmarks(pids, descriptors=False)
         self.epoch += 1
         self.version += 1
+        return scales
 
     def apply_bundle(self, problem: BundleProblem, result: BundleResult) -> None:
         """Write a bundle adjustment's poses and positions back (for what still exists) and drop its outlier

@@ -85,6 +85,15 @@ class FrameRecords:
         self._by_kf.setdefault(new_ref.id, []).extend(moved)
         return new_ref.id
 
+    def rescale(self, scales: dict[int, float]) -> None:
+        """Keyframes' camera frames were scaled by a loop correction (``scales[kf_id]``, see
+        :attr:`vslam.slam.map.KeyFrame.scale`): the frames anchored to them keep their place relative to them."""
+        for kf_id, s in scales.items():
+            for i in self._by_kf.get(kf_id, []):
+                rec = self.records[i]
+                rec.cam_from_ref = rec.cam_from_ref.copy()
+                rec.cam_from_ref[:3, 3] *= s
+
     def trajectory(self, the_map: Map) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Every tracked frame: ``(frame indices (T,), timestamps (T,), cam_from_world (T, 4, 4))``."""
         idx, ts, poses = [], [], []

@@ -105,6 +105,8 @@ class Slam:
         cfg = self.config
         self.extractor = OrbExtractor(camera, cfg)
         vocabularies = Vocabularies()  # one load of the file, shared with a back end in this process
+        self._loops_before = 0
+        """Loops closed in the maps left behind."""
         self.tracker = Tracker(camera, cfg, vocabularies.get(cfg.vocabulary))
         self.backend = Backend(backend or ("process" if asynchronous else "inline"), cfg.vocabulary, vocabularies)
         self._start_map(Map(cfg.scale_factor, cfg.n_levels, cfg.covisibility_min_weight))
@@ -146,6 +148,16 @@ class Slam:
     def lost_events(self) -> int:
         """Times tracking was lost."""
         return self.tracker.lost_events
+
+    @property
+    def relocalizations(self) -> int:
+        """Lost frames that found their place in the map again."""
+        return self.tracker.relocalizations
+
+    @property
+    def loops_closed(self) -> int:
+        """Loops closed over the run's maps."""
+        return self._loops_before + self.mapper.loops.loops_closed
 
     def track(self, image: np.ndarray, timestamp: float) -> FrameResult:
         """Track one ``(H, W)`` uint8 gray image taken at ``timestamp`` seconds."""
@@ -306,6 +318,8 @@ class Slam:
 
     def _start_map(self, the_map: Map) -> None:
         """Make ``the_map`` the one tracked and mapped into, with new frame records and a local mapper."""
+        if hasattr(self, "mapper"):
+            self._loops_before += self.mapper.loops.loops_closed
         self.map = the_map
         self.records = FrameRecords(self.camera, self.config)
         self.mapper = LocalMapper(self.camera, self.config, the_map, self.backend, self._remove_keyframe)
@@ -412,7 +426,15 @@ class Slam:
         return set() if ref is None else {ref}
 
     def _reanchor_last(self) -> None:
-        """The keyframes moved: the tracker's last frame follows its record's reference keyframe."""
+        """The keyframes moved: the tracker's last frame follows its record's reference keyframe (and, after a
+        loop correction, the frame records and the motion model follow the keyframes' new scales)."""
+        scales = self.mapper.loops.corrected_scales
+        if scales:
+            self.records.rescale(scales)
+            ref = self.records.records[self._last_record].ref_kf if self._last_record >= 0 else None
+            if ref in scales:
+                self.tracker.rescale_motion(scales[ref])
+            scales.clear()
         anchored = self.records.pose(self.map, self._last_record) if self._last_record >= 0 else None
         if anchored is not None:
             self.tracker.reanchor_last(self.map, *anchored)

@@ -73,6 +73,8 @@ class Tracker:
         self.initialized_at_frame: int | None = None
         """The frame of the first initialization of the run."""
         self.lost_events = 0
+        self.relocalizations = 0
+        """Lost frames that found their place in the map again."""
         self.reset()
 
     def start_lost(self, index: int) -> None:
@@ -249,6 +251,9 @@ class Tracker:
         """A tracked frame: the state, the motion model and the keyframe decision."""
         last = self._last
         cfg = self.config
+        if self.state == TrackingState.LOST:
+            self.relocalizations += 1
+            log.info("frame %d: relocalized (%d inliers)", index, result.n_inliers)
         self.state = TrackingState.OK
         assert counts or last is not None, "a tracked frame shares landmarks with some keyframe"
         ref = max(counts, key=lambda k: (counts[k], k)) if counts else last.ref_kf  # type: ignore[union-attr]
@@ -310,6 +315,12 @@ class Tracker:
         if not tracked.weak:
             r = tracked.result
             self._last = _LastFrame(features, r.cam_from_world, r.point_ids.copy(), tracked.reference)
+
+    def rescale_motion(self, scale: float) -> None:
+        """A loop correction scaled the camera frame of the last frame's reference keyframe: so is the motion."""
+        if self._velocity is not None:
+            self._velocity = self._velocity.copy()
+            self._velocity[:3, 3] *= scale
 
     def reanchor_last(self, the_map: Map, cam_from_ref: np.ndarray, ref_kf: int) -> None:
         """The keyframes moved: the last frame keeps its pose relative to keyframe ``ref_kf``, and its matches

@@ -21,8 +21,8 @@ def serve(jobs: Any, results: Any, in_process: bool, mappings: Any, vocabulary: 
         _prepare_process()
     from dataclasses import replace
 
-    from vslam.slam.backend import Vocabularies, run_job
-    from vslam.slam.keyframe_mapping import KeyframeView, MappingJob
+    from vslam.slam.backend import ViewJobs, Vocabularies, run_job
+    from vslam.slam.keyframe_mapping import KeyframeView
 
     features: dict[int, Any] = {}
     vocabularies = vocabularies or Vocabularies()
@@ -44,7 +44,7 @@ def serve(jobs: Any, results: Any, in_process: bool, mappings: Any, vocabulary: 
             for kf_id in envelope.forget:
                 features.pop(kf_id, None)
             job = envelope.job
-            if in_process and isinstance(job, MappingJob):
+            if in_process and isinstance(job, ViewJobs):
                 job = job.with_views(restore(job.kf), tuple(restore(v) for v in job.views))
             stop = lambda before=envelope.mappings_before: bool(mappings.value > before)  # noqa: E731
             results.put(run_job(job, vocabularies, stop))
