@@ -10,6 +10,7 @@ import os
 import re
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import tempfile
@@ -20,11 +21,13 @@ from pathlib import Path
 from types import ModuleType
 from typing import Any
 
+import numpy as np
 import pytest
 
 from vslam.bench import RunSpec, SuiteEntry, bench, load_suite, parse_sweep
 from vslam.bench.ray_runner import import_ray, run_task, task_input
 from vslam.cli import main
+from vslam.trajectory.io import Trajectory, write_trajectory
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = REPO_ROOT / "datasets" / "tum_fr3_teddy_sample"
@@ -335,3 +338,34 @@ def test_ray_and_the_peer_do_not_combine(tmp_path: Path, capsys: pytest.CaptureF
                "--no-table", "--out", str(tmp_path / "o")])
     err = capsys.readouterr().err
     assert rc == 2 and err.count("\n") == 1 and "--ray does not run the ORB-SLAM3 peer" in err
+
+
+@needs_ray
+def test_an_address_where_nothing_answers_is_a_one_line_error(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    suite = _suite(tmp_path / "suite.yaml", {"a": SAMPLE})
+    with socket.socket() as s:  # a port of this machine that nothing listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    start = time.monotonic()
+    assert main(["bench", str(suite), "--ray", f"127.0.0.1:{port}", "--no-table", "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"--ray 127.0.0.1:{port}: no Ray cluster answers there" in err
+    assert time.monotonic() - start < 30 and not (tmp_path / "o").exists()
+
+
+@needs_ray
+def test_ray_before_the_suite_takes_it_as_the_suite(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """`vslam bench --ray SUITE.yaml`: the YAML file is the suite, not a Ray address (here an estimate-only suite:
+    nothing to run, so no Ray instance is started)."""
+    stamps = np.arange(40) * 0.1
+    poses = np.tile(np.eye(4), (40, 1, 1))
+    poses[:, 0, 3] = stamps
+    write_trajectory(tmp_path / "gt.tum", Trajectory(stamps, poses), "tum")
+    write_trajectory(tmp_path / "est.tum", Trajectory(stamps, poses), "tum")
+    suite = tmp_path / "suite.yaml"
+    suite.write_text("- {name: est, groundtruth: gt.tum, estimate: est.tum, align: se3}\n")
+    assert main(["bench", "--ray", str(suite), "--no-table", "--out", str(tmp_path / "o")]) == 0
+    assert "| est | eval | se3 |" in capsys.readouterr().out
+    assert json.loads((tmp_path / "o" / "results.json").read_text())["suite"] == str(suite)

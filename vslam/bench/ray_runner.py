@@ -10,10 +10,11 @@ ground-truth files, small, travel with the task when the node does not have them
 ``run.log`` and in error messages are written as the driver's. The records, ``results.json``, the table and the
 run folders are the same as a serial bench's (timings aside).
 
-Ray is an optional dependency (``pip install 'vslam[ray]'``). Without an address a local Ray instance is
-started (``ray.init()``, listening on 127.0.0.1 only, no dashboard) and stopped at the end; with one
-(``HOST:PORT`` of ``ray start --head``, ``auto``, or ``ray://HOST:10001`` for Ray Client) the driver connects to
-that cluster. When this process has already called ``ray.init()``, that instance is used and left running.
+Ray is an optional dependency (``pip install 'vslam[ray]'``). Without an address (and without ``RAY_ADDRESS``
+in the environment) a local Ray instance is started (``ray.init()``, listening on 127.0.0.1 only, no
+dashboard) and stopped at the end; with one (``HOST:PORT`` of ``ray start --head``, ``auto``, or
+``ray://HOST:10001`` for Ray Client) the driver connects to that cluster. When this process has already called
+``ray.init()``, that instance is used and left running.
 
 Faults: a task whose worker process dies (killed, out of memory, node lost) is retried once by Ray; when the
 retry dies too, the run is a failed record (``Failures`` under the table). A run's ``vslam run`` process ends
@@ -25,6 +26,7 @@ from __future__ import annotations
 
 import logging
 import os
+import re
 import shutil
 import socket
 import sys
@@ -105,22 +107,44 @@ def import_ray(local: bool = False) -> ModuleType:
     return ray
 
 
+_HOST_PORT = re.compile(r"^(?:ray://)?(\[[0-9A-Fa-f:]+\]|[\w.-]+):(\d+)$")
+
+
+def check_address(address: str, timeout_s: float = 5.0) -> None:
+    """For ``HOST:PORT`` or ``ray://HOST:PORT``: :class:`InputError` in one line when nothing accepts a
+    connection there (Ray itself would wait minutes); other forms (``auto``) are left to Ray."""
+    match = _HOST_PORT.match(address.strip())
+    if match is None:
+        return
+    host, port = match.group(1).strip("[]"), int(match.group(2))
+    try:
+        socket.create_connection((host, port), timeout=timeout_s).close()
+    except OSError as exc:
+        raise InputError(f"--ray {address}: no Ray cluster answers there ({exc.strerror or exc})") from None
+
+
 def _largest_node_cpus(ray: ModuleType) -> float:
     return max((n.get("Resources", {}).get("CPU", 0.0) for n in ray.nodes() if n.get("Alive")), default=0.0)
 
 
 @contextmanager
 def ray_session(address: str | None) -> Iterator[ModuleType]:
-    """Ray, initialized for the block: this process's instance when it has one (left running), else a new local
-    instance (``address`` ``None``) or a connection to the cluster at ``address``, shut down at the end."""
+    """Ray, initialized for the block: this process's instance when it has one (left running), else a connection
+    to the cluster at ``address`` (``None``: at ``RAY_ADDRESS`` when that is set) or a new local instance, shut
+    down at the end. A local instance has a CPU for each of this machine's (at least :data:`RUN_CPUS`), no
+    dashboard, and listens on 127.0.0.1 only (:func:`import_ray`); it never attaches to a ``ray start`` instance
+    of this machine (``auto`` does)."""
+    if address is None:
+        address = os.environ.get("RAY_ADDRESS") or None
     ray = import_ray(local=address is None)
     if ray.is_initialized():
         yield ray
         return
     kwargs: dict[str, Any] = {"log_to_driver": False, "logging_level": logging.WARNING}
     if address is None:
-        kwargs |= {"num_cpus": max(os.cpu_count() or 1, RUN_CPUS), "include_dashboard": False}
+        kwargs |= {"address": "local", "num_cpus": max(os.cpu_count() or 1, RUN_CPUS), "include_dashboard": False}
     else:
+        check_address(address)
         kwargs["address"] = address
     try:
         ray.init(**kwargs)
