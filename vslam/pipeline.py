@@ -489,7 +489,8 @@ def run_config(config: RunConfig, viewer: LiveViewer | None = None) -> RunResult
                         snapshot_ms.append(1e3 * (time.perf_counter() - t0))
                         elapsed = feed_end - (feed_start or feed_end)
                         viewer.publish(snap, frame.image, state=result.state.value, frame=frame.index,
-                                       fps=f"{len(results) / elapsed:.1f}" if elapsed > 0 else "-")
+                                       fps=f"{len(results) / elapsed:.1f}" if elapsed > 0 else "-",
+                                       loops=slam.loops_closed)
                     if stop.requested:
                         break
         except KeyboardInterrupt:
@@ -651,10 +652,11 @@ def _final_view(slam: Any, trajectory: Trajectory, summary: dict[str, Any]) -> A
     return ViewData(
         kf_ids=snap.kf_ids, kf_cam_from_world=snap.kf_cam_from_world, point_positions=snap.point_positions,
         point_colors=snap.point_colors, covisibility_edges=snap.covisibility_edges,
-        loop_edges=np.zeros((0, 2), np.int64), trajectory_centers=trajectory.positions,
+        loop_edges=snap.loop_edges, trajectory_centers=trajectory.positions,
         current_cam_from_world=snap.current_cam_from_world,
         stats={"state": "finished", "fps": _fmt(summary.get("feed_fps")), "keyframes": len(snap.kf_ids),
-               "landmarks": len(snap.point_ids), "loops": 0, "ATE m": _fmt(summary.get("ate_rmse_m"), ".4f")})
+               "landmarks": len(snap.point_ids), "loops": summary.get("loops_closed", 0),
+               "ATE m": _fmt(summary.get("ate_rmse_m"), ".4f")})
 
 
 def _fmt(value: Any, spec: str = ".1f") -> str:

@@ -210,15 +210,23 @@ class Scenario:
 
 
 def build(
-    name: str, seed: int = 0, small: bool = False, data_root: Path | None = None, supersample: int | None = None
+    name: str,
+    seed: int = 0,
+    small: bool = False,
+    data_root: Path | None = None,
+    supersample: int | None = None,
+    scale: float | None = None,
 ) -> Scenario:
     """The scenario ``name`` (a key of :data:`SCENARIOS`), full or small, with textures from ``data_root``
-    (default: ``../shared/data`` beside the repository); ``supersample`` overrides the settings' one."""
+    (default: ``../shared/data`` beside the repository); ``supersample`` overrides the settings' one; ``scale``
+    renders every frame of the full scenario at that image scale (e.g. 0.5: the whole room loop for a test)."""
     if name not in SCENARIOS:
         raise KeyError(f"unknown scenario {name!r} (known: {', '.join(SCENARIOS)})")
     settings = SCENARIOS[name][0]
     root = data_root if data_root is not None else Path(__file__).resolve().parents[3] / "shared" / "data"
     chosen = settings.small() if small else settings
+    if scale is not None:
+        chosen = replace(chosen, camera=chosen.camera.scaled(scale), supersample=1)
     if supersample is not None:
         chosen = replace(chosen, supersample=int(supersample))
     return Scenario(chosen, seed, root, settings.frames)

@@ -98,7 +98,7 @@ class SavedMap:
     tree_edges: np.ndarray
     """``(K - roots, 2)`` int64 spanning-tree edges ``(parent, child)``."""
     loop_edges: np.ndarray
-    """``(L, 2)`` int64 loop-closure edges between keyframe ids (none yet: loop closing does not exist)."""
+    """``(L, 2)`` int64 loop-closure edges ``(a, b)``, ``a < b``, between keyframe ids."""
 
     @property
     def n_keyframes(self) -> int:
@@ -171,6 +171,8 @@ class MapCopy:
     """``(E, 3)`` int64 ``(a, b, weight)`` rows, ``a < b``."""
     tree_edges: np.ndarray
     """``(T, 2)`` int64 ``(parent, child)``."""
+    loop_edges: np.ndarray
+    """``(L, 2)`` int64 loop-closure edges."""
 
     def assemble(self) -> SavedMap:
         """The :class:`SavedMap` (concatenates the keyframes' arrays; run it off the owner thread)."""
@@ -228,7 +230,7 @@ class MapCopy:
             covisibility_edges=self.covisibility[:, :2].copy(),
             covisibility_weights=self.covisibility[:, 2].copy(),
             tree_edges=self.tree_edges,
-            loop_edges=np.zeros((0, 2), dtype=np.int64),
+            loop_edges=self.loop_edges,
         )
 
 
@@ -283,4 +285,5 @@ def take_map(source: Slam | Map, camera: Camera | None = None, config: SlamConfi
         covisibility=np.array(cov, dtype=np.int64).reshape(-1, 3),
         tree_edges=np.array([(p, k) for k, p in sorted(m.parent.items()) if p is not None],
                             dtype=np.int64).reshape(-1, 2),
+        loop_edges=m.loop_edge_array(),
     )

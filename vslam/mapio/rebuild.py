@@ -5,7 +5,8 @@ What comes back as saved: keyframe ids, frame indices, timestamps, poses, featur
 nodes; landmark ids, positions, colours and creating keyframes; every observation (so the covisibility graph,
 which the map derives from them, is the saved one).
 
-What the map sets from the saved values after the keyframes are in: the spanning tree (``Map.set_tree``) and
+What the map sets from the saved values after the keyframes are in: the spanning tree (``Map.set_tree``), the
+loop edges (``Map.add_loop_edge``) and
 each landmark's normal, distance range and representative descriptor (``Map.set_landmark_attributes``).
 
 What it does not restore:
@@ -60,6 +61,8 @@ def rebuild_map(saved: SavedMap) -> Map:
             m.set_words(kf.id, saved.kp_words[rows].copy(), saved.kp_nodes[rows].copy())
         next_id += 1
     m.set_tree(saved.tree_edges)
+    for a, b in saved.loop_edges.tolist():
+        m.add_loop_edge(a, b)
     m.set_landmark_attributes(saved.point_ids, saved.point_normals, saved.point_min_distance,
                               saved.point_max_distance, saved.point_descriptors)
     return m

@@ -112,6 +112,10 @@ class SlamConfig:
     loop_closure: bool = True
     """Detect revisited places and correct the map by them (``vslam run --no-loop-closure`` turns it off); needs
     a vocabulary."""
+    loop_max_rotation_deg: float = 30.0
+    """Largest rotation a loop may correct the current keyframe by, degrees. A loop corrects drift, and the
+    rotation drift of visual SLAM stays within a few degrees even over kilometres; a larger "correction" comes
+    from a place that merely looks the same (repeated textures, posters, tiles) and is rejected."""
     loop_consistency: int = 3
     """Consecutive keyframes whose loop candidates must agree (overlapping covisibility groups) before one is
     verified geometrically."""

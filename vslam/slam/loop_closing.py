@@ -39,6 +39,7 @@ from vslam.slam.matching import (
     same_node_pairs,
 )
 from vslam.slam.sim3 import Sim3Matches, invert_similarity, ransac_sim3, refine_sim3
+from vslam.transforms import invert_pose, rotation_angle
 
 MIN_BOW_MATCHES = 20
 """Fewest matches by vocabulary node for a candidate to be tried."""
@@ -289,6 +290,11 @@ class _Verifier:
             self.notes.append(f"candidate {cand.id}: {inliers} inliers after refinement (< {MIN_SIM3_INLIERS})")
             return None
         pose = rigid_from_similarity(s12 @ cand.cam_from_world)
+        turn = float(np.degrees(rotation_angle((pose @ invert_pose(cur.cam_from_world))[:3, :3])))
+        if turn > self.cfg.loop_max_rotation_deg:
+            self.notes.append(f"candidate {cand.id}: the loop would turn the keyframe by {turn:.0f} degrees "
+                              f"(> {self.cfg.loop_max_rotation_deg:.0f}: not drift, a look-alike place)")
+            return None
         ids, _ = self.group_search(cur, pose, job.groups[index], GROUP_SEARCH_RADIUS_PX)
         total = len(ids) + inliers
         if total < MIN_LOOP_MATCHES:
@@ -296,7 +302,7 @@ class _Verifier:
             return None
         scale = float(np.cbrt(np.linalg.det(s12[:3, :3])))
         self.notes.append(f"candidate {cand.id}: loop accepted, {inliers} similarity inliers, {total} group "
-                          f"matches, scale {scale:.3f}")
+                          f"matches, scale {scale:.3f}, rotation {turn:.1f} degrees")
         return s12, inliers, total
 
     def fusion_ops(self, s_cur_from_world: np.ndarray, group: np.ndarray) -> np.ndarray:

@@ -544,7 +544,12 @@ class Map:
             covisibility_weights=np.array([w for _, _, w in edges], dtype=np.int64),
             tree_edges=np.array(tree, dtype=np.int64).reshape(-1, 2),
             current_cam_from_world=None if current_cam_from_world is None else current_cam_from_world.copy(),
+            loop_edges=self.loop_edge_array(),
         )
+
+    def loop_edge_array(self) -> np.ndarray:
+        """``(L, 2)`` int64 loop edges, sorted."""
+        return np.array(sorted(self.loop_edges), dtype=np.int64).reshape(-1, 2)
 
     # --------------------------------------------------------------- helpers
     def _observe(self, pid: int, kf_id: int, kp: int) -> None:

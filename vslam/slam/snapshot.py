@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -33,3 +33,5 @@ class MapSnapshot:
     """``(K - roots, 2)`` spanning-tree edges ``(parent, child)``."""
     current_cam_from_world: np.ndarray | None
     """``(4, 4)`` pose of the latest tracked frame, or None."""
+    loop_edges: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.int64))
+    """``(L, 2)`` loop-closure edges ``(a, b)``, ``a < b``, between keyframe ids."""

@@ -126,7 +126,7 @@ class LiveViewer:
         return ViewData(
             kf_ids=snap.kf_ids, kf_cam_from_world=snap.kf_cam_from_world, point_positions=snap.point_positions,
             point_colors=snap.point_colors, covisibility_edges=snap.covisibility_edges,
-            loop_edges=np.zeros((0, 2), np.int64),
+            loop_edges=snap.loop_edges,
             trajectory_centers=np.array(self._centers).reshape(-1, 3), current_cam_from_world=current,
             image=image, stats=stats, map_version=snap.version)
 
