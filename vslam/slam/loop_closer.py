@@ -163,29 +163,31 @@ class LoopCloser:
         m = self.map
         ids = sorted(k for k in old if k in m.keyframes)
         sim = {k: corrected.get(k, old[k]) for k in ids}  # k_from_world: similarity or rigid
+        world_from = {k: invert_pose(old[k]) for k in ids}
+        world_from_sim = {k: invert_similarity(s) if k in corrected else world_from[k] for k, s in sim.items()}
         edges: dict[tuple[int, int], np.ndarray] = {}
 
-        def add(i: int, j: int, poses: dict[int, np.ndarray]) -> None:
+        def add(i: int, j: int, corrected_poses: bool) -> None:
             key = (min(i, j), max(i, j))
-            if key not in edges and i in poses and j in poses:
+            if key not in edges and i in sim and j in sim:
                 a, b = key
-                edges[key] = poses[a] @ invert_similarity(poses[b])  # a_from_b
+                edges[key] = sim[a] @ world_from_sim[b] if corrected_poses else old[a] @ world_from[b]  # a_from_b
 
         for i, j in links:
-            add(i, j, sim)
+            add(i, j, True)
         for k in ids:
             parent = m.parent.get(k)
             if parent is not None:
-                add(parent, k, old)
+                add(parent, k, False)
             for n, w in m.keyframes[k].covisibility.items():
                 if w >= STRONG_EDGE_WEIGHT and n > k:
-                    add(k, n, old)
+                    add(k, n, False)
         for a, b in m.loop_edges:  # the new one is among the links already
-            add(a, b, old)
+            add(a, b, False)
         pairs = np.array(list(edges), dtype=np.int64).reshape(-1, 2)
         return EssentialGraphJob(
             kf_ids=np.array(ids, dtype=np.int64),
-            world_from_kf=np.stack([invert_similarity(sim[k]) for k in ids]),
+            world_from_kf=np.stack([world_from_sim[k] for k in ids]),
             edges=pairs,
             measurements=np.stack(list(edges.values())) if edges else np.zeros((0, 4, 4)),
             fixed=(loop_kf,),

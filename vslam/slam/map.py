@@ -383,7 +383,9 @@ class Map:
         keyframe to correct. A keyframe's pose becomes ``cam_from_world @ inv(S)`` with its camera frame scaled by
         ``s`` (so it stays a rigid pose); each landmark observed by a corrected keyframe moves with the
         correction of its creating keyframe when that one is corrected, else with the one of the lowest id among
-        its corrected observers. Bumps :attr:`epoch`: bundle results computed before are stale. Returns the scale
+        its corrected observers; its normal turns and its distance range scales with it (exact when its observers
+        share its correction, as neighbouring keyframes nearly do; the next local mapping around it recomputes
+        them). Bumps :attr:`epoch`: bundle results computed before are stale. Returns the scale
         ``s`` of each keyframe's correction (its :attr:`KeyFrame.scale` is multiplied by it).
         """
         scales: dict[int, float] = {}
@@ -407,12 +409,16 @@ class Map:
             kf.cam_from_world = pose
             kf.scale *= s
             scales[kf_id] = s
-        if len(pids):
-            for kf_id in np.unique(by).tolist():
-                sel = pids[by == kf_id]
-                sim = corrections[kf_id]
-                self.points.positions[sel] = self.points.positions[sel] @ sim[:3, :3].T + sim[:3, 3]
-            self.update_landmarks(pids, descriptors=False)
+        p = self.points
+        for kf_id in np.unique(by).tolist():
+            sel = pids[by == kf_id]
+            sim = corrections[kf_id]
+            s = float(np.cbrt(np.linalg.det(sim[:3, :3])))
+            p.positions[sel] = p.positions[sel] @ sim[:3, :3].T + sim[:3, 3]
+            # the viewing geometry moves with the landmark: exact when its observers share its correction
+            p.normals[sel] = p.normals[sel] @ (sim[:3, :3] / s).T
+            p.min_distance[sel] *= s
+            p.max_distance[sel] *= s
         self.epoch += 1
         self.version += 1
         return scales
