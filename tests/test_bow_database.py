@@ -69,7 +69,7 @@ def test_exclude_remove_and_limits(db_and_query) -> None:
     assert db.query(query, min_score=1.01) == []
     for kf in db.keyframes():
         db.remove(kf)
-    assert db.query(query) == [] and db._postings == {} and db._arrays == {}
+    assert db.query(query) == [] and db.n_postings == 0
 
 
 def test_adding_again_replaces(db_and_query) -> None:
@@ -88,3 +88,36 @@ def test_ratio_zero_ranks_every_sharing_keyframe_but_never_excluded_or_removed_o
     result = db.query(query, exclude={500})
     assert {kf for kf, _ in result} == set(shared) and 500 not in shared and 3 not in shared
     assert len(result) > len(db.query(query, exclude={500, 501})) and all(kf >= 0 for kf, _ in result)
+
+
+def test_many_adds_and_removes_match_a_brute_force_search() -> None:
+    """Blocks that grow, move and get compacted, slots reused: every query equals the definition (shared words
+    by set intersection, scores by l1_score, the 0.8 rule) over the keyframes held at that moment."""
+    rng = np.random.default_rng(5)
+    db = KeyframeDatabase()
+    held: dict[int, BowVector] = {}
+    next_id = 0
+    for step in range(600):
+        if held and rng.random() < 0.4:
+            kf = int(rng.choice(list(held)))
+            db.remove(kf)
+            del held[kf]
+        else:
+            bow = random_bow(rng, n_words=300 if step % 2 else 3000, size=int(rng.integers(1, 80)))
+            kf = int(rng.choice(list(held))) if held and rng.random() < 0.1 else next_id  # sometimes replace
+            next_id += kf == next_id
+            db.add(kf, bow)
+            held[kf] = bow
+        if step % 25 == 0 or step == 599:
+            query = random_bow(rng, n_words=300, size=50)
+            exclude = set(list(held)[:3])
+            shared = {k: len(np.intersect1d(v.words, query.words)) for k, v in held.items() if k not in exclude}
+            shared = {k: n for k, n in shared.items() if n}
+            assert db.shared_words(query, exclude=exclude) == shared
+            most = max(shared.values(), default=0)
+            expected = sorted(((k, l1_score(query, held[k])) for k, n in shared.items() if n >= 0.8 * most),
+                              key=lambda item: (-item[1], item[0]))
+            got = db.query(query, exclude=exclude)
+            assert [k for k, _ in got] == [k for k, _ in expected]
+            assert [s for _, s in got] == pytest.approx([s for _, s in expected], abs=1e-12)
+    assert len(db) == len(held) and db.n_postings == sum(len(v) for v in held.values())

@@ -5,6 +5,12 @@ share a word with the query vector: it counts the shared words of each (one pass
 keeps those with at least ``min_common_ratio`` (0.8, as ORB-SLAM does) of the largest count, and returns their
 L1 scores, accumulated over the same postings (which hold each keyframe's weight of the word). The database is
 mutable and has one owner (the map's owner adds and removes keyframes).
+
+The postings live in two flat arrays (keyframe slot, weight), each word owning a block of them (start, length,
+capacity): a query gathers the blocks of all its words with one vectorized index, without a Python loop over the
+words. A word whose block is full moves to a block of twice the size at the end (amortized O(1) per posting); the
+arrays are compacted when more than half of them is moved-out blocks. Adding and removing a keyframe are
+vectorized over its words too.
 """
 
 from __future__ import annotations
@@ -14,6 +20,18 @@ from collections.abc import Iterable
 import numpy as np
 
 from vslam.bow.vocabulary import BowVector
+
+_MIN_BLOCK = 4
+"""Smallest block of postings a word gets."""
+
+
+def _ranges(starts: np.ndarray, lengths: np.ndarray) -> np.ndarray:
+    """The concatenated index ranges ``[starts[i], starts[i] + lengths[i])`` as one ``(sum(lengths),)`` array."""
+    total = int(lengths.sum())
+    if total == 0:
+        return np.zeros(0, np.int64)
+    offsets = np.cumsum(lengths) - lengths
+    return np.arange(total, dtype=np.int64) + np.repeat(starts - offsets, lengths)
 
 
 class KeyframeDatabase:
@@ -36,10 +54,20 @@ class KeyframeDatabase:
         """Keyframe id in each slot, -1 for a free one."""
         self._free: list[int] = []
         """Free slots."""
-        self._postings: dict[int, tuple[list[int], list[float]]] = {}
-        """Slots and weights of the keyframes having each word."""
-        self._arrays: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-        """The postings of words as arrays, made when a query needs them and dropped when they change."""
+        self._start = np.zeros(0, np.int64)
+        """``(W,)`` first position of each word's block in the posting arrays (W grows with the largest word)."""
+        self._len = np.zeros(0, np.int64)
+        """``(W,)`` postings of each word."""
+        self._cap = np.zeros(0, np.int64)
+        """``(W,)`` size of each word's block."""
+        self._slots = np.zeros(0, np.int64)
+        """Slot of each posting (positions outside the live part of a block are garbage)."""
+        self._weights = np.zeros(0, np.float64)
+        """The keyframe's weight of the word, for each posting."""
+        self._end = 0
+        """Positions in use at the start of the posting arrays (blocks and moved-out holes)."""
+        self._live = 0
+        """Postings held: the sum of ``_len``."""
 
     def __len__(self) -> int:
         return len(self._vectors)
@@ -55,6 +83,68 @@ class KeyframeDatabase:
         """The BoW vector of a keyframe (``KeyError`` if it is not held)."""
         return self._vectors[keyframe_id]
 
+    @property
+    def n_postings(self) -> int:
+        """Postings held (one per keyframe and word of it)."""
+        return self._live
+
+    # ------------------------------------------------------------------ storage
+    def _grow_words(self, n_words: int) -> None:
+        """Make the per-word arrays cover word ids below ``n_words``."""
+        if n_words <= len(self._len):
+            return
+        size = max(n_words, 2 * len(self._len))
+        for name in ("_start", "_len", "_cap"):
+            old = getattr(self, name)
+            new = np.zeros(size, np.int64)
+            new[: len(old)] = old
+            setattr(self, name, new)
+
+    def _reserve(self, extra: int) -> None:
+        """Room for ``extra`` more positions at the end of the posting arrays (compacting or growing them)."""
+        if self._end + extra <= len(self._slots):
+            return
+        if 2 * self._live < self._end:  # more than half is moved-out blocks: compact first
+            self._compact()
+            if self._end + extra <= len(self._slots):
+                return
+        size = max(1024, 2 * (self._end + extra))
+        for name, dtype in (("_slots", np.int64), ("_weights", np.float64)):
+            old = getattr(self, name)
+            new = np.zeros(size, dtype)
+            new[: self._end] = old[: self._end]
+            setattr(self, name, new)
+
+    def _compact(self) -> None:
+        """Rewrite the blocks back to back, each word with room for as many postings again (at least
+        ``_MIN_BLOCK``: a word with a block keeps one, so that a word with room before still has room)."""
+        used = np.flatnonzero(self._cap > 0)
+        cap = np.zeros_like(self._cap)
+        cap[used] = np.maximum(_MIN_BLOCK, 2 * self._len[used])
+        start = np.zeros_like(self._start)
+        start[used] = np.cumsum(cap[used]) - cap[used]
+        src = _ranges(self._start[used], self._len[used])
+        dst = _ranges(start[used], self._len[used])
+        end = int(cap.sum())
+        slots = np.zeros(max(1024, 2 * end), np.int64)
+        weights = np.zeros(len(slots), np.float64)
+        slots[dst] = self._slots[src]
+        weights[dst] = self._weights[src]
+        self._slots, self._weights, self._start, self._cap, self._end = slots, weights, start, cap, end
+
+    def _move(self, words: np.ndarray) -> None:
+        """Give full ``words`` (distinct) blocks of twice the size at the end of the posting arrays."""
+        cap = np.maximum(_MIN_BLOCK, 2 * self._cap[words])
+        self._reserve(int(cap.sum()))
+        start = self._end + np.cumsum(cap) - cap
+        src = _ranges(self._start[words], self._len[words])
+        dst = _ranges(start, self._len[words])
+        self._slots[dst] = self._slots[src]
+        self._weights[dst] = self._weights[src]
+        self._start[words], self._cap[words] = start, cap
+        self._end += int(cap.sum())
+
+    # ------------------------------------------------------------------ changes
     def add(self, keyframe_id: int, bow: BowVector) -> None:
         """Index a keyframe; adding an id again replaces its vector."""
         keyframe_id = int(keyframe_id)
@@ -68,11 +158,18 @@ class KeyframeDatabase:
             self._keyframe_of_slot.append(keyframe_id)
         self._slot[keyframe_id] = slot
         self._vectors[keyframe_id] = bow
-        for w, weight in zip(bow.words.tolist(), bow.weights.tolist(), strict=True):
-            slots, weights = self._postings.setdefault(w, ([], []))
-            slots.append(slot)
-            weights.append(weight)
-            self._arrays.pop(w, None)
+        words = np.asarray(bow.words, np.int64)  # strictly increasing: no word twice
+        if len(words) == 0:
+            return
+        self._grow_words(int(words[-1]) + 1)
+        full = self._len[words] >= self._cap[words]
+        if full.any():
+            self._move(words[full])
+        at = self._start[words] + self._len[words]
+        self._slots[at] = slot
+        self._weights[at] = bow.weights
+        self._len[words] += 1
+        self._live += len(words)
 
     def remove(self, keyframe_id: int) -> None:
         """Forget a keyframe (no error if it is not held)."""
@@ -81,38 +178,42 @@ class KeyframeDatabase:
         if bow is None:
             return
         slot = self._slot.pop(keyframe_id)
-        for w in bow.words.tolist():
-            slots, weights = self._postings[w]
-            i = slots.index(slot)
-            del slots[i], weights[i]
-            self._arrays.pop(w, None)
-            if not slots:
-                del self._postings[w]
+        words = np.asarray(bow.words, np.int64)
+        if len(words):
+            lengths = self._len[words]
+            at = _ranges(self._start[words], lengths)
+            mine = at[self._slots[at] == slot]  # one posting per word, in word order
+            last = self._start[words] + lengths - 1
+            self._slots[mine] = self._slots[last]  # the block's last posting fills the hole
+            self._weights[mine] = self._weights[last]
+            self._len[words] -= 1
+            self._live -= len(words)
         self._keyframe_of_slot[slot] = -1
         self._free.append(slot)
 
-    def _posting_arrays(self, word: int) -> tuple[np.ndarray, np.ndarray]:
-        """``(slots (p,) int64, weights (p,) float64)`` of a word's postings."""
-        arrays = self._arrays.get(word)
-        if arrays is None:
-            slots, weights = self._postings[word]
-            arrays = (np.array(slots, np.int64), np.array(weights, np.float64))
-            self._arrays[word] = arrays
-        return arrays
-
+    # ------------------------------------------------------------------ queries
     def _tally(self, bow: BowVector, exclude: Iterable[int]) -> tuple[np.ndarray, np.ndarray]:
         """Per slot: ``(shared words (S,) int64, L1 score (S,) float64)`` with the query; excluded slots 0."""
         n = len(self._keyframe_of_slot)
-        found = [(w, q) for w, q in zip(bow.words.tolist(), bow.weights.tolist(), strict=True)
-                 if w in self._postings]
-        if not found:
+        words = np.asarray(bow.words, np.int64)
+        q = np.asarray(bow.weights, np.float64)
+        inside = words < len(self._len)
+        if not inside.all():
+            words, q = words[inside], q[inside]
+        lengths = self._len[words]
+        has = lengths > 0
+        if not has.any():
             return np.zeros(n, np.int64), np.zeros(n)
-        arrays = [self._posting_arrays(w) for w, _ in found]
-        slots = np.concatenate([a[0] for a in arrays])
-        weights = np.concatenate([a[1] for a in arrays])
-        q = np.repeat(np.array([q for _, q in found]), [len(a[0]) for a in arrays])
+        words, q, lengths = words[has], q[has], lengths[has]
+        at = _ranges(self._start[words], lengths)  # the query's words' postings, word after word
+        slots = self._slots[at]
+        weights = self._weights[at]
+        q = np.repeat(q, lengths)
         count = np.bincount(slots, minlength=n)
-        score = 0.5 * np.bincount(slots, weights=q + weights - np.abs(q - weights), minlength=n)
+        shared = q + weights  # min(q, w) * 2 = q + w - |q - w|, in place
+        q -= weights
+        shared -= np.abs(q, out=q)
+        score = 0.5 * np.bincount(slots, weights=shared, minlength=n)
         drop = [self._slot[int(e)] for e in exclude if int(e) in self._slot]
         count[drop] = 0
         return count, np.clip(score, 0.0, 1.0)
