@@ -32,7 +32,9 @@ through: fed, dropped or unreadable; ``frames_listed`` unless interrupted), ``fr
 mode; 0 otherwise), ``realtime``, ``frames_tracked`` (poses in ``trajectory.tum``), ``initialized_at_frame``
 (0-based, counted in frames fed; ``null`` when never initialized), ``keyframes``, ``landmarks``,
 ``lost_events``, ``relocalizations`` (lost frames that found their place again in the map), ``loops_closed``,
-``maps_merged`` (always 0 for now: maps are not merged yet), ``loop_closure``, ``maps`` (a new map starts when
+``loop_checks`` (keyframes whose loop candidates were verified geometrically), ``loop_step_ms_max`` (the
+longest step of loop closing on the tracking thread), ``maps_merged`` (always 0 for now: maps are not merged
+yet), ``loop_closure``, ``maps`` (a new map starts when
 tracking stays lost; the outputs describe the one with the most frames, ``maps/<k>/trajectory.tum`` each map's
 frames when there are several), ``map_frames`` (frames of each),
 ``frames_tracked_all_maps``, ``wall_s`` (the whole run: opening, feeding, final refinement) and ``fps`` (frames /
@@ -574,6 +576,8 @@ def run_config(config: RunConfig, viewer: LiveViewer | None = None) -> RunResult
         "lost_events": slam.lost_events,
         "relocalizations": slam.relocalizations,
         "loops_closed": slam.loops_closed,
+        "loop_checks": slam.loop_stats()[1],
+        "loop_step_ms_max": slam.loop_stats()[2],
         "maps_merged": 0,  # map merging is not implemented yet: maps stay apart
         "loop_closure": config.loop_closure,
         "localize": config.localize,

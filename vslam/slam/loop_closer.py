@@ -64,6 +64,11 @@ class LoopCloser:
         self.detector = LoopDetector(config.loop_consistency)
         self.loops_closed = 0
         """Loops corrected so far."""
+        self.checks = 0
+        """Verification jobs submitted (keyframes whose consistent candidates were checked geometrically)."""
+        self.owner_ms: list[float] = []
+        """Time each step of loop closing took on the owner's thread (packing a check, correcting the loop's
+        neighbourhood, applying the essential graph), milliseconds (with ``inline``, the jobs themselves too)."""
         self.corrected_scales: dict[int, float] = {}
         """Scale of the last correction of each keyframe, for the owner's frame records (read and cleared by
         the owner)."""
@@ -95,8 +100,10 @@ class LoopCloser:
         t0 = time.perf_counter()
         self.backend.submit(self._loop_job(kf, candidates))
         self._busy = True
+        self.checks += 1
+        self.owner_ms.append(1000 * (time.perf_counter() - t0))
         log.info("keyframe %d: loop candidates %s, verifying (job packed in %.1f ms)", kf.id, candidates,
-                 1000 * (time.perf_counter() - t0))
+                 self.owner_ms[-1])
 
     def _loop_job(self, kf: KeyFrame, candidates: list[int]) -> LoopJob:
         m = self.map
@@ -148,10 +155,11 @@ class LoopCloser:
                  if j in m.keyframes}
         links.add((kf.id, loop.id))
         self.backend.submit(self._graph_job(old, corrected, links, loop.id, kf.id))
+        self.owner_ms.append(1000 * (time.perf_counter() - t0))
         log.info("loop closed: keyframe %d with keyframe %d (%d similarity inliers, %d group matches), "
                  "%d keyframes corrected, %d landmarks fused, %d loop links; essential graph queued (%.1f ms)", kf.id,
                  loop.id, outcome.inliers, outcome.group_matches, len(connected), len(touched), len(links),
-                 1000 * (time.perf_counter() - t0))
+                 self.owner_ms[-1])
         self._last_loop_kf = kf.id
         self.loops_closed += 1
         self.detector.reset()
@@ -213,9 +221,10 @@ class LoopCloser:
                 a = m.parent.get(a)
             corrections[k] = by_id[a] if a is not None else fallback
         self._record_scales(m.transform_by_similarity(corrections))
+        self.owner_ms.append(1000 * (time.perf_counter() - t0))
         log.info("essential graph of %d keyframes, %d edges: chi2 %.3g -> %.3g in %.0f ms; map corrected in %.1f ms",
                  len(job.kf_ids), len(job.edges), result.chi2_initial, result.chi2_final, 1000 * result.seconds,
-                 1000 * (time.perf_counter() - t0))
+                 self.owner_ms[-1])
 
     def _record_scales(self, scales: dict[int, float]) -> None:
         for k, s in scales.items():

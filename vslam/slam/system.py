@@ -105,8 +105,8 @@ class Slam:
         cfg = self.config
         self.extractor = OrbExtractor(camera, cfg)
         vocabularies = Vocabularies()  # one load of the file, shared with a back end in this process
-        self._loops_before = 0
-        """Loops closed in the maps left behind."""
+        self._loops_before = (0, 0, 0.0)
+        """Loops closed, loop checks and the longest loop-closing step (ms) of the maps left behind."""
         self.tracker = Tracker(camera, cfg, vocabularies.get(cfg.vocabulary))
         self.backend = Backend(backend or ("process" if asynchronous else "inline"), cfg.vocabulary, vocabularies)
         self._start_map(Map(cfg.scale_factor, cfg.n_levels, cfg.covisibility_min_weight))
@@ -157,7 +157,14 @@ class Slam:
     @property
     def loops_closed(self) -> int:
         """Loops closed over the run's maps."""
-        return self._loops_before + self.mapper.loops.loops_closed
+        return self.loop_stats()[0]
+
+    def loop_stats(self) -> tuple[int, int, float]:
+        """Over the run's maps: ``(loops closed, loop checks, longest loop-closing step on the tracking thread in
+        ms)`` (see :attr:`vslam.slam.loop_closer.LoopCloser.owner_ms`)."""
+        closer = self.mapper.loops
+        closed, checks, longest = self._loops_before
+        return closed + closer.loops_closed, checks + closer.checks, max([longest, *closer.owner_ms])
 
     def track(self, image: np.ndarray, timestamp: float) -> FrameResult:
         """Track one ``(H, W)`` uint8 gray image taken at ``timestamp`` seconds."""
@@ -319,7 +326,7 @@ class Slam:
     def _start_map(self, the_map: Map) -> None:
         """Make ``the_map`` the one tracked and mapped into, with new frame records and a local mapper."""
         if hasattr(self, "mapper"):
-            self._loops_before += self.mapper.loops.loops_closed
+            self._loops_before = self.loop_stats()
         self.map = the_map
         self.records = FrameRecords(self.camera, self.config)
         self.mapper = LocalMapper(self.camera, self.config, the_map, self.backend, self._remove_keyframe)
