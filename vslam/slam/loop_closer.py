@@ -28,7 +28,7 @@ from vslam.slam.backend import Backend, Job, Result
 from vslam.slam.config import SlamConfig
 from vslam.slam.essential_graph import EssentialGraphJob, EssentialGraphResult
 from vslam.slam.keyframe_mapping import KeyframeView, LandmarkTable
-from vslam.slam.loop_closing import LoopJob, LoopOutcome
+from vslam.slam.loop_closing import MIN_BOW_MATCHES, LoopJob, LoopOutcome, bow_matches
 from vslam.slam.loop_detector import LoopDetector
 from vslam.slam.map import KeyFrame, Map
 from vslam.slam.sim3 import invert_similarity
@@ -94,8 +94,16 @@ class LoopCloser:
         if kf.id < self._last_loop_kf + LOOP_GAP_KEYFRAMES:
             self.detector.reset()
             return
-        candidates = [c for c in self.detector.candidates(m, kf) if c in m.keyframes][:MAX_CANDIDATES]
+        consistent = [c for c in self.detector.candidates(m, kf) if c in m.keyframes]
+        if not consistent:
+            return
+        # the first check of the verification, here: most candidates share too few landmark features to try
+        this = self._view(kf)
+        counts = {c: len(bow_matches(this, self._view(m.keyframes[c]), self.config)[0]) for c in consistent}
+        candidates = [c for c in consistent if counts[c] >= MIN_BOW_MATCHES][:MAX_CANDIDATES]
         if not candidates:
+            log.info("keyframe %d: loop candidates %s share too few features (%s < %d)", kf.id, consistent,
+                     [counts[c] for c in consistent], MIN_BOW_MATCHES)
             return
         t0 = time.perf_counter()
         self.backend.submit(self._loop_job(kf, candidates))

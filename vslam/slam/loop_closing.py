@@ -123,6 +123,23 @@ class _Table:
         return rows
 
 
+def bow_matches(a: KeyframeView, b: KeyframeView, cfg: SlamConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Keypoint pairs ``(ka, kb)`` ``(M,)`` of landmarks of keyframes ``a`` and ``b`` alike by descriptor: same
+    vocabulary node (all pairs without nodes), mutual best within ``match_threshold_low`` with a 0.75 ratio
+    test, and a consistent keypoint rotation."""
+    fa, fb = _features(a), _features(b)
+    ka, kb = np.flatnonzero(a.point_ids >= 0), np.flatnonzero(b.point_ids >= 0)
+    if a.nodes is not None and b.nodes is not None:
+        ia, ib = same_node_pairs(a.nodes[ka], b.nodes[kb])
+        dist = hamming_pairs(fa.descriptors[ka], fb.descriptors[kb], ia, ib)
+        qa, qb = mutual_best_pairs(ia, ib, dist, cfg.match_threshold_low, 0.75)
+    else:
+        qa, qb, _ = match_brute_force(fa.descriptors[ka], fb.descriptors[kb], cfg.match_threshold_low, 0.75)
+    ka, kb = ka[qa], kb[qb]
+    keep = rotation_consistent(fa.angles[ka], fb.angles[kb])
+    return ka[keep], kb[keep]
+
+
 def _features(view: KeyframeView) -> Features:
     assert view.features is not None, f"features of keyframe {view.id} missing from the loop job"
     return view.features
@@ -181,21 +198,6 @@ class _Verifier:
         """``(keypoints, table rows)`` of a view's landmarks."""
         kps = np.flatnonzero(view.point_ids >= 0)
         return kps, self.table.rows(view.point_ids[kps])
-
-    def bow_matches(self, a: KeyframeView, b: KeyframeView) -> tuple[np.ndarray, np.ndarray]:
-        """Keypoint pairs ``(ka, kb)`` of landmarks of ``a`` and ``b`` alike by descriptor."""
-        fa, fb = _features(a), _features(b)
-        ka, kb = np.flatnonzero(a.point_ids >= 0), np.flatnonzero(b.point_ids >= 0)
-        cfg = self.cfg
-        if a.nodes is not None and b.nodes is not None:
-            ia, ib = same_node_pairs(a.nodes[ka], b.nodes[kb])
-            dist = hamming_pairs(fa.descriptors[ka], fb.descriptors[kb], ia, ib)
-            qa, qb = mutual_best_pairs(ia, ib, dist, cfg.match_threshold_low, 0.75)
-        else:
-            qa, qb, _ = match_brute_force(fa.descriptors[ka], fb.descriptors[kb], cfg.match_threshold_low, 0.75)
-        ka, kb = ka[qa], kb[qb]
-        keep = rotation_consistent(fa.angles[ka], fb.angles[kb])
-        return ka[keep], kb[keep]
 
     def matches(self, cur: KeyframeView, cand: KeyframeView, kc: np.ndarray, kl: np.ndarray) -> Sim3Matches:
         fc, fl = _features(cur), _features(cand)
@@ -272,7 +274,7 @@ class _Verifier:
         job = self.job
         cur = job.kf
         cand = self.views[job.candidates[index]]
-        kc, kl = self.bow_matches(cur, cand)
+        kc, kl = bow_matches(cur, cand, self.cfg)
         if len(kc) < MIN_BOW_MATCHES:
             self.notes.append(f"candidate {cand.id}: {len(kc)} matches by vocabulary node (< {MIN_BOW_MATCHES})")
             return None
