@@ -116,6 +116,9 @@ class SlamConfig:
     """Largest rotation a loop may correct the current keyframe by, degrees. A loop corrects drift, and the
     rotation drift of visual SLAM stays within a few degrees even over kilometres; a larger "correction" comes
     from a place that merely looks the same (repeated textures, posters, tiles) and is rejected."""
+    loop_ba_iterations: int = 10
+    """Iterations of the global bundle adjustment queued after a loop correction (0: none; it stops early for a
+    new keyframe's mapping, as local bundle adjustment does, and the final refinement runs anyway)."""
     loop_consistency: int = 3
     """Consecutive keyframes whose loop candidates must agree (overlapping covisibility groups) before one is
     verified geometrically."""

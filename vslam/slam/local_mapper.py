@@ -49,7 +49,8 @@ class LocalMapper:
         self._recent = np.zeros(0, dtype=np.int64)
         self.applied_stale = 0
         """Bundle results dropped because a similarity correction came after their problem."""
-        self.loops = LoopCloser(camera, config, the_map, backend, self._apply_ops, _view, self._table)
+        self.loops = LoopCloser(camera, config, the_map, backend, self._apply_ops, _view, self._table,
+                                self.global_problem)
         """Loop detection and correction in this map."""
 
     # ------------------------------------------------------------------ state
@@ -237,6 +238,15 @@ class LocalMapper:
             return None
         return build_problem(m, self.camera, self.config, local, fixed, point_ids, self.config.ba_iterations,
                              (rows, kfs, kps))
+
+    def global_problem(self, iterations: int) -> BundleProblem | None:
+        """A bundle adjustment of every keyframe and landmark of the map, its first two keyframes fixed (a
+        monocular map's gauge, scale included), as the final refinement."""
+        m = self.map
+        kf_ids = sorted(m.keyframes)
+        if len(kf_ids) < 3:
+            return None
+        return build_problem(m, self.camera, self.config, kf_ids[2:], kf_ids[:2], m.live_ids(), iterations)
 
     def _after_bundle(self, problem: BundleProblem, result: BundleResult, protected: set[int]) -> None:
         if problem.epoch != self.map.epoch:

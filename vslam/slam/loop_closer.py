@@ -10,7 +10,8 @@ The flow, one loop at a time, beside tracking (the back end runs the two heavy s
    fused into them, the loop edge is recorded in the map, and the essential graph goes to the back end
    (:class:`~vslam.slam.essential_graph.EssentialGraphJob`).
 3. Its result: every keyframe (and the landmarks it made) is corrected by its optimized similarity; keyframes
-   made meanwhile follow their spanning-tree ancestor. The frame records follow their keyframes.
+   made meanwhile follow their spanning-tree ancestor. The frame records follow their keyframes. A global
+   bundle adjustment is queued (``SlamConfig.loop_ba_iterations``), applied as local ones are.
 
 Each correction bumps the map's epoch, so local bundle adjustments computed before are dropped.
 """
@@ -25,6 +26,7 @@ import numpy as np
 
 from vslam.camera import Camera
 from vslam.slam.backend import Backend, Job, Result
+from vslam.slam.bundle import BundleProblem
 from vslam.slam.config import SlamConfig
 from vslam.slam.essential_graph import EssentialGraphJob, EssentialGraphResult
 from vslam.slam.keyframe_mapping import KeyframeView, LandmarkTable
@@ -51,9 +53,11 @@ class LoopCloser:
 
     def __init__(self, camera: Camera, config: SlamConfig, the_map: Map, backend: Backend,
                  fuse: Callable[[np.ndarray], np.ndarray], view: Callable[[KeyFrame], KeyframeView],
-                 table: Callable[[np.ndarray], LandmarkTable]) -> None:
+                 table: Callable[[np.ndarray], LandmarkTable],
+                 global_problem: Callable[[int], BundleProblem | None]) -> None:
         """``fuse(ops)`` applies fusion operations to the map (returns the landmarks touched); ``view(kf)`` and
-        ``table(ids)`` pack keyframes and landmarks for a job (the local mapper's)."""
+        ``table(ids)`` pack keyframes and landmarks for a job; ``global_problem(iterations)`` is a bundle
+        adjustment of the whole map (the local mapper's)."""
         self.camera = camera
         self.config = config
         self.map = the_map
@@ -61,6 +65,7 @@ class LoopCloser:
         self._fuse = fuse
         self._view = view
         self._table = table
+        self._global_problem = global_problem
         self.detector = LoopDetector(config.loop_consistency)
         self.loops_closed = 0
         """Loops corrected so far."""
@@ -229,6 +234,9 @@ class LoopCloser:
                 a = m.parent.get(a)
             corrections[k] = by_id[a] if a is not None else fallback
         self._record_scales(m.transform_by_similarity(corrections))
+        problem = self._global_problem(self.config.loop_ba_iterations) if self.config.loop_ba_iterations else None
+        if problem is not None:
+            self.backend.submit(problem)
         self.owner_ms.append(1000 * (time.perf_counter() - t0))
         log.info("essential graph of %d keyframes, %d edges: chi2 %.3g -> %.3g in %.0f ms; map corrected in %.1f ms",
                  len(job.kf_ids), len(job.edges), result.chi2_initial, result.chi2_final, 1000 * result.seconds,
