@@ -185,8 +185,14 @@ def test_similarity_correction_moves_keyframes_and_landmarks_rigidly() -> None:
     sim[:3, :3] = 2.5 * so3_exp(np.array([0.3, -0.2, 0.1]))
     sim[:3, 3] = [1.0, -2.0, 0.5]
     epoch = m.epoch
-    m.transform_by_similarity({k: sim for k in m.keyframes})
+    scales = m.transform_by_similarity({k: sim for k in m.keyframes})
     assert m.epoch == epoch + 1
+    assert scales == pytest.approx({k: 2.5 for k in m.keyframes}) and m.keyframes[0].scale == pytest.approx(2.5)
+    # the viewing geometry moved with the landmarks: what a recomputation from the observations gives
+    moved = (m.normals[ids].copy(), m.min_distance[ids].copy(), m.max_distance[ids].copy())
+    m.update_landmarks(ids)
+    for got, want in zip(moved, (m.normals[ids], m.min_distance[ids], m.max_distance[ids]), strict=True):
+        np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(m.positions[ids], pts @ sim[:3, :3].T + sim[:3, 3], atol=1e-12)
     for k, pose in enumerate(poses):
         new = m.keyframes[k].cam_from_world
