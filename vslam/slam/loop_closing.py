@@ -213,6 +213,7 @@ class _Verifier:
         agree; returns all pairs ``(current keypoints, candidate keypoints)``."""
         t = self.job.landmarks
         s21 = invert_similarity(s12)
+        scale = float(np.cbrt(np.linalg.det(s12[:3, :3])))  # current units per candidate unit
         fc, fl = _features(cur), _features(cand)
         taken_c = np.zeros(len(fc), bool)
         taken_c[kc] = True
@@ -221,17 +222,18 @@ class _Verifier:
         lk, lrows = self.landmarks_of(cand)
         free_l = ~taken_l[lk]
         p2 = _transform(cand.cam_from_world, t.positions[lrows[free_l]])
-        q = _transform(s12, p2)  # in camera 1, current units
+        q = _transform(s12, p2)  # in camera 1, current units; distances in the landmark's (candidate) units
         li, ci = _search(self.k, self.job.camera, self.cfg, q, t.descriptors[lrows[free_l]],
-                         np.linalg.norm(p2, axis=1), t.max_distance[lrows[free_l]], t.min_distance[lrows[free_l]],
-                         fc, ~taken_c, SIM3_SEARCH_RADIUS_PX, self.cfg.match_threshold_high)
+                         np.linalg.norm(q, axis=1) / scale, t.max_distance[lrows[free_l]],
+                         t.min_distance[lrows[free_l]], fc, ~taken_c, SIM3_SEARCH_RADIUS_PX,
+                         self.cfg.match_threshold_high)
         forward = dict(zip(lk[free_l][li].tolist(), ci.tolist(), strict=True))  # cand kp -> cur kp
         ck, crows = self.landmarks_of(cur)
         free_c = ~taken_c[ck]
         p1 = _transform(cur.cam_from_world, t.positions[crows[free_c]])
-        q = _transform(s21, p1)  # in camera 2
+        q = _transform(s21, p1)  # in camera 2, candidate units; distances in the landmark's (current) units
         ci2, li2 = _search(self.k, self.job.camera, self.cfg, q, t.descriptors[crows[free_c]],
-                           np.linalg.norm(p1, axis=1), t.max_distance[crows[free_c]],
+                           np.linalg.norm(q, axis=1) * scale, t.max_distance[crows[free_c]],
                            t.min_distance[crows[free_c]], fl, ~taken_l, SIM3_SEARCH_RADIUS_PX,
                            self.cfg.match_threshold_high)
         agreed = [(c, lkp) for c, lkp in zip(ck[free_c][ci2].tolist(), li2.tolist(), strict=True)
