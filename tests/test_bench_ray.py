@@ -34,6 +34,8 @@ SAMPLE = REPO_ROOT / "datasets" / "tum_fr3_teddy_sample"
 CAMERA = REPO_ROOT / "calib" / "tum_fr3.yaml"
 
 needs_ray = pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="ray is not installed")
+#: the fault tests find the runs' processes in /proc
+needs_proc = pytest.mark.skipif(not Path("/proc/self/stat").is_file(), reason="no /proc (not Linux)")
 
 #: keys of summary.json / results.json whose values are timings or memory, different in every run
 TIMING = re.compile(r"(_s|fps|_ms_\w+|_ms|_mb)$")
@@ -73,8 +75,10 @@ def _suite(path: Path, entries: dict[str, Path], extra: tuple[str, ...] = ("--sy
 
 
 def _processes() -> dict[int, tuple[int, int, list[str]]]:
-    """pid -> (parent pid, session id, argv) of the processes of this machine."""
-    out = {}
+    """pid -> (parent pid, session id, argv) of the processes of this machine (none without /proc)."""
+    out: dict[int, tuple[int, int, list[str]]] = {}
+    if not Path("/proc/self/stat").is_file():
+        return out
     for d in Path("/proc").iterdir():
         if not d.name.isdigit():
             continue
@@ -201,7 +205,9 @@ def test_ray_bench_writes_the_files_of_a_serial_bench(
     assert serial.exit_code == on_ray.exit_code == 0
 
 
-def test_a_task_needs_only_the_sequence_on_its_node(sequences: dict[str, Path], tmp_path: Path) -> None:
+def test_a_task_needs_only_the_sequence_on_its_node(
+    sequences: dict[str, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """A task (called here without Ray) runs in a folder of its own, removed afterwards, and returns the run's
     files; the camera and ground-truth files travel with it, and its folder is named as the driver's. Here the
     run is one of a sweep: the setting reaches the SLAM."""
@@ -214,9 +220,11 @@ def test_a_task_needs_only_the_sequence_on_its_node(sequences: dict[str, Path], 
     setting = parse_sweep("n_features=400").settings[0]
     task = task_input(RunSpec(entry, 1, setting), tmp_path / "driver", root=REPO_ROOT)
     shutil.rmtree(camera.parent)  # not on "this node" any more: the task uses the copies it carries
-    before = set(Path(tempfile.gettempdir()).glob("vslam-bench-*"))
+    node_tmp = tmp_path / "node_tmp"
+    node_tmp.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(node_tmp))  # where the task makes its folder
     out = run_task(task)
-    assert set(Path(tempfile.gettempdir()).glob("vslam-bench-*")) == before
+    assert list(node_tmp.iterdir()) == []  # the task's folder is gone
     assert out.record.ok, out.record.error
     assert out.record.out_dir == str((tmp_path / "driver" / "w0" / "n_features=400" / "run1").resolve())
     assert out.record.entry == "w0 [n_features=400]"
@@ -230,6 +238,7 @@ def test_a_task_needs_only_the_sequence_on_its_node(sequences: dict[str, Path], 
 
 
 @needs_ray
+@needs_proc
 def test_a_killed_task_is_retried_and_one_killed_twice_is_a_failure(
     local_ray: ModuleType, sequences: dict[str, Path], tmp_path: Path
 ) -> None:
@@ -282,11 +291,13 @@ def test_a_killed_task_is_retried_and_one_killed_twice_is_a_failure(
 
 
 @needs_ray
+@needs_proc
 def test_ctrl_c_cancels_the_runs_left_and_tables_the_finished(sequences: dict[str, Path], tmp_path: Path) -> None:
     """``vslam bench --ray`` (its own local Ray) gets Ctrl-C (SIGINT to its process group, as from a terminal)
     while the second run goes on: that run is killed, the third never starts, the table has the first; exit
     130, nothing left running."""
-    suite = _suite(tmp_path / "suite.yaml", {"first": sequences["w0"], "second": SAMPLE, "third": sequences["w70"]})
+    long = _window(tmp_path / "long", 0, 100)  # the whole sample, at a path of this test's own
+    suite = _suite(tmp_path / "suite.yaml", {"first": sequences["w0"], "second": long, "third": sequences["w70"]})
     out, table = tmp_path / "out", tmp_path / "b.md"
     env = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
     env["PYTHONPATH"] = str(REPO_ROOT)
@@ -296,8 +307,8 @@ def test_ctrl_c_cancels_the_runs_left_and_tables_the_finished(sequences: dict[st
                                 stdout=so, stderr=se)
     try:
         assert _wait_until(lambda: (out / "first" / "run1" / "summary.json").is_file(), 90, 0.2)
-        assert _wait_until(lambda: bool(_runs_of(SAMPLE)), 30, 0.05)
-        running = set(_runs_of(SAMPLE))
+        assert _wait_until(lambda: bool(_runs_of(long)), 30, 0.05)
+        running = set(_runs_of(long))
         time.sleep(0.5)
         os.killpg(proc.pid, signal.SIGINT)
         proc.wait(timeout=60)

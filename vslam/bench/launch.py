@@ -66,7 +66,7 @@ def main(argv: list[str] | None = None) -> int:
     """Run ``vslam ARGS...`` with the settings of ``--set``; returns its exit code (2 for a bad ``--set``)."""
     from vslam.cli import main as vslam_main
 
-    parser = argparse.ArgumentParser(prog="python -m vslam.bench.launch", description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m vslam.bench.launch", description=(__doc__ or "").split("\n")[0])
     parser.add_argument("--set", action="append", default=[], metavar="KEY=JSON", help="a SlamConfig field")
     parser.add_argument("--parent-pid", type=int, metavar="PID", help="end when this parent process is gone")
     parser.add_argument("command", nargs=argparse.REMAINDER, help="the vslam command and its arguments")

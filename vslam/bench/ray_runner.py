@@ -137,6 +137,8 @@ def ray_session(address: str | None) -> Iterator[ModuleType]:
     if address is None:
         address = os.environ.get("RAY_ADDRESS") or None
     ray = import_ray(local=address is None)
+    if address is not None:
+        check_address(address)
     if ray.is_initialized():
         yield ray
         return
@@ -144,7 +146,6 @@ def ray_session(address: str | None) -> Iterator[ModuleType]:
     if address is None:
         kwargs |= {"address": "local", "num_cpus": max(os.cpu_count() or 1, RUN_CPUS), "include_dashboard": False}
     else:
-        check_address(address)
         kwargs["address"] = address
     try:
         ray.init(**kwargs)
