@@ -43,6 +43,15 @@ wall_s),
 feed_s), ``finish_s`` (the final refinement, ``Slam.finish``), ``track_ms_median``, ``track_ms_p95``,
 ``mapping_ms_median``, ``peak_rss_mb``, ``skipped_frames`` (unreadable images), ``states`` (frames per tracking
 state) and, against ground truth, ``ate_rmse_m``, ``ate_matched`` and ``scale`` (``null`` without ground truth).
+It also has ``lost_runs`` (``[first frame, length]``, in frames fed, of each run of frames not tracked after the
+first tracked one: :mod:`vslam.lost_runs`), ``relocalization_frames_max`` (the longest of those runs after which
+tracking came back in the same map; ``null`` if none did) and ``edit`` (:meth:`SequenceEdit.to_json`, ``null``
+without an edit).
+
+Sequence edits (``edit``, ``vslam run --reverse / --palindrome / --jump-back A:B / --blackout START:COUNT``;
+:mod:`vslam.sources.edit`) re-order, re-time or black out the frames of the opened sequence (after
+``max_frames``); the ground truth of the run (``groundtruth.tum``, the ATE) is then the edited one, a pose per
+frame of the edited sequence at its new timestamp.
 """
 
 from __future__ import annotations
@@ -75,6 +84,7 @@ if TYPE_CHECKING:
     from vslam.slam.system import FrameResult
     from vslam.sources import Frame, Sequence
     from vslam.sources.base import FrameRef
+    from vslam.sources.edit import SequenceEdit
     from vslam.trajectory.evaluate import Evaluation
     from vslam.viewer.live import LiveViewer
 
@@ -130,6 +140,9 @@ class RunConfig:
     """With :attr:`map`: localization mode, tracking against the map without adding keyframes or changing it."""
     loop_closure: bool = True
     """Detect revisited places and correct the map by them (``SlamConfig.loop_closure``)."""
+    edit: SequenceEdit | None = None
+    """Play the sequence reversed, as a palindrome, with a jump back or a blackout (:mod:`vslam.sources.edit`);
+    the run's ground truth is then the edited sequence's. ``None``: as it is."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -183,6 +196,7 @@ def run(
     map: str | Path | None = None,  # noqa: A002 - the option's name
     localize: bool = False,
     loop_closure: bool = True,
+    edit: SequenceEdit | None = None,
 ) -> RunResult:
     """Run SLAM on a sequence; see the module docstring and :class:`RunConfig` for the arguments.
 
@@ -208,6 +222,7 @@ def run(
         map=None if map is None else Path(map),
         localize=localize,
         loop_closure=loop_closure,
+        edit=edit,
     )
     return run_config(config)
 
@@ -419,6 +434,10 @@ def run_config(config: RunConfig, viewer: LiveViewer | None = None) -> RunResult
         raise InputError(f"mode '{config.mode}' is not supported (choose from {', '.join(MODES)})")
     start = time.perf_counter()
     sequence = open_sequence(config.path, _load_camera(config.camera), config.fps, config.max_frames)
+    if config.edit is not None:
+        from vslam.sources.edit import edit_sequence
+
+        sequence = edit_sequence(sequence, config.edit)
     camera = sequence.camera
     if config.out is not None:
         from vslam.outputs import make_out_dir
@@ -549,6 +568,10 @@ def run_config(config: RunConfig, viewer: LiveViewer | None = None) -> RunResult
     mapping_ms = [r.mapping_ms for r in results]
     frame_ms = [r.track_ms + r.mapping_ms for r in results]
     states = {s.value: sum(1 for r in results if r.state == s) for s in TrackingState}
+    from vslam.lost_runs import lost_runs, relocalization_frames_max
+
+    lost = lost_runs([r.state == TrackingState.OK for r in results])
+    map_of = {int(i): m for m, (idx, _, _) in enumerate(per_map) for i in idx}
     ev = evaluation
     summary: dict[str, Any] = {
         "sequence": sequence.name,
@@ -617,6 +640,9 @@ def run_config(config: RunConfig, viewer: LiveViewer | None = None) -> RunResult
         "viewer_snapshots": None if viewer is None else viewer.published,
         "viewer_drawn": None if viewer is None else viewer.drawn,
         "viewer_thread_cpu_s": None if viewer is None else viewer.cpu_s,
+        "lost_runs": [[start, length] for start, length in lost],
+        "relocalization_frames_max": relocalization_frames_max(lost, len(results), map_of),
+        "edit": None if config.edit is None else config.edit.to_json(),
     })
     if ev is not None:
         log.info("ATE %.4f m (%s, %d poses)", ev.ate.stats.rmse, EVAL_ALIGN, ev.association.matched)

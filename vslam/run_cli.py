@@ -4,8 +4,9 @@ Writes ``trajectory.tum``, ``keyframes.tum``, ``points.ply``, ``summary.json`` a
 ``groundtruth.tum`` into ``--out`` (default ``out/<sequence folder name>``), prints a summary and, when the
 sequence has ground truth, ends with its ATE. ``--realtime`` feeds the frames at the sequence's rate, as a live
 camera would, and drops (and counts) the frames that the tracker is too busy to take (see
-:mod:`vslam.pipeline`). Exit codes: 0 done, 2 bad input (one line on stderr), 130 interrupted by Ctrl-C (the
-outputs of the frames done so far are written).
+:mod:`vslam.pipeline`). ``--reverse``, ``--palindrome``, ``--jump-back A:B`` and ``--blackout START:COUNT`` edit the
+sequence to stress tracking and relocalization (:mod:`vslam.sources.edit`). Exit codes: 0 done, 2 bad input (one
+line on stderr), 130 interrupted by Ctrl-C (the outputs of the frames done so far are written).
 """
 
 from __future__ import annotations
@@ -13,9 +14,12 @@ from __future__ import annotations
 import argparse
 import logging
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from vslam.pipeline import MODES, RunConfig, RunResult, run_config
+
+if TYPE_CHECKING:
+    from vslam.sources.edit import SequenceEdit
 
 log = logging.getLogger(__name__)
 
@@ -72,11 +76,46 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "the map without adding keyframes or changing it (lost frames relocalize)")
     parser.add_argument("--no-loop-closure", action="store_true",
                         help="do not detect revisited places or correct the map by them (for comparison)")
+    edit = parser.add_argument_group(
+        "sequence edits", "play the sequence (after --max-frames) edited, to stress tracking and relocalization; "
+        "re-ordered frames are re-timed at the frame period and the ground truth (groundtruth.tum, ATE) follows "
+        "them; one of --reverse / --palindrome / --jump-back, with or without --blackout")
+    edit.add_argument("--reverse", action="store_true", help="play the frames in reverse order: n-1, ..., 0")
+    edit.add_argument("--palindrome", action="store_true",
+                      help="play forward, then backward: 0, ..., n-1, n-2, ..., 0 (as run_peer.py --palindrome)")
+    edit.add_argument("--jump-back", metavar="A:B",
+                      help="after frame A, feed the frames from B on again (A > B): 0, ..., A, B, ..., n-1")
+    edit.add_argument("--blackout", metavar="START:COUNT",
+                      help="replace COUNT frames from position START on (0-based, in the edited order) by black "
+                      "images of the same size")
     parser.add_argument("--quiet", action="store_true", help="no progress bar; print only the last line")
 
 
+def edit_from_args(args: argparse.Namespace) -> SequenceEdit | None:
+    """The :class:`SequenceEdit` of the edit options (``None`` without one); :class:`InputError` naming the
+    option for a bad value."""
+    from vslam.errors import InputError
+    from vslam.sources.edit import EditError, SequenceEdit, parse_pair
+
+    order = [flag for flag, on in (("--reverse", args.reverse), ("--palindrome", args.palindrome),
+                                   ("--jump-back", args.jump_back is not None)) if on]
+    if len(order) > 1:
+        raise InputError(f"{' and '.join(order)} exclude each other: choose one of --reverse, --palindrome, "
+                         "--jump-back (--blackout goes with any)")
+    if not order and args.blackout is None:
+        return None
+    jump = None if args.jump_back is None else parse_pair(args.jump_back, "--jump-back", ("A", "B"))
+    blackout = None if args.blackout is None else parse_pair(args.blackout, "--blackout", ("START", "COUNT"))
+    try:
+        return SequenceEdit(reverse=args.reverse, palindrome=args.palindrome, jump_back=jump, blackout=blackout)
+    except EditError as exc:
+        flag = f"--{exc.field.replace('_', '-')}"
+        raw = args.jump_back if exc.field == "jump_back" else args.blackout
+        raise InputError(f"{flag} {raw}: {exc.problem}") from None
+
+
 def config_from_args(args: argparse.Namespace) -> RunConfig:
-    """The :class:`RunConfig` of parsed ``vslam run`` arguments."""
+    """The :class:`RunConfig` of parsed ``vslam run`` arguments (:class:`InputError` for bad edit options)."""
     path = Path(args.path)
     out = Path(args.out) if args.out else Path("out") / (path.resolve().name or "run")
     return RunConfig(
@@ -96,6 +135,7 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
         map=None if args.map is None else Path(args.map),
         localize=args.localize,
         loop_closure=not args.no_loop_closure,
+        edit=edit_from_args(args),
     )
 
 
@@ -123,6 +163,13 @@ def summary_lines(result: RunResult) -> list[str]:
         f"{_num(s['track_ms_median'], '.1f')} p95 {_num(s['track_ms_p95'], '.1f')}, mapping ms median "
         f"{_num(s['mapping_ms_median'], '.1f')}, peak RSS {s['peak_rss_mb']:.0f} MB",
     ]
+    runs = s.get("lost_runs") or []
+    if result.config.edit is not None or runs:
+        edit = "" if result.config.edit is None else f"edit: {result.config.edit.describe()}; "
+        shown = ", ".join(f"{a}+{n}" for a, n in runs[:10]) + (", ..." if len(runs) > 10 else "")
+        reloc = s.get("relocalization_frames_max")
+        lines.insert(1, edit + (f"lost runs (first frame+length): {shown}; longest before tracking came back: "
+                                f"{'-' if reloc is None else reloc} frames" if runs else "no frame lost"))
     if result.interrupted:
         lines.append("interrupted: outputs cover the frames done so far")
     if result.written:

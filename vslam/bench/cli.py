@@ -219,7 +219,8 @@ def bench(
     if peer is not None:
         unknown = [e.name for e in entries if peer_sequence(e, peer) is None]
         if unknown:
-            log.warning("no peer run for %s: run_peer.py does not know the sequence (it knows %s under %s)",
+            log.warning("no peer run for %s: run_peer.py does not know the sequence or cannot make its edit (it "
+                        "knows %s under %s, and --palindrome)",
                         ", ".join(unknown), ", ".join(PEER_SEQUENCES), peer.data)
     peer_records: dict[str, list[RunRecord]] = {}
     interrupted = False

@@ -35,6 +35,9 @@ PEER_SEQUENCES: dict[str, tuple[str, tuple[str, ...]]] = {
     "tum_fr3_teddy": ("tum_fr3_teddy", ("mono", "rgbd")),
     "kitti_07/sequences/07": ("kitti_07", ("mono",)),
 }
+#: largest difference between a timestamp the peer was fed and the same frame's in our edit of the sequence (the peer
+#: writes them with 6 decimals)
+FED_STAMP_TOL_S = 1e-4
 #: seconds added to ``RUN_TIMEOUT_S`` (given to ``run_peer.py --timeout``) before the peer is stopped
 PEER_TIMEOUT_MARGIN_S = 300.0
 
@@ -69,10 +72,22 @@ class PeerConfig:
         return "paced" if self.realtime else "unpaced"
 
 
+def peer_edit_arguments(entry: SuiteEntry) -> list[str] | None:
+    """The ``run_peer.py`` options that make the entry's sequence edit, or ``None`` when it has none that feeds the
+    same frames: only ``palindrome`` (``--palindrome``, the same order and timestamps). Its ``--jump-back N`` is
+    another edit (the whole sequence, then frames ``0 .. N-1`` again), and it has no reverse or blackout."""
+    edit = entry.edit
+    if edit is None or edit.is_identity:
+        return []
+    if edit.palindrome and edit.blackout is None:
+        return ["--palindrome"]
+    return None
+
+
 def peer_sequence(entry: SuiteEntry, peer: PeerConfig) -> str | None:
     """The ``run_peer.py --sequence`` name of an entry, or ``None`` when the peer does not know the entry's
-    sequence and mode (or the entry is estimate-only)."""
-    if entry.estimate_only or entry.path is None:
+    sequence and mode or cannot make its edit (:func:`peer_edit_arguments`), or the entry is estimate-only."""
+    if entry.estimate_only or entry.path is None or peer_edit_arguments(entry) is None:
         return None
     try:
         rel = entry.path.resolve().relative_to(peer.data.resolve()).as_posix()
@@ -104,6 +119,7 @@ def peer_command(entry: SuiteEntry, sequence: str, out_dir: Path, peer: PeerConf
         cmd.append("--no-realtime")
     if entry.max_frames is not None:
         cmd += ["--max-frames", str(entry.max_frames)]
+    cmd += peer_edit_arguments(entry) or []
     if peer.vocab is not None:
         cmd += ["--vocab", str(peer.vocab)]
     return cmd
@@ -168,8 +184,9 @@ def _fed_stamps(config_dir: Path) -> np.ndarray:
 def peer_reference(entry: SuiteEntry, config_dir: Path, run_dir: Path) -> Path:
     """The ground truth to evaluate a peer run against: the entry's ``groundtruth``, or else the dataset's own
     ground truth over the span of the frames the peer was fed, read with our readers (as ``vslam run`` writes
-    its ``groundtruth.tum``) and written to ``run_dir/groundtruth.tum``. Raises :class:`InputError` without
-    one."""
+    its ``groundtruth.tum``) and written to ``run_dir/groundtruth.tum``; for an entry with an edit, the edited
+    ground truth that ``vslam run`` evaluates against, after checking that the peer was fed the same timestamps.
+    Raises :class:`InputError` without one, or when the peer's frames are not the edit's."""
     if entry.groundtruth is not None:
         return entry.groundtruth
     from vslam.camera import Camera
@@ -181,11 +198,19 @@ def peer_reference(entry: SuiteEntry, config_dir: Path, run_dir: Path) -> Path:
     sequence = open_sequence(
         entry.path, None if entry.camera is None else Camera.load(entry.camera), None, entry.max_frames
     )
-    if sequence.groundtruth is None:
-        raise InputError("no ground truth (neither groundtruth: nor one in the dataset)", path=entry.path)
     stamps = _fed_stamps(config_dir)
     if len(stamps) == 0:
         raise InputError("the peer was fed no frame", path=config_dir / "frames_fed.tsv")
+    if entry.edit is not None:
+        from vslam.sources.edit import EditedSequence, edit_sequence
+
+        sequence = edit_sequence(sequence, entry.edit)
+        ours = sequence.timestamps if isinstance(sequence, EditedSequence) else None
+        if ours is not None and (len(ours) != len(stamps) or float(np.max(np.abs(ours - stamps))) > FED_STAMP_TOL_S):
+            raise InputError(f"the peer was fed {len(stamps)} frames that are not those of the edit "
+                             f"{entry.edit.describe()} ({len(ours)} frames)", path=config_dir / "frames_fed.tsv")
+    if sequence.groundtruth is None:
+        raise InputError("no ground truth (neither groundtruth: nor one in the dataset)", path=entry.path)
     path = run_dir / "groundtruth.tum"
     write_trajectory(path, groundtruth_span(sequence.groundtruth, float(stamps.min()), float(stamps.max())), "tum")
     return path

@@ -106,6 +106,8 @@ def run_command(
         cmd += ["--max-frames", str(entry.max_frames)]
     if realtime:
         cmd.append("--realtime")
+    if entry.edit is not None:
+        cmd += entry.edit.arguments()
     return cmd + list(entry.extra_args)
 
 

@@ -16,6 +16,11 @@ Each entry::
       max_dt: 0.02                 # optional association window, seconds
       allow_duplicates: false      # optional: accept repeated timestamps in the trajectory files
       kitti: false                 # optional: also compute the KITTI odometry metric
+      edit: {jump_back: [140, 60]} # optional sequence edit: reverse / palindrome: true, jump_back: [A, B],
+                                   # blackout: [START, COUNT] (`vslam run --reverse` ...; vslam.sources.edit)
+
+An entry with an ``edit`` is evaluated against the run's own ``groundtruth.tum`` (the edited ground truth), so it
+takes no ``groundtruth`` (nor an ``estimate``); give it a name of its own (names are unique).
 
 Relative paths are taken relative to the suite file's folder when they exist there, otherwise relative to the
 root: the repository checkout the bench runs from, i.e. the current working directory or ``vslam bench --root DIR``
@@ -28,13 +33,16 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import yaml
 
 from vslam.errors import InputError
 from vslam.trajectory.align import ALIGN_METHODS, AlignMethod
 from vslam.trajectory.associate import DEFAULT_MAX_DT
+
+if TYPE_CHECKING:
+    from vslam.sources.edit import SequenceEdit
 
 log = logging.getLogger(__name__)
 
@@ -67,6 +75,7 @@ _KEYS = {
     "max_dt",
     "allow_duplicates",
     "kitti",
+    "edit",
 }
 
 
@@ -89,6 +98,7 @@ class SuiteEntry:
         max_dt: association window, seconds.
         allow_duplicates: accept repeated timestamps in the trajectory files.
         kitti: also compute the KITTI odometry metric.
+        edit: the sequence edit of the runs (``vslam run --reverse`` ...), or ``None``.
     """
 
     name: str
@@ -105,6 +115,7 @@ class SuiteEntry:
     max_dt: float = DEFAULT_MAX_DT
     allow_duplicates: bool = False
     kitti: bool = False
+    edit: SequenceEdit | None = None
 
     @property
     def estimate_only(self) -> bool:
@@ -142,6 +153,27 @@ def _int(raw: dict[str, Any], key: str, suite: Path, minimum: int = 1) -> int | 
     if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
         raise InputError(f"entry '{raw.get('name')}': '{key}' must be an integer >= {minimum}", path=suite)
     return value
+
+
+def _edit(raw: dict[str, Any], suite: Path) -> SequenceEdit | None:
+    """The entry's ``edit:`` mapping as a :class:`SequenceEdit` (``None`` without one); InputError naming the
+    entry and the key for a bad one."""
+    value = raw.get("edit")
+    if value is None:
+        return None
+    name = raw.get("name")
+    if not isinstance(value, dict):
+        raise InputError(f"entry '{name}': edit must be a mapping, e.g. edit: {{jump_back: [140, 60]}}", path=suite)
+    if raw.get("groundtruth") is not None or raw.get("estimate") is not None:
+        raise InputError(f"entry '{name}': an edited sequence is evaluated against the run's edited groundtruth.tum: "
+                         "drop 'groundtruth' / 'estimate'", path=suite)
+    from vslam.sources.edit import EditError, SequenceEdit
+
+    try:
+        return SequenceEdit.from_mapping(value)
+    except EditError as exc:
+        key = "edit" if exc.field == "edit" else f"edit.{exc.field}"
+        raise InputError(f"entry '{name}': {key}: {exc.problem}", path=suite) from None
 
 
 def _entry(raw: Any, index: int, suite: Path, root: Path) -> SuiteEntry:
@@ -184,6 +216,7 @@ def _entry(raw: Any, index: int, suite: Path, root: Path) -> SuiteEntry:
         max_dt=float(max_dt),
         allow_duplicates=bool(raw.get("allow_duplicates", False)),
         kitti=bool(raw.get("kitti", False)),
+        edit=_edit(raw, suite),
     )
 
 

@@ -12,7 +12,8 @@ Layouts, checked in this order:
 * ``images``: any other folder: its image files in natural order (``img2`` before ``img10``).
 
 The modules, one per layout: :mod:`.base` (shared types), :mod:`.images` (folders and videos), :mod:`.tum`,
-:mod:`.euroc`, :mod:`.kitti`.
+:mod:`.euroc`, :mod:`.kitti`. :mod:`.edit` plays an opened sequence reversed, as a palindrome, with a jump back or
+a blackout (:func:`edit_sequence`, :class:`SequenceEdit`).
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ from vslam.sources.base import (
     SequenceInfo,
     natural_key,
 )
+from vslam.sources.edit import EditedSequence, SequenceEdit, edit_sequence
 from vslam.sources.euroc import euroc_root, open_euroc
 from vslam.sources.images import VideoSequence, open_image_folder, open_video
 from vslam.sources.kitti import is_kitti, open_kitti
@@ -40,13 +42,16 @@ from vslam.sources.tum import is_tum, open_tum
 
 __all__ = [
     "LAYOUTS",
+    "EditedSequence",
     "FileSequence",
     "Frame",
     "Layout",
     "Sequence",
+    "SequenceEdit",
     "SequenceInfo",
     "VideoSequence",
     "detect_layout",
+    "edit_sequence",
     "natural_key",
     "open_sequence",
 ]
