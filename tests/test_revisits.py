@@ -38,10 +38,13 @@ def frames() -> TumFrames:
     return tum_frames(SAMPLE)
 
 
-def transfer_errors(frames: TumFrames, a: int, b: int, pa: np.ndarray, pb: np.ndarray) -> np.ndarray:
+def transfer_errors(frames: TumFrames, a: int, b: int, pa: np.ndarray, pb: np.ndarray) -> np.ndarray | None:
     """Pixel distances ``(m,)`` between ``pb`` and where the ground truth and frame ``a``'s depth put ``pa`` in
-    frame ``b`` (keypoints without depth left out)."""
+    frame ``b`` (keypoints without depth left out); None when a pose or the depth image is missing."""
     cam = frames.camera
+    known = np.all(np.isfinite(frames.poses[[a, b]]))
+    if not known or frames.depth_paths[a] is None:
+        return None
     depth = cv2.imread(str(frames.depth_paths[a]), cv2.IMREAD_UNCHANGED).astype(float) / (cam.depth_scale or 5000)
     u = np.clip(np.rint(pa[:, 0]).astype(int), 0, cam.width - 1)
     v = np.clip(np.rint(pa[:, 1]).astype(int), 0, cam.height - 1)
@@ -72,6 +75,7 @@ def test_forward_frames_every_pair_passes_its_own_check_and_the_ground_truth(
     camera = Camera.load(CAMERA)
     images = read_images([str(p) for p in files], camera)
     frame_of = {p.name: frames.paths.index(p) for p in files}
+    checked = 0
     for p in pairs:
         i, j = p["i"], p["j"]
         assert 0 <= i < j < len(files) and 0 < p["score"] <= 1
@@ -81,12 +85,13 @@ def test_forward_frames_every_pair_passes_its_own_check_and_the_ground_truth(
         assert geo.confirmed and geo.n_inliers == p["inliers"] >= geo.min_inliers
         # and the ground truth: the inlier matches are true correspondences
         a, b = frame_of[result["images"][i]], frame_of[result["images"][j]]
-        if not (np.all(np.isfinite(frames.poses[a])) and np.all(np.isfinite(frames.poses[b]))):
-            continue
         m = geo.matches[geo.inliers]
         err = transfer_errors(frames, a, b, images.features[i].undistorted[m[:, 0]],
                               images.features[j].undistorted[m[:, 1]])
-        assert np.median(err) < WRONG_MATCH_PX, (result["images"][i], result["images"][j], np.median(err))
+        if err is not None:
+            checked += 1
+            assert np.median(err) < WRONG_MATCH_PX, (result["images"][i], result["images"][j], np.median(err))
+    assert checked >= 0.8 * len(pairs)
     # neighbours 4 frames apart always show the same place: every one of them is found
     found = {(p["i"], p["j"]) for p in pairs}
     assert all((i, i + 1) in found for i in range(len(files) - 1))
@@ -127,7 +132,7 @@ def test_known_revisits_of_a_forward_then_backward_folder_are_found(tmp_path: Pa
         m = geo.matches[geo.inliers]
         err = transfer_errors(frames, frame[i], frame[j], images.features[i].undistorted[m[:, 0]],
                               images.features[j].undistorted[m[:, 1]])
-        assert np.median(err) < WRONG_MATCH_PX
+        assert err is None or np.median(err) < WRONG_MATCH_PX
     backward = [k for k in range(len(frame)) if k not in forward and np.all(np.isfinite(pos[frame[k]]))]
     answerable = [k for k in backward if np.nanmin(np.linalg.norm(pos[[frame[f] for f in forward]] - pos[frame[k]],
                                                                axis=1)) <= 0.1]
