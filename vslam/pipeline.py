@@ -142,7 +142,9 @@ class RunConfig:
     """Detect revisited places and correct the map by them (``SlamConfig.loop_closure``)."""
     edit: SequenceEdit | None = None
     """Play the sequence reversed, as a palindrome, with a jump back or a blackout (:mod:`vslam.sources.edit`);
-    the run's ground truth is then the edited sequence's. ``None``: as it is."""
+    the run's ground truth is then the edited sequence's, and frame indices (``RunResult.frame_indices``, the
+    progress) are positions in the edited order. In live-camera mode the edited frames are decoded in order, the
+    superseded ones decoded and dropped (as a video's). ``None``: as it is."""
 
 
 @dataclass(frozen=True, eq=False)

@@ -38,11 +38,11 @@ len - 1``, so progress and per-frame outputs follow the edited sequence); :attr:
 one's source position. ``Frame.path`` is the source image file, ``""`` for a black frame. An unreadable source
 image is skipped (and counted) as in the plain sequence.
 
-**Ground truth**: the pose of output frame ``k`` is the ground-truth pose of its source frame (the one nearest in
-time to the source frame's timestamp, within :data:`vslam.trajectory.associate.DEFAULT_MAX_DT`: the evaluator's
-own association) at output timestamp ``k``; black frames keep theirs; a frame whose source has none has none. The
-edited ground truth therefore has one pose per output frame, and ATE and tracked fractions of an edited run are
-computed as for any run.
+**Ground truth**: output frame ``k`` gets the ground-truth pose of its source frame (the one nearest in time to the
+source frame's timestamp, within :data:`vslam.trajectory.associate.DEFAULT_MAX_DT`: the evaluator's own
+association), stamped with output frame ``k``'s new timestamp; black frames keep theirs; a frame whose source has
+none has none. The edited ground truth therefore has one pose per output frame, and ATE and tracked fractions of an
+edited run are computed as for any run.
 
 Videos are decoded in order: they take a blackout but no order edit (extract the frames to a folder for that).
 """
