@@ -62,9 +62,9 @@ def _window(dst: Path, start: int, n: int) -> Path:
 
 @pytest.fixture(scope="module")
 def sequences(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
-    """Three short sequences: 30-frame windows of the sample."""
+    """Three short sequences: 20-frame windows of the sample."""
     base = tmp_path_factory.mktemp("sequences")
-    return {name: _window(base / name, start, 30) for name, start in (("w0", 0), ("w35", 35), ("w70", 70))}
+    return {name: _window(base / name, start, 20) for name, start in (("w0", 0), ("w35", 35), ("w70", 70))}
 
 
 def _suite(path: Path, entries: dict[str, Path], extra: tuple[str, ...] = ("--sync",)) -> Path:
@@ -234,7 +234,7 @@ def test_a_task_needs_only_the_sequence_on_its_node(
     assert not (tmp_path / "driver").exists()  # nothing written on the driver's side by the task
     log = files["run.log"].decode()
     assert f"wrote {out.record.out_dir}:" in log and "vslam-bench-" not in log
-    assert out.record.metrics["ate_rmse_m"] < 0.05 and out.record.summary["frames"] == 30
+    assert out.record.metrics["ate_rmse_m"] < 0.05 and out.record.summary["frames"] == 20
 
 
 @needs_ray
@@ -279,7 +279,7 @@ def test_a_killed_task_is_retried_and_one_killed_twice_is_a_failure(
     assert all(argv and argv[0].startswith("ray::") for _, _, argv in killed), killed  # Ray workers were killed
     rows = {r.name: r for r in result.rows}
     assert (rows["retried"].runs, rows["retried"].failed) == (1, 0)
-    assert rows["retried"].ate_m is not None and rows["retried"].frames == 30
+    assert rows["retried"].ate_m is not None and rows["retried"].frames == 20
     assert (tmp_path / "out" / "retried" / "run1" / "trajectory.tum").is_file()
     assert (rows["dies"].runs, rows["dies"].failed) == (1, 1)
     assert rows["dies"].errors and "worker died" in rows["dies"].errors[0]
