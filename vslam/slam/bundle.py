@@ -51,7 +51,8 @@ class BundleProblem:
     remove_outliers: bool = True
     """Whether to drop failing observations between the two solves."""
     solver: str = "schur"
-    """``schur``: :func:`vslam.slam.bundle_schur.solve` (numpy, Schur complement); ``gtsam``: :func:`solve`."""
+    """``schur``: :func:`vslam.slam.bundle_schur.solve` (numpy, Schur complement); ``gtsam``: :func:`solve`;
+    ``ceres``: :func:`vslam.slam.bundle_colmap.solve` (pycolmap)."""
     epoch: int = 0
     """The map's :attr:`~vslam.slam.map.Map.epoch` when the problem was made (a later correction makes the
     result stale)."""
@@ -169,6 +170,10 @@ def solve_any(problem: BundleProblem, should_stop: Callable[[], bool] | None = N
     early (see :func:`vslam.slam.bundle_schur.solve`)."""
     if problem.solver == "gtsam":
         return solve(problem)
+    if problem.solver == "ceres":
+        from vslam.slam.bundle_colmap import solve as solve_ceres
+
+        return solve_ceres(problem)
     from vslam.slam.bundle_schur import solve as solve_schur
 
     return solve_schur(problem, should_stop)

@@ -128,7 +128,8 @@ class SlamConfig:
     """Levenberg-Marquardt iterations of local bundle adjustment (after the outlier pass)."""
     ba_solver: str = "schur"
     """Bundle-adjustment solver: ``schur`` (numpy Levenberg-Marquardt with a Schur complement, about 3.5x faster
-    on local problems, docs/benchmarks_bundle.md) or ``gtsam`` (the reference; same cost and stopping rule)."""
+    on local problems, docs/benchmarks_bundle.md), ``gtsam`` (the reference; same cost and stopping rule) or
+    ``ceres`` (pycolmap's Ceres, :mod:`vslam.slam.bundle_colmap`; global problems: docs/benchmarks_global_ba.md)."""
     final_ba_iterations: int = 20
     """Iterations of the global bundle adjustment at the end of a run (0 disables it)."""
     seed: int = 0
