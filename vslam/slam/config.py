@@ -56,6 +56,11 @@ class SlamConfig:
     """Hamming distance for strict searches (triangulation, initialization)."""
     ratio: float = 0.9
     """Best-to-second-best Hamming ratio for projection searches."""
+    keyframe_match_ratio: float = 0.9
+    """Ratio of the matching of a frame with a keyframe's keypoints when there is no pose to search around
+    (relocalization, the reference-keyframe fallback): against every keypoint of the frame, followed by PnP
+    RANSAC. On the TUM sample after a 10-frame blackout, 0.75 left 14-45 matches of the nearest keyframe's 315
+    and PnP failed; 0.9 gave 71-112 matches and 30-63 PnP inliers."""
     min_tracked: int = 30
     """Fewest pose inliers for the frame to count as tracked."""
     covisible_keyframes: int = 10

@@ -27,6 +27,10 @@ from vslam.transforms import interpolate_poses, invert_pose, orthonormalize_pose
 log = logging.getLogger(__name__)
 
 
+RELOCALIZATION_RADIUS_SCALE = 2.5
+"""Widening of the first local-map search after a relocalization's PnP (whose pose rests on one keyframe's
+landmarks and can be a few pixels off)."""
+
 class TrackingState(enum.Enum):
     """State of the tracker after a frame."""
 
@@ -187,11 +191,7 @@ class Tracker:
                     result = self.stages.track_keyframe(the_map, features, the_map.keyframes[last.ref_kf])
         else:
             with clock.stage("relocalization"):
-                for kf_id in self._relocalization_candidates(the_map, features):
-                    result = self.stages.track_keyframe(the_map, features, the_map.keyframes[kf_id])
-                    if result is not None:
-                        log.info("relocalized against keyframe %d", kf_id)
-                        break
+                return self._relocalize(the_map, features, grid, clock)
         if result is None:
             return None
         cfg = self.config
@@ -204,17 +204,41 @@ class Tracker:
             return None
         return result, counts, visible
 
+    def _relocalize(self, the_map: Map, features: Features, grid: PixelGrid,
+                    clock: StageClock) -> tuple[TrackResult, dict[int, int], np.ndarray] | None:
+        """A lost frame: PnP against each candidate keyframe, each pose then tracked against the local map; the
+        candidate whose pose the local map supports best wins. A pose from one keyframe's landmarks alone can be
+        off (fresh landmarks of a short baseline, all in one part of the image) while its own matches still fit
+        it. The local map is searched coarsely first (``RELOCALIZATION_RADIUS_SCALE`` times the radius, as
+        ORB-SLAM widens its search right after relocalizing), then as usual from the pose that gives."""
+        best: tuple[TrackResult, dict[int, int], np.ndarray] | None = None
+        best_kf = -1
+        for kf_id in self._relocalization_candidates(the_map, features):
+            first = self.stages.track_keyframe(the_map, features, the_map.keyframes[kf_id])
+            if first is None:
+                continue
+            coarse = self._local_map(the_map, features, grid, first, clock, RELOCALIZATION_RADIUS_SCALE)
+            tracked = self._local_map(the_map, features, grid, coarse[0], clock)
+            log.debug("relocalization candidate %d: %d PnP inliers, %d with the local map", kf_id,
+                      first.n_inliers, tracked[0].n_inliers)
+            if best is None or tracked[0].n_inliers > best[0].n_inliers:
+                best, best_kf = tracked, kf_id
+        if best is None or best[0].n_inliers < self.config.min_tracked:
+            return None
+        log.info("relocalized against keyframe %d", best_kf)
+        return best
+
     def _local_map(self, the_map: Map, features: Features, grid: PixelGrid, result: TrackResult,
-                   clock: StageClock) -> tuple[TrackResult, dict[int, int], np.ndarray]:
+                   clock: StageClock, radius_scale: float = 1.0) -> tuple[TrackResult, dict[int, int], np.ndarray]:
         """The local-map stage after a first pose: ``(result, landmarks shared per keyframe, landmarks predicted
-        visible)``."""
+        visible)``; ``radius_scale`` widens the search (see :meth:`FrameTracker.track_local_map`)."""
         counts = the_map.observer_counts(result.point_ids)
         last = self._last
         if not counts and last is not None and last.ref_kf in the_map.keyframes:
             counts[last.ref_kf] = 1
         with clock.stage("local map"):
             local = self.stages.local_keyframes(the_map, counts)
-            result, visible = self.stages.track_local_map(the_map, features, grid, result, local)
+            result, visible = self.stages.track_local_map(the_map, features, grid, result, local, radius_scale)
         return result, counts, visible
 
     def _relocalization_candidates(self, the_map: Map, features: Features) -> list[int]:

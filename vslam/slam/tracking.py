@@ -143,15 +143,19 @@ class FrameTracker:
         return TrackResult(est.cam_from_world, point_ids, est.n_inliers)
 
     def track_keyframe(self, the_map: Map, features: Features, kf: KeyFrame) -> TrackResult | None:
-        """Match descriptors against a keyframe's landmarks and estimate the pose by RANSAC PnP."""
+        """Match the descriptors of a keyframe's keypoints that see landmarks (the keyframe's own view of them:
+        closer to a frame near it than the landmarks' representative descriptors) with the frame's, and
+        estimate the pose by RANSAC PnP. The mutual best match must pass a ratio test against every other
+        keypoint of the frame, a far larger set than a search by vocabulary node or by projection compares with,
+        hence the looser ``keyframe_match_ratio``; RANSAC then sorts out the wrong ones."""
         has = np.flatnonzero(kf.point_ids >= 0)
         pids = kf.point_ids[has]
         alive = the_map.alive[pids]
         has, pids = has[alive], pids[alive]
         if len(pids) < 15:
             return None
-        ia, ib, _ = match_brute_force(the_map.descriptors[pids], features.descriptors,
-                                      self.config.match_threshold_high, 0.75)
+        ia, ib, _ = match_brute_force(kf.features.descriptors[has], features.descriptors,
+                                      self.config.match_threshold_high, self.config.keyframe_match_ratio)
         if len(ia) < 15:
             return None
         ans = pycolmap.estimate_and_refine_absolute_pose(features.undistorted[ib], the_map.positions[pids[ia]],
@@ -185,16 +189,18 @@ class FrameTracker:
         return chosen
 
     def track_local_map(self, the_map: Map, features: Features, grid: PixelGrid, result: TrackResult,
-                        local_kfs: list[int]) -> tuple[TrackResult, np.ndarray]:
-        """Search the local map's landmarks not yet matched, then optimize; returns the result and the ids
+                        local_kfs: list[int], radius_scale: float = 1.0) -> tuple[TrackResult, np.ndarray]:
+        """Search the local map's landmarks not yet matched (``radius_scale`` times the usual radius: a coarse
+        search around a pose that may be a few pixels off), then optimize; returns the result and the ids
         predicted visible (for the landmarks' visibility counters)."""
         cfg = self.config
         matched = result.point_ids
         free = the_map.landmarks_of(local_kfs, exclude=matched)
         pid, kp, in_view = self.search_projection(the_map, features, grid, result.cam_from_world, free,
                                                   matched >= 0,
-                                                  cfg.local_map_radius_px, cfg.match_threshold_high, 0.8,
-                                                  use_view_angle=True, max_radius_px=LOCAL_SEARCH_MAX_PX)
+                                                  radius_scale * cfg.local_map_radius_px, cfg.match_threshold_high,
+                                                  0.8, use_view_angle=True,
+                                                  max_radius_px=radius_scale * LOCAL_SEARCH_MAX_PX)
         point_ids = matched.copy()
         point_ids[kp] = pid
         est, point_ids = self.optimize(features, result.cam_from_world, the_map, point_ids)
