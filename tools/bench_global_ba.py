@@ -30,6 +30,7 @@ import os
 import pickle
 import platform
 import statistics
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -188,6 +189,28 @@ HEADER = ("| problem | keyframes (fixed) | points | observations | initial cost 
           "|---|---:|---:|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
 
 
+NOTES = """\
+## Notes
+
+- Same cost. `bundle_colmap` gives each distinct observation sigma (pyramid level) its own PINHOLE camera with the
+  intrinsics divided by sigma, observing the pixels divided by sigma, all as sensors of one rig (identity
+  `sensor_from_rig`, constant) whose frames are the keyframes: the pixel residual Ceres sees is the whitened
+  residual, and `HUBER` with scale sqrt(5.991) makes Ceres' cost exactly the graph error of schur and gtsam (the
+  *initial cost* column is the same for the three). pycolmap observations have no weight of their own; this is
+  exact, not an approximation.
+- Same schedule: the two passes (`iterations // 2`, outlier test, `iterations`), fixed keyframes constant. Not the
+  same path: Ceres counts rejected steps as iterations, damps by the diagonal of `J^T J` within a trust region, and
+  drops the step that meets its function tolerance (schur and gtsam keep it), so it needs a tighter tolerance to end
+  at the same optimum: *ceres 1e-6* ends 4e-7 to 3e-6 above it on the final BA problems, with keyframes up to
+  ~1e-2 degree and ~1e-2 of the scale apart; the default `FUNCTION_TOLERANCE` 1e-8 (*ceres*) reaches it. On the
+  warm problems all variants agree to rounding.
+- Ceres' time includes making the `pycolmap.Reconstruction` from Python (*building*: a Python call per point and per
+  track element, 20-35 % of it) and Ceres' preprocessing; the first call in a process also imports pycolmap
+  (~0.8 s, in the first of the runs, not in the median). gtsam is built without TBB (single-threaded).
+- schur and gtsam follow the same Levenberg-Marquardt schedule and agree to ~1e-6 of the scale.
+"""
+
+
 def _rows(r: dict[str, Any]) -> list[str]:
     lines = []
     for n, key in enumerate(SOLVERS):
@@ -222,11 +245,17 @@ def bench(specs: list[str], runs: int, out: Path | None, argv: list[str]) -> int
                 for line in _rows(rows[-1]):
                     print(line, flush=True)
     command = "python tools/bench_global_ba.py " + " ".join(argv)
+    changed = subprocess.run(["git", "status", "--porcelain", "vslam/slam/bundle.py", "vslam/slam/bundle_schur.py",
+                              "vslam/slam/bundle_colmap.py", "tools/bench_global_ba.py"], cwd=ROOT,
+                             capture_output=True, text=True, check=False).stdout.strip()
+    solvers_state = ("the solvers and this tool as committed" if not changed
+                     else "uncommitted changes in the solvers or this tool")
     fastest = {r["name"]: min(SOLVERS, key=lambda k: r[k]["s"]) for r in rows}
     lines = [
         "# Global bundle adjustment benchmarks (schur, gtsam, Ceres via pycolmap)",
         "",
-        f"Commit {git_commit(ROOT)}; {datetime.date.today().isoformat()}; {platform.platform()}, {os.cpu_count()} CPUs "
+        f"Commit {git_commit(ROOT)} ({solvers_state}); {datetime.date.today().isoformat()}; {platform.platform()}, "
+        f"{os.cpu_count()} CPUs "
         f"(load average {os.getloadavg()[0]:.1f} at the end: the machine is shared and was busy, the solvers ran "
         f"interleaved, so the times are noisy), Python {platform.python_version()}, numpy {np.__version__}, "
         f"gtsam {importlib.metadata.version('gtsam')}, pycolmap {importlib.metadata.version('pycolmap')}.",
@@ -250,7 +279,16 @@ def bench(specs: list[str], runs: int, out: Path | None, argv: list[str]) -> int
     for r in rows:
         lines += _rows(r)
     lines += ["", "Scene scales: " + ", ".join(f"{r['name']} {r['scale']:.3g}" for r in rows) + ".", "",
-              "Fastest: " + ", ".join(f"{k}: {v}" for k, v in fastest.items()) + "."]
+              "Fastest: " + ", ".join(f"{k}: {v}" for k, v in fastest.items()) + ".", "",
+              "## Summary", ""]
+    for key in SOLVERS[1:]:
+        ratio = [r[key]["s"] / r["schur"]["s"] for r in rows]
+        worst = {m: max(abs(r[key][m]) for r in rows) for m in ("d_rot_deg", "d_centre", "d_pt_p99")}
+        cost = max(abs(r[key]["cost"] - r["schur"]["cost"]) / r["schur"]["cost"] for r in rows)
+        lines.append(f"- {key}: {min(ratio):.1f}-{max(ratio):.1f} times the schur time; against schur at most "
+                     f"{cost:.1e} relative cost, {worst['d_rot_deg']:.1e} degree, {worst['d_centre']:.1e} of the "
+                     f"scale in a camera centre, {worst['d_pt_p99']:.1e} of the scale for the 99th percentile point.")
+    lines += ["", NOTES]
     text = "\n".join(lines) + "\n"
     if out is not None:
         out.write_text(text)
