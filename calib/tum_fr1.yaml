@@ -10,3 +10,4 @@ cy: 255.3
 distortion: [0.2624, -0.9531, -0.0054, 0.0026, 1.1633]
 fps: 30
 depth_scale: 5000
+rgbd_baseline: 0.0773   # virtual stereo baseline, m: ORB-SLAM's TUM settings' bf = 40 px over fx

@@ -10,3 +10,4 @@ cy: 249.7
 distortion: [0.2312, -0.7849, -0.0033, -0.0001, 0.9172]
 fps: 30
 depth_scale: 5000
+rgbd_baseline: 0.0768   # virtual stereo baseline, m: ORB-SLAM's TUM settings' bf = 40 px over fx

@@ -10,3 +10,4 @@ cy: 247.6
 distortion: []
 fps: 30
 depth_scale: 5000
+rgbd_baseline: 0.0747   # virtual stereo baseline, m: ORB-SLAM's TUM settings' bf = 40 px over fx

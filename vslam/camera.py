@@ -20,6 +20,7 @@ The YAML file (what ``vslam run --camera`` reads)::
     distortion: [0, 0, 0, 0, 0]   # OpenCV order; optional, default no distortion
     fps: 30                       # optional
     depth_scale: 5000             # optional, depth image value per metre (RGB-D)
+    rgbd_baseline: 0.0747         # optional, virtual stereo baseline of RGB-D input, metres (bf = baseline * fx)
     cam1_from_cam0: [16 numbers]  # optional, row-major 4x4 (stereo)
 """
 
@@ -63,6 +64,10 @@ class Camera:
     """Frame rate, frames per second, when known."""
     depth_scale: float | None = None
     """Depth image value per metre for RGB-D input (TUM: 5000)."""
+    rgbd_baseline: float | None = None
+    """Baseline of the virtual stereo camera of RGB-D input, metres: a keypoint at depth ``z`` gets the right
+    coordinate ``u - baseline * fx / z`` (as ORB-SLAM's ``Stereo.b``), and points closer than
+    ``SlamConfig.close_depth_baselines`` baselines count as close."""
     cam1_from_cam0: tuple[float, ...] | None = None
     """Stereo extrinsics: the 4x4 pose of camera 0 in camera 1, row-major (16 numbers)."""
     extra: dict[str, Any] = field(default_factory=dict, compare=False, hash=False)
@@ -78,6 +83,10 @@ class Camera:
             raise ValueError(f"pinhole distortion needs 4, 5, 8, 12 or 14 coefficients, got {n}")
         if self.model == "fisheye" and n not in (0, 4):
             raise ValueError(f"fisheye distortion needs 4 coefficients, got {n}")
+        if self.depth_scale is not None and not self.depth_scale > 0:
+            raise ValueError(f"depth_scale must be positive (depth image value per metre), got {self.depth_scale:g}")
+        if self.rgbd_baseline is not None and not self.rgbd_baseline > 0:
+            raise ValueError(f"rgbd_baseline must be positive (metres), got {self.rgbd_baseline:g}")
 
     # ----------------------------------------------------------------- matrices
     @property
@@ -211,6 +220,8 @@ class Camera:
             d["fps"] = float(self.fps)
         if self.depth_scale is not None:
             d["depth_scale"] = float(self.depth_scale)
+        if self.rgbd_baseline is not None:
+            d["rgbd_baseline"] = float(self.rgbd_baseline)
         if self.cam1_from_cam0 is not None:
             d["cam1_from_cam0"] = [float(v) for v in self.cam1_from_cam0]
         d.update(self.extra)
@@ -228,7 +239,7 @@ class Camera:
         missing = [k for k in _REQUIRED if k not in data]
         if missing:
             raise InputError(f"camera file is missing key(s): {', '.join(missing)}", path=source)
-        known = {"model", "distortion", "fps", "depth_scale", "cam1_from_cam0", *_REQUIRED}
+        known = {"model", "distortion", "fps", "depth_scale", "rgbd_baseline", "cam1_from_cam0", *_REQUIRED}
         try:
             dist = data.get("distortion") or []
             if not isinstance(dist, list | tuple):
@@ -249,6 +260,7 @@ class Camera:
                 model=str(data.get("model", "pinhole")),
                 fps=None if data.get("fps") is None else float(data["fps"]),
                 depth_scale=None if data.get("depth_scale") is None else float(data["depth_scale"]),
+                rgbd_baseline=None if data.get("rgbd_baseline") is None else float(data["rgbd_baseline"]),
                 cam1_from_cam0=c1c0,
                 extra={k: v for k, v in data.items() if k not in known},
             )

@@ -76,11 +76,24 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
-MODES: tuple[str, ...] = ("mono",)
+MODES: tuple[str, ...] = ("mono", "rgbd")
+#: ``--mode`` values: a sensor mode, or ``auto`` (:func:`resolve_mode`)
+MODE_CHOICES: tuple[str, ...] = ("auto", *MODES)
 #: the map folder inside the output folder
 MAP_DIR = "map"
-#: alignment and association window of the evaluation against ground truth
+#: alignment of the evaluation against ground truth: a monocular trajectory's scale is free, an RGB-D one's metric
 EVAL_ALIGN = "sim3"
+EVAL_ALIGN_BY_MODE: dict[str, str] = {"mono": "sim3", "rgbd": "se3"}
+
+
+def resolve_mode(mode: str, path: Path) -> str:
+    """The sensor mode of ``mode`` for a sequence: ``auto`` is ``rgbd`` for a TUM folder with ``depth.txt``,
+    else ``mono``."""
+    if mode != "auto":
+        return mode
+    from vslam.sources import detect_layout
+
+    return "rgbd" if detect_layout(path) == "tum" and (path / "depth.txt").is_file() else "mono"
 
 
 @dataclass(frozen=True)
@@ -107,7 +120,9 @@ class RunConfig:
     progress: bool = False
     """Show a tqdm progress bar on stderr (it turns itself off when stderr is not a terminal)."""
     mode: str = "mono"
-    """Sensor mode; only ``"mono"`` (monocular) so far."""
+    """Sensor mode: ``"mono"`` (monocular), ``"rgbd"`` (colour and registered depth images: a TUM folder with
+    ``depth.txt``; frames without a usable depth image are skipped and counted in ``skipped_frames``) or
+    ``"auto"`` (:func:`resolve_mode`)."""
     realtime: bool = False
     """Live-camera mode: feed frames at the sequence's rate, dropping the ones that arrive while the tracker is
     busy and are superseded before it is free (see the module docstring)."""
@@ -294,12 +309,14 @@ def _world_from_cam(timestamps: np.ndarray, cam_from_world: np.ndarray) -> Traje
     return Trajectory(np.asarray(timestamps, dtype=float), invert_pose(cam_from_world))
 
 
-def _evaluate(groundtruth: Trajectory, estimate: Trajectory, frames: int) -> Evaluation | None:
-    """Sim3 evaluation with the project's evaluator; ``None`` (logged) when too few poses match."""
+def _evaluate(groundtruth: Trajectory, estimate: Trajectory, frames: int, align: str = EVAL_ALIGN
+              ) -> Evaluation | None:
+    """Evaluation with the project's evaluator (Sim3 alignment, SE3 for RGB-D); ``None`` (logged) when too few
+    poses match."""
     from vslam.trajectory.evaluate import EvalOptions, evaluate
 
     try:
-        return evaluate(groundtruth, estimate, EvalOptions(align=EVAL_ALIGN, frames=frames or None),
+        return evaluate(groundtruth, estimate, EvalOptions(align=align, frames=frames or None),  # type: ignore[arg-type]
                         names=("ground truth", "trajectory"))
     except InputError as exc:
         log.warning("no ATE: %s", exc)
@@ -337,15 +354,17 @@ class _Feed:
     def _decode(self, ref: FrameRef) -> Frame | None:
         """One listed image file as a frame (as :meth:`FileSequence.frames` reads it); ``None`` if unreadable."""
         from vslam.sources import Frame
-        from vslam.sources.base import check_size, decode_gray
+        from vslam.sources.base import check_size, decode_gray, read_depth
 
         image, reason = decode_gray(ref.path)
         if image is None:
             self._skipped += 1
             log.warning("skipping frame %d: %s: %s", ref.index, ref.path, reason)
             return None
-        check_size(self._sequence.camera, image.shape[1], image.shape[0], ref.path)
-        return Frame(ref.index, ref.timestamp, image, str(ref.path))
+        camera = self._sequence.camera
+        check_size(camera, image.shape[1], image.shape[0], ref.path)
+        depth = read_depth(ref, camera.depth_scale or 5000.0, image.shape) if self._sequence.with_depth else None
+        return Frame(ref.index, ref.timestamp, image, str(ref.path), depth)
 
     def __iter__(self) -> Iterator[Frame]:
         from vslam.sources import FileSequence
@@ -407,17 +426,26 @@ def run_config(config: RunConfig, viewer: LiveViewer | None = None) -> RunResult
     from vslam.slam.system import Slam, TrackingState
     from vslam.sources import open_sequence
 
-    if config.mode not in MODES:
-        raise InputError(f"mode '{config.mode}' is not supported (choose from {', '.join(MODES)})")
+    if config.mode not in MODE_CHOICES:
+        raise InputError(f"mode '{config.mode}' is not supported (choose from {', '.join(MODE_CHOICES)})")
     start = time.perf_counter()
-    sequence = open_sequence(config.path, _load_camera(config.camera), config.fps, config.max_frames)
+    mode = resolve_mode(config.mode, config.path.expanduser())
+    rgbd = mode == "rgbd"
+    sequence = open_sequence(config.path, _load_camera(config.camera), config.fps, config.max_frames,
+                             with_depth=rgbd)
     camera = sequence.camera
+    if rgbd and not sequence.info.has_depth:
+        raise InputError("--mode rgbd needs depth images (a TUM folder with depth.txt and depth/)",
+                         path=sequence.info.path)
+    align = EVAL_ALIGN_BY_MODE[mode]
     if config.out is not None:
         from vslam.outputs import make_out_dir
 
         make_out_dir(config.out)  # fail before the run, not after it
     slam_config = SlamConfig.for_image(camera.width, camera.height, seed=config.seed,
-                                       vocabulary=None if config.vocabulary is None else str(config.vocabulary))
+                                       vocabulary=None if config.vocabulary is None else str(config.vocabulary),
+                                       **({"sensor": "rgbd"} if rgbd else {}))
+    without_depth = 0  # RGB-D frames skipped for want of a depth image
     log.info("running %r (%s, seed %d)", sequence, "asynchronous" if config.asynchronous else "synchronous",
              config.seed)
     results: list[FrameResult] = []
@@ -455,6 +483,11 @@ def run_config(config: RunConfig, viewer: LiveViewer | None = None) -> RunResult
                             path=frame.path,
                         )
                     previous = frame.timestamp
+                    if rgbd and frame.depth is None:
+                        without_depth += 1
+                        log.info("skipping frame %d: no depth image (none within 20 ms, unreadable or of "
+                                 "another size)", frame.index)
+                        continue
                     if viewer is not None:
                         viewer.gate(lambda: stop.requested)
                     if frame.path:
@@ -464,7 +497,7 @@ def run_config(config: RunConfig, viewer: LiveViewer | None = None) -> RunResult
                     if feed_start is None:
                         feed_start = time.perf_counter()
                     with _sigint_deferred():
-                        result = slam.track(frame.image, frame.timestamp)
+                        result = slam.track(frame.image, frame.timestamp, frame.depth)
                     feed_end = time.perf_counter()
                     results.append(result)
                     bar.update(frame.index, result.state.value, len(slam.map.keyframes), slam.map.n_landmarks)
@@ -496,6 +529,8 @@ def run_config(config: RunConfig, viewer: LiveViewer | None = None) -> RunResult
         finally:
             bar.close()
         interrupted = stop.requested
+        if without_depth:
+            log.warning("%s: skipped %d frames without a usable depth image", sequence.name, without_depth)
         if interrupted:
             log.warning("interrupted after %d frames: finishing the map, writing the outputs", len(results))
         finish_start = time.perf_counter()
@@ -531,7 +566,7 @@ def run_config(config: RunConfig, viewer: LiveViewer | None = None) -> RunResult
         from vslam.outputs import groundtruth_span
 
         groundtruth = groundtruth_span(sequence.groundtruth, fed_stamps[0], fed_stamps[-1])
-        evaluation = _evaluate(groundtruth, trajectory, slam.n_frames)
+        evaluation = _evaluate(groundtruth, trajectory, slam.n_frames, align)
 
     n_fed = slam.n_frames  # frames given to the tracker (a second Ctrl-C may lose the last FrameResult)
     feed_s = None if feed_start is None or feed_end is None else feed_end - feed_start
@@ -544,16 +579,16 @@ def run_config(config: RunConfig, viewer: LiveViewer | None = None) -> RunResult
         "sequence": sequence.name,
         "layout": sequence.layout,
         "path": str(sequence.info.path),
-        "mode": config.mode,
+        "mode": mode,
         "seed": config.seed,
         "asynchronous": config.asynchronous,
         "backend": slam.backend.kind,
         "frames": n_fed,
         "frames_listed": len(sequence),
-        "frames_arrived": n_fed + feed.dropped + feed.skipped,
+        "frames_arrived": n_fed + feed.dropped + feed.skipped + without_depth,
         "frames_dropped": feed.dropped,
         "realtime": config.realtime,
-        "skipped_frames": feed.skipped,
+        "skipped_frames": feed.skipped + without_depth,
         "frames_tracked": len(trajectory),
         # frames with a pose in any map (an initialization attempt that succeeds in the worker makes its frame a
         # keyframe after that frame's result was returned as not initialized)
@@ -585,7 +620,7 @@ def run_config(config: RunConfig, viewer: LiveViewer | None = None) -> RunResult
         "frame_ms_p95": _percentile(frame_ms, 95),
         "peak_rss_mb": _peak_rss_mb(),
         "groundtruth": groundtruth is not None,
-        "align": EVAL_ALIGN,
+        "align": align,
         "ate_rmse_m": None if ev is None else float(ev.ate.stats.rmse),
         "ate_matched": None if ev is None else int(ev.association.matched),
         "scale": None if ev is None else float(ev.alignment.scale),
@@ -603,7 +638,7 @@ def run_config(config: RunConfig, viewer: LiveViewer | None = None) -> RunResult
         "viewer_thread_cpu_s": None if viewer is None else viewer.cpu_s,
     })
     if ev is not None:
-        log.info("ATE %.4f m (%s, %d poses)", ev.ate.stats.rmse, EVAL_ALIGN, ev.association.matched)
+        log.info("ATE %.4f m (%s, %d poses)", ev.ate.stats.rmse, align, ev.association.matched)
 
     written: list[Path] = []
     if config.out is not None:

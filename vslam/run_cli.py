@@ -15,7 +15,7 @@ import logging
 from pathlib import Path
 from typing import Any
 
-from vslam.pipeline import MODES, RunConfig, RunResult, run_config
+from vslam.pipeline import MODE_CHOICES, RunConfig, RunResult, run_config
 
 log = logging.getLogger(__name__)
 
@@ -33,7 +33,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", metavar="DIR", help="output folder (default: out/<sequence folder name>)")
     parser.add_argument("--max-frames", type=int, metavar="N", help="use only the first N frames")
     parser.add_argument("--seed", type=int, default=0, metavar="S", help="random seed (default 0)")
-    parser.add_argument("--mode", choices=MODES, default="mono", help="sensor mode (default mono)")
+    parser.add_argument(
+        "--mode",
+        choices=MODE_CHOICES,
+        default="auto",
+        help="sensor mode: mono, rgbd (colour + registered depth) or auto (default: rgbd for a TUM folder with "
+        "depth.txt, else mono)",
+    )
     parser.add_argument(
         "--sync",
         action="store_true",
@@ -125,7 +131,8 @@ def summary_lines(result: RunResult) -> list[str]:
         if any(p.name == "map" and p.is_dir() for p in result.written):
             lines.append(f"view the map: vslam view {result.written[0].parent}")
     if result.evaluation is not None:
-        lines.append(f"ATE {s['ate_rmse_m']:.4f} m (Sim3, {s['ate_matched']} poses)")
+        align = {"sim3": "Sim3", "se3": "SE3"}.get(str(s.get("align")), str(s.get("align")))
+        lines.append(f"ATE {s['ate_rmse_m']:.4f} m ({align}, {s['ate_matched']} poses)")
     elif s["groundtruth"]:
         lines.append("ATE: not available (too few tracked poses match the ground truth)")
     return lines

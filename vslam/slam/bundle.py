@@ -55,6 +55,11 @@ class BundleProblem:
     epoch: int = 0
     """The map's :attr:`~vslam.slam.map.Map.epoch` when the problem was made (a later correction makes the
     result stale)."""
+    obs_right: np.ndarray | None = None
+    """``(M,)`` observed virtual right column ``u_R = u - bf / z`` of each observation with depth (RGB-D), NaN
+    for the others; ``None``: a monocular problem (every observation 2-D)."""
+    bf: float = 0.0
+    """Baseline times focal length of the virtual stereo camera, pixels * metres (with ``obs_right``)."""
 
 
 @dataclass(frozen=True)
@@ -85,8 +90,12 @@ def _graph(problem: BundleProblem, k: gtsam.Cal3_S2) -> gtsam.NonlinearFactorGra
     models: dict[float, gtsam.noiseModel.Base] = {}
     X, L = gtsam.symbol_shorthand.X, gtsam.symbol_shorthand.L  # noqa: N806
     factor = gtsam.GenericProjectionFactorCal3_S2
-    for uv, s, i, j in zip(problem.obs_uv, problem.obs_sigma.tolist(), problem.obs_kf.tolist(),
-                           problem.obs_point.tolist(), strict=True):
+    stereo = _StereoFactors(problem) if problem.obs_right is not None else None
+    for m, (uv, s, i, j) in enumerate(zip(problem.obs_uv, problem.obs_sigma.tolist(), problem.obs_kf.tolist(),
+                                          problem.obs_point.tolist(), strict=True)):
+        if stereo is not None and stereo.has(m):
+            graph.add(stereo.factor(m, X(i), L(j)))
+            continue
         model = models.get(s)
         if model is None:
             model = gtsam.noiseModel.Robust.Create(huber, gtsam.noiseModel.Isotropic.Sigma(2, s))
@@ -99,6 +108,42 @@ def _graph(problem: BundleProblem, k: gtsam.Cal3_S2) -> gtsam.NonlinearFactorGra
     return graph
 
 
+class _StereoFactors:
+    """RGB-D observations as gtsam ``GenericStereoFactor3D`` ``(u, u_R, v)`` factors (robust Huber at the 3-DOF
+    chi-square threshold, the level's sigma on each coordinate)."""
+
+    def __init__(self, problem: BundleProblem) -> None:
+        import gtsam
+
+        from vslam.slam.depth import CHI2_3DOF
+
+        assert problem.obs_right is not None
+        fx, fy, cx, cy = problem.intrinsics
+        self.problem = problem
+        self.k = gtsam.Cal3_S2Stereo(fx, fy, 0.0, cx, cy, problem.bf / fx)
+        self.huber = gtsam.noiseModel.mEstimator.Huber.Create(float(np.sqrt(CHI2_3DOF)))
+        self.models: dict[float, gtsam.noiseModel.Base] = {}
+
+    def has(self, m: int) -> bool:
+        """Whether observation ``m`` has depth."""
+        assert self.problem.obs_right is not None
+        return bool(np.isfinite(self.problem.obs_right[m]))
+
+    def factor(self, m: int, pose_key: int, point_key: int) -> gtsam.NonlinearFactor:
+        """The factor of observation ``m``."""
+        import gtsam
+
+        p = self.problem
+        assert p.obs_right is not None
+        s = float(p.obs_sigma[m])
+        model = self.models.get(s)
+        if model is None:
+            model = gtsam.noiseModel.Robust.Create(self.huber, gtsam.noiseModel.Isotropic.Sigma(3, s))
+            self.models[s] = model
+        measured = gtsam.StereoPoint2(float(p.obs_uv[m, 0]), float(p.obs_right[m]), float(p.obs_uv[m, 1]))
+        return gtsam.GenericStereoFactor3D(measured, model, pose_key, point_key, self.k)
+
+
 def _residual_test(problem: BundleProblem, poses: np.ndarray, points: np.ndarray) -> np.ndarray:
     fx, fy, cx, cy = problem.intrinsics
     t = poses[problem.obs_kf]
@@ -107,7 +152,15 @@ def _residual_test(problem: BundleProblem, poses: np.ndarray, points: np.ndarray
     with np.errstate(divide="ignore", invalid="ignore"):
         uv = np.stack([fx * pc[:, 0] / z + cx, fy * pc[:, 1] / z + cy], axis=1)
     chi2 = ((uv - problem.obs_uv) ** 2).sum(1) / problem.obs_sigma**2
-    return (z > 0) & (chi2 < CHI2_2DOF)
+    if problem.obs_right is None:
+        return (z > 0) & (chi2 < CHI2_2DOF)
+    from vslam.slam.depth import CHI2_3DOF
+
+    stereo = np.isfinite(problem.obs_right)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        dr = np.where(stereo, problem.obs_right - (uv[:, 0] - problem.bf / z), 0.0)
+    chi2 = chi2 + dr**2 / problem.obs_sigma**2
+    return (z > 0) & (chi2 < np.where(stereo, CHI2_3DOF, CHI2_2DOF))
 
 
 def solve(problem: BundleProblem) -> BundleResult:

@@ -52,10 +52,13 @@ from collections.abc import Callable
 import numpy as np
 
 from vslam.slam.bundle import BundleProblem, BundleResult, _residual_test
+from vslam.slam.depth import CHI2_3DOF
 from vslam.slam.geometry import CHI2_2DOF
 from vslam.transforms import orthonormalize_pose, so3_exp
 
 HUBER_K = float(np.sqrt(CHI2_2DOF))
+HUBER_K_DEPTH = float(np.sqrt(CHI2_3DOF))
+"""Huber threshold of an observation with depth, ``(u, v, u_R)``."""
 LAMBDA_INITIAL, LAMBDA_FACTOR, LAMBDA_MAX = 1e-5, 10.0, 1e5
 MIN_MODEL_FIDELITY = 1e-3
 RELATIVE_TOL, ABSOLUTE_TOL = 1e-5, 1e-6
@@ -78,13 +81,22 @@ def _run_sum(values: np.ndarray, starts: np.ndarray) -> np.ndarray:
 
 
 def _tw(wa: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """``wa^T b`` per observation for 2-row blocks: ``(2, i, N)``, ``(2, j, N)`` -> ``(i, j, N)``; a ``(2, N)`` b
-    gives ``(i, N)``."""
+    """``wa^T b`` per observation for 2-row (or, with depth, 3-row) blocks: ``(R, i, N)``, ``(R, j, N)`` ->
+    ``(i, j, N)``; a ``(R, N)`` b gives ``(i, N)``."""
     if b.ndim == 2:
-        return wa[0] * b[0] + wa[1] * b[1]
+        out = wa[0] * b[0] + wa[1] * b[1]
+        return out + wa[2] * b[2] if len(b) == 3 else out
     out = np.multiply(wa[0][:, None], b[0][None])
     out += wa[1][:, None] * b[1][None]
+    if len(b) == 3:
+        out += wa[2][:, None] * b[2][None]
     return out
+
+
+def _sq(r: np.ndarray) -> np.ndarray:
+    """Squared norms ``(N,)`` of residuals ``(R, N)``, ``R`` 2 or 3 (the monocular sum unchanged for 2)."""
+    out = r[0] ** 2 + r[1] ** 2
+    return out + r[2] ** 2 if len(r) == 3 else out
 
 
 class _Structure:
@@ -128,6 +140,11 @@ class _Structure:
             rows = (self.f[sel] - lo) * 6 + np.arange(6)[:, None, None]
             flat = (rows * n + (col[sel] - c0)) * 3 + np.arange(3)[None, :, None]
             self.chunks.append((sel, flat, 6 * lo, 6 * hi, 3 * n))
+        # RGB-D: observations with depth have a third residual u_R and the 3-DOF Huber threshold
+        self.right = None if problem.obs_right is None else problem.obs_right[self.obs]
+        self.has_right = None if self.right is None else np.isfinite(self.right)
+        self.huber_k: float | np.ndarray = HUBER_K if self.has_right is None else \
+            np.where(self.has_right, HUBER_K_DEPTH, HUBER_K)
 
 
 def _residuals(problem: BundleProblem, st: _Structure, poses: np.ndarray, points: np.ndarray) -> tuple:
@@ -139,14 +156,18 @@ def _residuals(problem: BundleProblem, st: _Structure, poses: np.ndarray, points
     pc = rot[:, 0] * x[0] + rot[:, 1] * x[1] + rot[:, 2] * x[2] + poses[:, :3, 3].T[:, st.kf]
     front = pc[2] > 0
     z = np.where(front, pc[2], 1.0)
-    r = problem.obs_uv[st.obs].T - np.stack([fx * pc[0] / z + cx, fy * pc[1] / z + cy])
+    u = fx * pc[0] / z + cx
+    r = problem.obs_uv[st.obs].T - np.stack([u, fy * pc[1] / z + cy])
     r = np.where(front, r, 2.0 * fx)
-    e = np.sqrt(r[0] ** 2 + r[1] ** 2) / problem.obs_sigma[st.obs]
+    if st.right is not None and st.has_right is not None:  # third row u_R = u - bf / z (0 without depth)
+        r_right = np.where(front, np.where(st.has_right, st.right, 0.0) - (u - problem.bf / z), 2.0 * fx)
+        r = np.concatenate([r, np.where(st.has_right, r_right, 0.0)[None]])
+    e = np.sqrt(_sq(r)) / problem.obs_sigma[st.obs]
     return pc, front, rot, r, e
 
 
-def _cost(e: np.ndarray) -> float:
-    return float(np.where(e <= HUBER_K, 0.5 * e**2, HUBER_K * e - 0.5 * HUBER_K**2).sum())
+def _cost(e: np.ndarray, k: float | np.ndarray = HUBER_K) -> float:
+    return float(np.where(e <= k, 0.5 * e**2, k * e - 0.5 * k**2).sum())
 
 
 LOWER = ((0, 0), (1, 0), (2, 0), (1, 1), (2, 1), (2, 2))
@@ -160,22 +181,30 @@ class _Linearization:
     def __init__(self, problem: BundleProblem, st: _Structure, residuals: tuple) -> None:
         fx, fy = problem.intrinsics[0], problem.intrinsics[1]
         pc, front, rot, self.r, e = residuals
-        self.error = _cost(e)
-        self.w = np.minimum(1.0, HUBER_K / np.maximum(e, 1e-300)) / problem.obs_sigma[st.obs] ** 2
-        self.old_linear = 0.5 * float((self.w * (self.r[0] ** 2 + self.r[1] ** 2)).sum())
+        self.error = _cost(e, st.huber_k)
+        self.w = np.minimum(1.0, st.huber_k / np.maximum(e, 1e-300)) / problem.obs_sigma[st.obs] ** 2
+        self.old_linear = 0.5 * float((self.w * _sq(self.r)).sum())
         x, y, z = pc
         iz = np.where(front, 1.0 / np.where(front, z, 1.0), 0.0)
         a, c = fx * iz, -fx * x * iz * iz  # d u / d pc = (a, 0, c)
         b, d = fy * iz, -fy * y * iz * iz  # d v / d pc = (0, b, d)
-        self.jp = np.stack([a * rot[0] + c * rot[2], b * rot[1] + d * rot[2]])
+        rows = [a * rot[0] + c * rot[2], b * rot[1] + d * rot[2]]
+        a_r = c_r = np.zeros(0)
+        if st.has_right is not None:  # d u_R / d pc = (a, 0, c + bf / z^2), zero without depth
+            a_r = np.where(st.has_right, a, 0.0)
+            c_r = np.where(st.has_right, c + problem.bf * iz * iz, 0.0)
+            rows.append(a_r * rot[0] + c_r * rot[2])
+        self.jp = np.stack(rows)
         wjp = self.w * self.jp
-        self.v = _run_sum(np.stack([wjp[0, i] * self.jp[0, j] + wjp[1, i] * self.jp[1, j] for i, j in LOWER]),
-                          st.pt_starts)
+        self.v = _run_sum(np.stack([_tw(wjp[:, i], self.jp[:, j]) for i, j in LOWER]), st.pt_starts)
         self.bp = _run_sum(_tw(wjp, self.r), st.pt_starts)
         a, b, c, d, x, y, z, w = (t[st.q] for t in (a, b, c, d, x, y, z, self.w))
-        jc = np.zeros((2, 6, len(st.q)))  # (d pi / d pc) [-[pc]x | I]
+        jc = np.zeros((len(rows), 6, len(st.q)))  # (d pi / d pc) [-[pc]x | I]
         jc[0, 0], jc[0, 1], jc[0, 2], jc[0, 3], jc[0, 5] = c * y, a * z - c * x, -a * y, a, c
         jc[1, 0], jc[1, 1], jc[1, 2], jc[1, 4], jc[1, 5] = d * y - b * z, -d * x, b * x, b, d
+        if st.has_right is not None:
+            a_r, c_r = a_r[st.q], c_r[st.q]
+            jc[2, 0], jc[2, 1], jc[2, 2], jc[2, 3], jc[2, 5] = c_r * y, a_r * z - c_r * x, -a_r * y, a_r, c_r
         self.jc = jc
         wjc = w * jc
         self.wm = _tw(wjc, self.jp[:, :, st.q])
@@ -262,7 +291,7 @@ def _predicted(st: _Structure, lin: _Linearization, dc: np.ndarray, dp: np.ndarr
     jd = (lin.jp * dp[:, st.slot][None]).sum(1)
     jd[:, st.q] += (lin.jc * dc.T[:, st.f][None]).sum(1)
     rl = lin.r - jd
-    return lin.old_linear - 0.5 * float((lin.w * (rl[0] ** 2 + rl[1] ** 2)).sum())
+    return lin.old_linear - 0.5 * float((lin.w * _sq(rl)).sum())
 
 
 def _optimize(problem: BundleProblem, use: np.ndarray, poses: np.ndarray, points: np.ndarray,
@@ -285,7 +314,7 @@ def _optimize(problem: BundleProblem, use: np.ndarray, poses: np.ndarray, points
                 if predicted >= 0.0:
                     new_poses, new_points = _retract(st, poses, points, *step)
                     new_residuals = _residuals(problem, st, new_poses, new_points)
-                    new_error = _cost(new_residuals[-1])
+                    new_error = _cost(new_residuals[-1], st.huber_k)
                     if predicted > np.finfo(float).eps * lin.old_linear:
                         ok = error - new_error > MIN_MODEL_FIDELITY * predicted
                     else:

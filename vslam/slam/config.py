@@ -118,6 +118,18 @@ class SlamConfig:
     on local problems, docs/benchmarks_bundle.md) or ``gtsam`` (the reference; same cost and stopping rule)."""
     final_ba_iterations: int = 20
     """Iterations of the global bundle adjustment at the end of a run (0 disables it)."""
+    sensor: str = "mono"
+    """``mono`` or ``rgbd``: with ``rgbd`` frames carry keypoint depths (:mod:`vslam.slam.depth`), the map
+    starts from one frame, close keypoints make landmarks at once, and pose optimization and bundle adjustment
+    add the virtual right coordinate of each observation with depth."""
+    close_depth_baselines: float = 40.0
+    """RGB-D: a keypoint closer than this many baselines (``Camera.rgbd_baseline``) is close (ORB-SLAM's
+    ``ThDepth``): close keypoints make landmarks from one keyframe, far ones only by triangulation."""
+    rgbd_init_min_points: int = 300
+    """RGB-D: fewest keypoints with depth for a frame to start the map."""
+    rgbd_min_new_points: int = 100
+    """RGB-D: a new keyframe makes landmarks of its unmatched keypoints nearest first, all close ones and at
+    least this many counting matched ones (ORB-SLAM's 100), far ones included when the close ones are too few."""
     seed: int = 0
     """Seed of every random choice (RANSAC); the same seed and input give the same result in synchronous mode."""
 

@@ -40,6 +40,9 @@ class Features:
     """``(N,)`` float32 orientation of each keypoint, degrees."""
     descriptors: np.ndarray
     """``(N, 32)`` uint8 ORB descriptors."""
+    depth: np.ndarray | None = None
+    """``(N,)`` float64 depth of each keypoint in metres from a registered depth image (RGB-D), 0 where the
+    image has none; ``None`` for a monocular frame (see :mod:`vslam.slam.depth`)."""
 
     def __len__(self) -> int:
         return len(self.pixels)

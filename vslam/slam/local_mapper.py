@@ -15,6 +15,7 @@ from collections.abc import Callable
 import numpy as np
 
 from vslam.camera import Camera
+from vslam.slam import depth
 from vslam.slam.backend import Backend, Job, Result
 from vslam.slam.bundle import BundleProblem, BundleResult
 from vslam.slam.config import SlamConfig
@@ -59,6 +60,11 @@ class LocalMapper:
     def add_keyframe(self, kf: KeyFrame) -> None:
         """Queue the mapping of a keyframe just inserted into the map."""
         self.backend.submit(self._mapping_job(kf))
+
+    def add_recent(self, ids: np.ndarray) -> None:
+        """Landmarks ``ids`` ``(Q,)`` just made outside a mapping job (RGB-D: from a keyframe's depth) are culled
+        like triangulated ones when tracking rarely finds them."""
+        self._recent = np.concatenate([self._recent, np.asarray(ids, dtype=np.int64)])
 
     def step(self, protected: set[int], wait: bool = False) -> int:
         """Apply a finished job (beside tracking: one per call, which bounds the cost of a frame), or with
@@ -208,10 +214,11 @@ class LocalMapper:
         counts = np.bincount(kfs[outside]) if outside.any() else np.zeros(0, np.int64)
         order = np.argsort(-counts, kind="stable")
         fixed = [int(k) for k in order[counts[order] > 0][:max_fixed]]
-        if len(fixed) < 2:
+        gauge = 1 if self.config.sensor == "rgbd" else 2  # depth fixes the scale: one keyframe holds the gauge
+        if len(fixed) < gauge:
             # gauge of a monocular map: position, orientation and scale; two fixed keyframes hold all three
             # (with one, the solver is free to shrink a low-parallax map towards it)
-            oldest = sorted(local)[: 2 - len(fixed)]
+            oldest = sorted(local)[: gauge - len(fixed)]
             fixed += oldest
             local = [k for k in local if k not in oldest]
         if not local:
@@ -306,11 +313,14 @@ def build_problem(the_map: Map, camera: Camera, config: SlamConfig, free: list[i
     obs_kf, obs_pt, obs_kp = obs_kf[keep], rows[keep], kps[keep]
     uv = np.zeros((len(obs_kf), 2))
     octaves = np.zeros(len(obs_kf), dtype=np.int64)
+    right = np.full(len(obs_kf), np.nan) if config.sensor == "rgbd" else None
     for i, k in enumerate(kf_ids.tolist()):
         sel = np.flatnonzero(obs_kf == i)
         f = m.keyframes[k].features
         uv[sel] = f.undistorted[obs_kp[sel]]
         octaves[sel] = f.octaves[obs_kp[sel]]
+        if right is not None:
+            right[sel] = depth.observation_rights(f, obs_kp[sel], camera)
     fixed_mask = np.zeros(len(kf_ids), dtype=bool)
     fixed_mask[len(free):] = True
     K = camera.K  # noqa: N806
@@ -329,6 +339,8 @@ def build_problem(the_map: Map, camera: Camera, config: SlamConfig, free: list[i
         remove_outliers=remove_outliers,
         solver=config.ba_solver,
         epoch=m.epoch,
+        obs_right=right,
+        bf=depth.bf(camera) if right is not None else 0.0,
     )
 
 

@@ -20,6 +20,7 @@ from threadpoolctl import ThreadpoolController
 
 from vslam.camera import Camera
 from vslam.slam import bundle
+from vslam.slam import depth as rgbd
 from vslam.slam.backend import Backend, Job, Result, Vocabularies
 from vslam.slam.clock import StageClock
 from vslam.slam.config import SlamConfig
@@ -92,7 +93,8 @@ class _Step:
 
 
 class Slam:
-    """Monocular visual SLAM. Feed frames in time order with :meth:`track`; call :meth:`finish` at the end."""
+    """Visual SLAM, monocular or RGB-D (``config.sensor``). Feed frames in time order with :meth:`track`; call
+    :meth:`finish` at the end."""
 
     def __init__(self, camera: Camera, config: SlamConfig | None = None, asynchronous: bool = False,
                  backend: str | None = None, initial_map: Map | None = None, localize: bool = False) -> None:
@@ -147,17 +149,26 @@ class Slam:
         """Times tracking was lost."""
         return self.tracker.lost_events
 
-    def track(self, image: np.ndarray, timestamp: float) -> FrameResult:
-        """Track one ``(H, W)`` uint8 gray image taken at ``timestamp`` seconds."""
+    def track(self, image: np.ndarray, timestamp: float, depth: np.ndarray | None = None,
+              right: np.ndarray | None = None) -> FrameResult:
+        """Track one ``(H, W)`` uint8 gray image taken at ``timestamp`` seconds. RGB-D (``config.sensor ==
+        "rgbd"``): ``depth`` is the ``(H, W)`` depth image registered to it, float metres, 0 where none (a frame
+        without one is tracked from its image alone, and cannot start a map). ``right``, the right image of a
+        rectified stereo pair, is not supported yet."""
+        if right is not None:
+            raise ValueError("stereo input (right=) is not supported yet")
+        if depth is not None and depth.shape[:2] != image.shape[:2]:
+            raise ValueError(f"depth image is {depth.shape[1]}x{depth.shape[0]}, the image "
+                             f"{image.shape[1]}x{image.shape[0]}")
         with self._one_blas_thread():
-            return self._track(image, timestamp)
+            return self._track(image, timestamp, depth if self.config.sensor == "rgbd" else None)
 
     def _one_blas_thread(self) -> contextlib.AbstractContextManager[object]:
         """BLAS on one thread while the system works: its products are small and the second core belongs to the
         back end; a multi-threaded BLAS is many times slower here (docs/benchmarks_bundle.md)."""
         return self._blas.limit(limits=1, user_api="blas")
 
-    def _track(self, image: np.ndarray, timestamp: float) -> FrameResult:
+    def _track(self, image: np.ndarray, timestamp: float, depth: np.ndarray | None = None) -> FrameResult:
         index = self._n_frames
         self._n_frames += 1
         clock = StageClock()
@@ -168,6 +179,8 @@ class Slam:
         t1 = time.perf_counter()
         with clock.stage("extraction"):
             features = self.extractor(image)
+            if depth is not None:
+                features = rgbd.with_depth(features, depth)
             colors = _colors_at(image, features.pixels)
         map_s = t1 - t0
         if self.tracker.state == TrackingState.NOT_INITIALIZED:
@@ -205,7 +218,10 @@ class Slam:
         """Initialization attempts in the back end while it has no map to work on (in line until the worker is
         ready): the attempt of a frame runs while the next frame's features are extracted; that frame then waits
         for it (so every frame is tried, in order, as in line) and, when it succeeded, is tracked against the new
-        map. Returns what became of this frame once there is a map (None while there is none)."""
+        map. Returns what became of this frame once there is a map (None while there is none). RGB-D: the map
+        starts from the frame itself when it has enough keypoints with depth (:meth:`_initialize_from_depth`)."""
+        if self.config.sensor == "rgbd":
+            return self._initialize_from_depth(frame)
         for job, outcome in self.backend.drain():  # the attempt of the previous frame
             if self._take_init_outcome(job, outcome):
                 return self._track_frame(frame, StageClock())
@@ -220,6 +236,22 @@ class Slam:
             done = self.backend.poll()  # in line: done already
             made = self._take_init_outcome(*done[0]) if done else None
         return None if made is None else _Step(made[0], made[1], True, 0.0)
+
+    def _initialize_from_depth(self, frame: _Frame) -> _Step | None:
+        """RGB-D: the first keyframe at the origin with a landmark at every keypoint with depth (no two-view
+        initialization); None when the frame has too few."""
+        kps = rgbd.initial_keypoints(frame.features, self.config)
+        if kps is None:
+            return None
+        m = self.map
+        kf = m.insert_keyframe(frame.index, frame.timestamp, frame.features, np.eye(4),
+                               np.full(len(frame.features), -1, np.int64), frame.colors)
+        ids = rgbd.add_depth_landmarks(m, kf.id, self.camera, self.config, kps)
+        self._last_record = self.records.add(frame.index, frame.timestamp, kf.id, np.eye(4))
+        self._index_words(m, [kf])
+        self.tracker.initialized(frame.index, frame.index, frame.features, kf.id, kf.cam_from_world, kf.point_ids)
+        log.info("map started from frame %d: %d landmarks from depth", frame.index, len(ids))
+        return _Step(kf.cam_from_world, len(ids), True, 0.0)
 
     def _take_init_outcome(self, job: Job, outcome: Result) -> tuple[np.ndarray, int] | None:
         """Apply an attempt's outcome; on success write the initial map: ``(pose, inliers)`` of its second
@@ -248,7 +280,8 @@ class Slam:
                 kf_ids = sorted(the_map.keyframes)
                 if len(kf_ids) < 2:
                     continue
-                n_fixed = 2 if len(kf_ids) > 2 else 1  # two fix the scale of a monocular map too
+                # two fix the scale of a monocular map too; depth fixes an RGB-D map's
+                n_fixed = 2 if len(kf_ids) > 2 and self.config.sensor != "rgbd" else 1
                 problem = build_problem(the_map, self.camera, self.config, kf_ids[n_fixed:], kf_ids[:n_fixed],
                                         the_map.live_ids(), self.config.final_ba_iterations)
                 the_map.apply_bundle(problem, bundle.solve_any(problem))
@@ -377,6 +410,8 @@ class Slam:
             m.count_tracking(tracked.visible, r.point_ids[r.point_ids >= 0])
         if tracked.wants_keyframe and not self.localize and self.mapper.mapping_pending == 0:
             kf = m.insert_keyframe(index, timestamp, features, r.cam_from_world, r.point_ids, colors)
+            if self.config.sensor == "rgbd":  # close keypoints make landmarks at once (tracked from the next frame)
+                self.mapper.add_recent(rgbd.add_depth_landmarks(m, kf.id, self.camera, self.config))
             self._last_record = self.records.add(index, timestamp, kf.id, np.eye(4))
             self.tracker.keyframe_made(index, features, kf.id, kf.cam_from_world, kf.point_ids)
             self.mapper.add_keyframe(kf)

@@ -15,6 +15,7 @@ import numpy as np
 
 from vslam.bow.vocabulary import Vocabulary
 from vslam.camera import Camera
+from vslam.slam import depth
 from vslam.slam.clock import StageClock
 from vslam.slam.config import SlamConfig
 from vslam.slam.features import Features
@@ -165,7 +166,7 @@ class Tracker:
         if tracked is None:
             self._set_lost(index)
             return None
-        return self._decide(the_map, index, *tracked)
+        return self._decide(the_map, index, *tracked, features=features)
 
     def _attempt(self, the_map: Map, features: Features, wait_for_map: Callable[[], bool] | None,
                  clock: StageClock) -> tuple[TrackResult, dict[int, int], np.ndarray] | None:
@@ -245,7 +246,7 @@ class Tracker:
         return n_matches < max(cfg.keyframe_urgent_ratio * self._last_kf_inliers, cfg.tracking_margin * cfg.min_tracked)
 
     def _decide(self, the_map: Map, index: int, result: TrackResult, counts: dict[int, int],
-                visible: np.ndarray) -> Tracked:
+                visible: np.ndarray, features: Features | None = None) -> Tracked:
         """A tracked frame: the state, the motion model and the keyframe decision."""
         last = self._last
         cfg = self.config
@@ -265,7 +266,7 @@ class Tracker:
         floor = cfg.min_tracked if streak >= cfg.max_weak_frames else cfg.keyframe_min_inliers
         # a weak frame makes no keyframe (a blurred frame makes a poor one), unless the map is running out
         wants = (not weak or self._running_out(result.n_inliers)) and self._need_keyframe(
-            the_map, index, result, ref, cfg.min_tracked if weak else floor)
+            the_map, index, result, ref, cfg.min_tracked if weak else floor, features)
         return Tracked(result, ref, visible, weak, wants)
 
     def _set_lost(self, index: int) -> None:
@@ -276,10 +277,13 @@ class Tracker:
         self._velocity = None
         self._weak = 0
 
-    def _need_keyframe(self, the_map: Map, index: int, result: TrackResult, ref: int, min_inliers: int) -> bool:
+    def _need_keyframe(self, the_map: Map, index: int, result: TrackResult, ref: int, min_inliers: int,
+                       features: Features | None = None) -> bool:
         """A keyframe is wanted when the frame tracks fewer than ``keyframe_tracked_ratio`` of the reference
         keyframe's well-observed landmarks, or fewer than ``keyframe_urgent_ratio`` of the landmarks the last
-        keyframe was made with (the reference keyframe's landmarks lag while their observations are added)."""
+        keyframe was made with (the reference keyframe's landmarks lag while their observations are added), or
+        (RGB-D, ``features`` with depth) when few of its close keypoints are tracked
+        (:func:`vslam.slam.depth.needs_close_keyframe`)."""
         cfg = self.config
         kf = the_map.keyframes[ref]
         min_obs = 3 if len(the_map.keyframes) > 2 else 2
@@ -289,7 +293,9 @@ class Tracker:
         if since < self._min_interval() or result.n_inliers < min_inliers:
             return False
         return bool(result.n_inliers < cfg.keyframe_tracked_ratio * ref_tracked
-                    or result.n_inliers < cfg.keyframe_urgent_ratio * self._last_kf_inliers)
+                    or result.n_inliers < cfg.keyframe_urgent_ratio * self._last_kf_inliers
+                    or (features is not None and depth.needs_close_keyframe(features, result.point_ids,
+                                                                            self.camera, cfg)))
 
     def _min_interval(self) -> int:
         if self.config.keyframe_min_interval > 0:

@@ -13,6 +13,7 @@ import numpy as np
 import pycolmap
 
 from vslam.camera import Camera
+from vslam.slam import depth
 from vslam.slam.config import SlamConfig
 from vslam.slam.features import Features, scale_sigma2
 from vslam.slam.geometry import PoseEstimate, camera_center, optimize_pose, project
@@ -108,8 +109,14 @@ class FrameTracker:
                  point_ids: np.ndarray) -> tuple[PoseEstimate, np.ndarray]:
         """Pose-only optimization on the matched keypoints; returns the estimate and inlier-only point ids."""
         kp = np.flatnonzero(point_ids >= 0)
-        est = optimize_pose(self.K, cam_from_world, the_map.positions[point_ids[kp]], features.undistorted[kp],
-                            scale_sigma2(self.config, features.octaves[kp]))
+        if features.depth is not None:  # RGB-D: (u, v, u_R) where the keypoint has depth
+            est = depth.optimize_pose_depth(self.K, depth.bf(self.camera), cam_from_world,
+                                            the_map.positions[point_ids[kp]], features.undistorted[kp],
+                                            depth.observation_rights(features, kp, self.camera),
+                                            scale_sigma2(self.config, features.octaves[kp]))
+        else:
+            est = optimize_pose(self.K, cam_from_world, the_map.positions[point_ids[kp]], features.undistorted[kp],
+                                scale_sigma2(self.config, features.octaves[kp]))
         out = point_ids.copy()
         out[kp[~est.inliers]] = -1
         return est, out

@@ -183,6 +183,25 @@ def decode_depth(path: Path, depth_scale: float) -> np.ndarray | None:
     return image.astype(np.float32) / np.float32(depth_scale)
 
 
+def read_depth(ref: FrameRef, depth_scale: float, shape: tuple[int, ...]) -> np.ndarray | None:
+    """The depth image of a frame in metres, or ``None`` (logged) when it has none, it cannot be read, or its
+    size differs from the colour image's ``shape``."""
+    if ref.depth_path is None:
+        return None
+    depth = decode_depth(ref.depth_path, depth_scale)
+    if depth is not None and depth.shape != shape[:2]:
+        log.warning(
+            "ignoring depth %s: size %dx%d differs from the image's %dx%d",
+            ref.depth_path,
+            depth.shape[1],
+            depth.shape[0],
+            shape[1],
+            shape[0],
+        )
+        return None
+    return depth
+
+
 def check_size(camera: Camera, width: int, height: int, source: str | Path) -> None:
     """Raise :class:`InputError` naming ``source`` when ``width x height`` is not the camera's size."""
     if (width, height) != (camera.width, camera.height):
@@ -282,17 +301,7 @@ class FileSequence(Sequence):
                 log.warning("skipping frame %d: %s: %s", ref.index, ref.path, reason)
                 continue
             check_size(camera, image.shape[1], image.shape[0], ref.path)
-            depth = None
-            if with_depth and ref.depth_path is not None:
-                depth = decode_depth(ref.depth_path, scale)
-                if depth is not None and depth.shape != image.shape:
-                    log.warning(
-                        "ignoring depth %s: size %dx%d differs from the image's",
-                        ref.depth_path,
-                        depth.shape[1],
-                        depth.shape[0],
-                    )
-                    depth = None
+            depth = read_depth(ref, scale, image.shape) if with_depth else None
             yield Frame(ref.index, ref.timestamp, image, str(ref.path), depth)
         if self.skipped:
             log.warning(
