@@ -421,6 +421,47 @@ class Renderer:
         inv_depth[gy, gx] = (den / d).astype(np.float32)
         ids[gy, gx] = k + 1
 
+    def depth(self, world_from_cam: np.ndarray) -> np.ndarray:
+        """The exact depth image of the frame seen from ``world_from_cam`` ``(4, 4)``: ``(H, W)`` float64, the
+        camera-frame ``z`` in metres of the nearest face along each output pixel centre's ray (the ray-plane
+        intersection of every face that contains it, a z-buffer in float64), 0 where only the backdrop is seen.
+        An undistorted camera only (a depth image is registered to an ideal colour camera)."""
+        cam = self.camera
+        if cam.is_distorted:
+            raise ValueError("depth images are rendered for undistorted cameras only")
+        rot_wc = np.asarray(world_from_cam, float)[:3, :3]
+        centre = np.asarray(world_from_cam, float)[:3, 3]
+        rot_cw = rot_wc.T
+        out = np.full((cam.height, cam.width), np.inf)
+        corners_cam = (self._corners - centre) @ rot_wc
+        front = np.einsum("fi,fi->f", centre - self._origin, self._n) > 1e-12
+        ahead = corners_cam[:, :, 2].max(axis=1) >= self.near
+        for k in np.flatnonzero(front & ahead).tolist():
+            poly = corners_cam[k]
+            poly = clip_near(poly, self.near) if poly[:, 2].min() < self.near else poly
+            if len(poly) < 3:
+                continue
+            u_img = cam.fx * poly[:, 0] / poly[:, 2] + cam.cx
+            v_img = cam.fy * poly[:, 1] / poly[:, 2] + cam.cy
+            x0, x1 = max(0, int(math.floor(u_img.min()))), min(cam.width - 1, int(math.ceil(u_img.max())))
+            y0, y1 = max(0, int(math.floor(v_img.min()))), min(cam.height - 1, int(math.ceil(v_img.max())))
+            if x0 > x1 or y0 > y1:
+                continue
+            n, u_ax, v_ax = rot_cw @ self._n[k], rot_cw @ self._u[k], rot_cw @ self._v[k]
+            o = rot_cw @ (self._origin[k] - centre)
+            d = float(n @ o)
+            xs = ((np.arange(x0, x1 + 1) - cam.cx) / cam.fx)[None, :]
+            ys = ((np.arange(y0, y1 + 1) - cam.cy) / cam.fy)[:, None]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                z = d / (n[0] * xs + n[1] * ys + n[2])
+            a = z * (u_ax[0] * xs + u_ax[1] * ys + u_ax[2]) - float(o @ u_ax)
+            b = z * (v_ax[0] * xs + v_ax[1] * ys + v_ax[2]) - float(o @ v_ax)
+            lu, lv = self._size[k]
+            hit = (z >= self.near) & (a >= 0) & (a <= lu) & (b >= 0) & (b <= lv)
+            window = out[y0 : y1 + 1, x0 : x1 + 1]
+            np.copyto(window, z, where=hit & (z < window))
+        return np.where(np.isfinite(out), out, 0.0)
+
     def _draw_backdrop(self, rot_wc: np.ndarray, image: np.ndarray, ids: np.ndarray) -> None:
         """Fill the pixels no face covers with the backdrop seen along their rays."""
         c = self.canvas
