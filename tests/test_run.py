@@ -107,7 +107,7 @@ def test_sample_run_outputs(tmp_path: Path) -> None:
     from vslam.trajectory.io import read_trajectory
 
     out = tmp_path / "out"
-    proc = vslam_run(SAMPLE, "--out", out, "--no-viewer", "--sync", "--max-frames", 60, "--seed", 0)
+    proc = vslam_run(SAMPLE, "--out", out, "--no-viewer", "--sync", "--max-frames", 60, "--seed", 0, "--mode", "mono")
     assert proc.returncode == 0, proc.stderr
     assert "Traceback" not in proc.stderr
     for name in ("trajectory.tum", "keyframes.tum", "points.ply", "summary.json", "groundtruth.tum"):
@@ -321,7 +321,7 @@ def test_pacer_empty_and_single() -> None:
 @pytest.mark.slow
 def test_realtime_run_on_the_sample(tmp_path: Path) -> None:
     out = tmp_path / "out"
-    proc = vslam_run(SAMPLE, "--out", out, "--no-viewer", "--realtime", "--seed", 0)
+    proc = vslam_run(SAMPLE, "--out", out, "--no-viewer", "--realtime", "--seed", 0, "--mode", "mono")
     assert proc.returncode == 0, proc.stderr
     assert "Traceback" not in proc.stderr
     summary = json.loads((out / "summary.json").read_text())

@@ -167,9 +167,11 @@ def optimize_pose_depth(
     for rnd in range(rounds):
         sel = np.flatnonzero(inliers)
         pts, u, v, ur, info = points_w[sel], uv[sel, 0], uv[sel, 1], ur_all[sel], info_all[sel]
-        st, delta = stereo_all[sel], np.sqrt(thr_all[sel])
+        stf = stereo_all[sel].astype(np.float64)  # 1 with depth, 0 without: the u_R row vanishes
+        bfs, delta = bf_px_m * stf, np.sqrt(thr_all[sel])
         m = len(sel)
         jac = np.zeros((6, 3, m))
+        res = np.empty((3, m))
         converged = False
         for _ in range(iterations):
             pc = pts @ pose[:3, :3].T + pose[:3, 3]
@@ -177,8 +179,10 @@ def optimize_pose_depth(
             iz = 1.0 / np.maximum(z, 1e-6)
             xz, yz = pc[:, 0] * iz, pc[:, 1] * iz
             pu = fx * xz + cx
-            res = np.stack([u - pu, v - (fy * yz + cy), np.where(st, ur - (pu - bf_px_m * iz), 0.0)])
-            chi2 = (res * res).sum(0) * info
+            np.subtract(u, pu, out=res[0])
+            np.subtract(v, fy * yz + cy, out=res[1])
+            res[2] = stf * (ur - pu) + bfs * iz  # u_R - (u - bf / z)
+            chi2 = (res[0] * res[0] + res[1] * res[1] + res[2] * res[2]) * info
             w = info * np.minimum(1.0, delta / np.sqrt(np.maximum(chi2, 1e-300)))
             w[z <= 0] = 0.0
             xy = xz * yz
@@ -193,12 +197,11 @@ def optimize_pose_depth(
             jac[4, 1] = fy * iz
             jac[5, 1] = -fy * yz * iz
             # u_R = u - bf / z: the u row plus the derivative of -bf / z (pc <- pc + omega x pc + v); 0 without depth
-            b_iz = np.where(st, bf_px_m * iz, 0.0)
-            jac[0, 2] = np.where(st, jac[0, 0] + b_iz * yz, 0.0)
-            jac[1, 2] = np.where(st, jac[1, 0] - b_iz * xz, 0.0)
-            jac[2, 2] = np.where(st, jac[2, 0], 0.0)
-            jac[3, 2] = np.where(st, jac[3, 0], 0.0)
-            jac[5, 2] = np.where(st, jac[5, 0] + b_iz * iz, 0.0)
+            b_iz = bfs * iz
+            np.multiply(jac[:, 0], stf, out=jac[:, 2])
+            jac[0, 2] += b_iz * yz
+            jac[1, 2] -= b_iz * xz
+            jac[5, 2] += b_iz * iz
             flat = jac.reshape(6, 3 * m)
             weighted = (jac * w).reshape(6, 3 * m)
             try:
