@@ -1,4 +1,4 @@
-"""``vslam run PATH``: monocular SLAM on an image folder, a video or a dataset sequence.
+"""``vslam run PATH``: monocular or RGB-D SLAM (``--mode``) on an image folder, a video or a dataset sequence.
 
 Writes ``trajectory.tum``, ``keyframes.tum``, ``points.ply``, ``summary.json`` and (with ground truth)
 ``groundtruth.tum`` into ``--out`` (default ``out/<sequence folder name>``), prints a summary and, when the
