@@ -8,9 +8,10 @@ mutable and has one owner (the map's owner adds and removes keyframes).
 
 The postings live in two flat arrays (keyframe slot, weight), each word owning a block of them (start, length,
 capacity): a query gathers the blocks of all its words with one vectorized index, without a Python loop over the
-words. A word whose block is full moves to a block of twice the size at the end (amortized O(1) per posting); the
-arrays are compacted when more than half of them is moved-out blocks. Adding and removing a keyframe are
-vectorized over its words too.
+words, counts the shared words of every slot, and reads the weights of the candidates' postings only. A word
+whose block is full moves to a block of twice the size at the end (amortized O(1) per posting); the arrays are
+compacted when more than half of them is moved-out blocks. Adding and removing a keyframe are vectorized over its
+words too.
 """
 
 from __future__ import annotations
@@ -192,8 +193,10 @@ class KeyframeDatabase:
         self._free.append(slot)
 
     # ------------------------------------------------------------------ queries
-    def _tally(self, bow: BowVector, exclude: Iterable[int]) -> tuple[np.ndarray, np.ndarray]:
-        """Per slot: ``(shared words (S,) int64, L1 score (S,) float64)`` with the query; excluded slots 0."""
+    def _postings_of(self, bow: BowVector, exclude: Iterable[int]
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The query's postings, word after word: ``(shared words per slot (S,) int64 with excluded slots 0,
+        positions (P,), slots (P,), the query's weight of each posting's word (P,))``."""
         n = len(self._keyframe_of_slot)
         words = np.asarray(bow.words, np.int64)
         q = np.asarray(bow.weights, np.float64)
@@ -202,26 +205,29 @@ class KeyframeDatabase:
             words, q = words[inside], q[inside]
         lengths = self._len[words]
         has = lengths > 0
-        if not has.any():
-            return np.zeros(n, np.int64), np.zeros(n)
         words, q, lengths = words[has], q[has], lengths[has]
-        at = _ranges(self._start[words], lengths)  # the query's words' postings, word after word
+        at = _ranges(self._start[words], lengths)
         slots = self._slots[at]
-        weights = self._weights[at]
-        q = np.repeat(q, lengths)
         count = np.bincount(slots, minlength=n)
+        drop = [self._slot[int(e)] for e in exclude if int(e) in self._slot]
+        count[drop] = 0
+        return count, at, slots, np.repeat(q, lengths)
+
+    def _scores(self, keep: np.ndarray, at: np.ndarray, slots: np.ndarray, q: np.ndarray) -> np.ndarray:
+        """``(S,)`` L1 scores of the slots where ``keep`` (S,) is set (0 elsewhere), from the query's postings:
+        ``0.5 * sum over shared words of (q + w - |q - w|)``, accumulated in posting order."""
+        mine = keep[slots]
+        slots, q = slots[mine], q[mine]
+        weights = self._weights[at[mine]]
         shared = q + weights  # min(q, w) * 2 = q + w - |q - w|, in place
         q -= weights
         shared -= np.abs(q, out=q)
-        score = 0.5 * np.bincount(slots, weights=shared, minlength=n)
-        drop = [self._slot[int(e)] for e in exclude if int(e) in self._slot]
-        count[drop] = 0
-        return count, np.clip(score, 0.0, 1.0)
+        return np.clip(0.5 * np.bincount(slots, weights=shared, minlength=len(keep)), 0.0, 1.0)
 
     def shared_words(self, bow: BowVector, exclude: Iterable[int] = ()) -> dict[int, int]:
         """Keyframe id -> number of the query's words it has, for every keyframe sharing one (not in
         ``exclude``)."""
-        count, _ = self._tally(bow, exclude)
+        count = self._postings_of(bow, exclude)[0]
         at = np.flatnonzero(count)
         return {self._keyframe_of_slot[i]: int(count[i]) for i in at.tolist()}
 
@@ -233,11 +239,13 @@ class KeyframeDatabase:
         ``min_common_ratio`` times the largest shared-word count are candidates. Keyframes in ``exclude`` and
         scores below ``min_score`` are left out; ties are broken by keyframe id.
         """
-        count, score = self._tally(bow, exclude)
+        count, at, slots, q = self._postings_of(bow, exclude)
         most = int(count.max(initial=0))
         if most == 0:
             return []
-        cand = np.flatnonzero((count > 0) & (count >= self.min_common_ratio * most) & (score >= min_score))
+        keep = (count > 0) & (count >= self.min_common_ratio * most)  # only these are scored
+        score = self._scores(keep, at, slots, q)
+        cand = np.flatnonzero(keep & (score >= min_score))
         scored = [(self._keyframe_of_slot[i], float(score[i])) for i in cand.tolist()]
         scored.sort(key=lambda item: (-item[1], item[0]))
         return scored if max_results is None else scored[:max_results]
