@@ -207,9 +207,15 @@ def main(argv: list[str] | None = None) -> int:
     queries = [vocab.bow_vector(d) for d in frames]
     passes, adds, found = bench_databases(classes, bows, queries, of_frame)
     load.append(os.getloadavg()[0])
+    n_teddy = len(desc["teddy"])
     for name in classes:
         for rep, label in enumerate(("first pass", "second pass")):
             rows.append(row(f"query at {len(bows)} keyframes, {label}{name}", passes[name][rep],
+                            QUERY_TARGET_MS))
+            print(rows[-1], flush=True)
+        for label, part in (("teddy queries (1000 features)", slice(0, n_teddy)),
+                            ("kitti queries (2000 features)", slice(n_teddy, None))):
+            rows.append(row(f"query at {len(bows)} keyframes, second pass, {label}{name}", passes[name][1][part],
                             QUERY_TARGET_MS))
             print(rows[-1], flush=True)
     command = "tools/bench_bow.py " + " ".join(sys.argv[1:] if argv is None else argv)
