@@ -78,8 +78,6 @@ class RevisitOptions:
     """Keypoint position noise at pyramid level 0, pixels."""
     false_alarms: float = 0.01
     """Expected number of pairs confirmed by chance, over all the pairs tested (the a-contrario epsilon)."""
-    seed: int = 0
-    """Seed of the RANSAC sampling."""
 
 
 @dataclass(frozen=True)
