@@ -118,3 +118,20 @@ def test_room_circled_twice_closes_the_loop_where_it_returns(room_loop: Path, tm
         assert np.linalg.norm(truth.positions[ia] - truth.positions[ib]) < 0.5
         turn = np.degrees(rotation_angle(truth.rotations[ia].T @ truth.rotations[ib]))
         assert turn < 30.0
+
+
+def test_a_metric_map_fits_rigid_transforms_only() -> None:
+    """RGB-D / stereo loops are SE(3): the rigid fit recovers a rigid transform exactly and cannot explain a
+    scaled one."""
+    rng = np.random.default_rng(4)
+    rigid = make_similarity(1.0, so3_exp(rng.normal(0, 0.3, 3)), rng.normal(0, 0.5, 3))
+    m = _matches(rigid, 80, rng)
+    found = ransac_sim3(m, K, np.random.default_rng(5), with_scale=False)
+    assert found is not None and found[1].all()
+    np.testing.assert_allclose(found[0], rigid, atol=1e-9)
+    refined, _ = refine_sim3(found[0] @ make_similarity(1.0, so3_exp([0.01, 0, 0]), [0.01, 0, 0]), m, K,
+                             with_scale=False)
+    assert np.cbrt(np.linalg.det(refined[:3, :3])) == pytest.approx(1.0, abs=1e-12)
+    np.testing.assert_allclose(refined, rigid, atol=1e-6)
+    scaled = _matches(make_similarity(1.5, np.eye(3), [0.0, 0.0, 0.5]), 80, rng)
+    assert ransac_sim3(scaled, K, np.random.default_rng(6), with_scale=False) is None

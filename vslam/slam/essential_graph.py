@@ -38,6 +38,8 @@ class EssentialGraphJob:
     """The map's epoch when the job was made."""
     iterations: int = 20
     """Levenberg-Marquardt iterations."""
+    kind: str = "sim3"
+    """``sim3`` (monocular), or ``se3`` for a metric map (RGB-D, stereo), whose loops correct no scale."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -61,7 +63,7 @@ def optimize_essential_graph(job: EssentialGraphJob) -> EssentialGraphResult:
     from vslam.graph import PoseGraph
 
     t0 = time.perf_counter()
-    graph = PoseGraph("sim3")
+    graph = PoseGraph("se3" if job.kind == "se3" else "sim3")
     fixed = set(job.fixed)
     for kf_id, pose in zip(job.kf_ids.tolist(), job.world_from_kf, strict=True):
         graph.add_pose(kf_id, pose, fixed=kf_id in fixed)

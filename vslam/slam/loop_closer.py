@@ -214,6 +214,7 @@ class LoopCloser:
             fixed=(loop_kf,),
             loop_kf_id=cur_kf,
             epoch=m.epoch,
+            kind="sim3" if self.config.sensor == "mono" else "se3",
         )
 
     def _apply_graph(self, job: EssentialGraphJob, result: EssentialGraphResult) -> None:

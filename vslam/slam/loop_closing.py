@@ -281,14 +281,16 @@ class _Verifier:
             self.notes.append(f"candidate {cand.id}: {len(kc)} matches by vocabulary node (< {MIN_BOW_MATCHES})")
             return None
         rng = np.random.default_rng([self.cfg.seed, cur.id, cand.id])
-        found = ransac_sim3(self.matches(cur, cand, kc, kl), self.k, rng, min_inliers=MIN_SIM3_INLIERS)
+        metric = self.cfg.sensor != "mono"  # a metric map's loops are rigid (SE(3))
+        found = ransac_sim3(self.matches(cur, cand, kc, kl), self.k, rng, min_inliers=MIN_SIM3_INLIERS,
+                            with_scale=not metric)
         if found is None:
             self.notes.append(f"candidate {cand.id}: no similarity with {MIN_SIM3_INLIERS} inliers "
                               f"among {len(kc)} matches")
             return None
         s12, mask = found
         kc, kl = self.guided(cur, cand, s12, kc[mask], kl[mask])
-        s12, mask = refine_sim3(s12, self.matches(cur, cand, kc, kl), self.k)
+        s12, mask = refine_sim3(s12, self.matches(cur, cand, kc, kl), self.k, with_scale=not metric)
         inliers = int(mask.sum())
         if inliers < MIN_SIM3_INLIERS:
             self.notes.append(f"candidate {cand.id}: {inliers} inliers after refinement (< {MIN_SIM3_INLIERS})")

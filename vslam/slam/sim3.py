@@ -45,9 +45,10 @@ class Sim3Matches:
         return len(self.p1)
 
 
-def horn(p_src: np.ndarray, p_dst: np.ndarray) -> np.ndarray | None:
+def horn(p_src: np.ndarray, p_dst: np.ndarray, with_scale: bool = True) -> np.ndarray | None:
     """The ``(4, 4)`` similarity ``dst_from_src`` minimizing ``sum ||dst - S src||^2`` over ``(N, 3)`` point sets
-    (``N >= 3``); None for a degenerate (collinear) set."""
+    (``N >= 3``; the scale fixed to 1 unless ``with_scale``: a rigid transform); None for a degenerate
+    (collinear) set."""
     mu_s, mu_d = p_src.mean(0), p_dst.mean(0)
     xs, xd = p_src - mu_s, p_dst - mu_d
     var_s = float((xs * xs).sum())
@@ -60,7 +61,7 @@ def horn(p_src: np.ndarray, p_dst: np.ndarray) -> np.ndarray | None:
     if np.linalg.det(u) * np.linalg.det(vt) < 0:
         sign[2] = -1.0
     rot = (u * sign) @ vt
-    scale = float((d * sign).sum() / var_s)
+    scale = float((d * sign).sum() / var_s) if with_scale else 1.0
     out = np.eye(4)
     out[:3, :3] = scale * rot
     out[:3, 3] = mu_d - scale * rot @ mu_s
@@ -98,9 +99,10 @@ def reprojection_chi2(s12: np.ndarray, m: Sim3Matches, k: np.ndarray) -> tuple[n
 
 
 def ransac_sim3(m: Sim3Matches, k: np.ndarray, rng: np.random.Generator, iterations: int = 300,
-                min_inliers: int = 20) -> tuple[np.ndarray, np.ndarray] | None:
+                min_inliers: int = 20, with_scale: bool = True) -> tuple[np.ndarray, np.ndarray] | None:
     """RANSAC over minimal sets of three matches: ``(S12 (4, 4), inlier mask (M,))`` of the hypothesis with the
-    most two-sided inliers, refitted on them, or None when it has fewer than ``min_inliers``."""
+    most two-sided inliers, refitted on them, or None when it has fewer than ``min_inliers``. Without
+    ``with_scale`` (metric maps: RGB-D, stereo) the transform is rigid."""
     n = len(m)
     if n < max(3, min_inliers):
         return None
@@ -108,7 +110,7 @@ def ransac_sim3(m: Sim3Matches, k: np.ndarray, rng: np.random.Generator, iterati
     best_count = 0
     for _ in range(iterations):
         pick = rng.choice(n, 3, replace=False)
-        s12 = horn(m.p2[pick], m.p1[pick])
+        s12 = horn(m.p2[pick], m.p1[pick], with_scale)
         if s12 is None:
             continue
         e1, e2 = reprojection_chi2(s12, m, k)
@@ -120,7 +122,7 @@ def ransac_sim3(m: Sim3Matches, k: np.ndarray, rng: np.random.Generator, iterati
                 break
     if best_mask is None or best_count < min_inliers:
         return None
-    s12 = horn(m.p2[best_mask], m.p1[best_mask])
+    s12 = horn(m.p2[best_mask], m.p1[best_mask], with_scale)
     if s12 is None:
         return None
     e1, e2 = reprojection_chi2(s12, m, k)
@@ -149,10 +151,11 @@ def _residuals(s12: np.ndarray, m: Sim3Matches, k: np.ndarray) -> np.ndarray:
 
 
 def refine_sim3(s12: np.ndarray, m: Sim3Matches, k: np.ndarray, iterations: int = 5,
-                rounds: int = 2) -> tuple[np.ndarray, np.ndarray]:
+                rounds: int = 2, with_scale: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """Gauss-Newton on the two-sided reprojection errors with a Huber kernel (numerical Jacobians over the 7
-    parameters), in rounds that drop the matches over :data:`REFINE_HUBER_CHI2` in either image. Returns
-    ``(S12, inlier mask (M,))``."""
+    parameters, 6 without ``with_scale``), in rounds that drop the matches over :data:`REFINE_HUBER_CHI2` in
+    either image. Returns ``(S12, inlier mask (M,))``."""
+    dof = 7 if with_scale else 6
     inliers = np.ones(len(m), dtype=bool)
     h = 1e-6
     delta_h = np.sqrt(REFINE_HUBER_CHI2)
@@ -163,8 +166,8 @@ def refine_sim3(s12: np.ndarray, m: Sim3Matches, k: np.ndarray, iterations: int 
         sub = Sim3Matches(m.p1[sel], m.p2[sel], m.uv1[sel], m.uv2[sel], m.sigma2_1[sel], m.sigma2_2[sel])
         for _ in range(iterations):
             r = _residuals(s12, sub, k)  # (n, 4)
-            jac = np.empty((r.shape[0], 4, 7))
-            for j in range(7):
+            jac = np.empty((r.shape[0], 4, dof))
+            for j in range(dof):
                 d = np.zeros(7)
                 d[j] = h
                 jac[:, :, j] = (_residuals(_retract(s12, d), sub, k) - _residuals(_retract(s12, -d), sub, k)) / (2 * h)
@@ -175,10 +178,10 @@ def refine_sim3(s12: np.ndarray, m: Sim3Matches, k: np.ndarray, iterations: int 
             hess = np.einsum("nri,nrj->ij", jw, jac)
             grad = np.einsum("nri,nr->i", jw, r)
             try:
-                step = np.linalg.solve(hess + 1e-9 * np.eye(7), -grad)
+                step = np.linalg.solve(hess + 1e-9 * np.eye(dof), -grad)
             except np.linalg.LinAlgError:
                 break
-            s12 = _retract(s12, step)
+            s12 = _retract(s12, np.concatenate([step, np.zeros(7 - dof)]))
             if np.linalg.norm(step) < 1e-10:
                 break
         e1, e2 = reprojection_chi2(s12, m, k)
