@@ -195,9 +195,9 @@ NOTES = """\
 - Same cost. `bundle_colmap` gives each distinct observation sigma (pyramid level) its own PINHOLE camera with the
   intrinsics divided by sigma, observing the pixels divided by sigma, all as sensors of one rig (identity
   `sensor_from_rig`, constant) whose frames are the keyframes: the pixel residual Ceres sees is the whitened
-  residual, and `HUBER` with scale sqrt(5.991) makes Ceres' cost exactly the graph error of schur and gtsam (the
-  *initial cost* column is the same for the three). pycolmap observations have no weight of their own; this is
-  exact, not an approximation.
+  residual, and `HUBER` with scale sqrt(5.991) makes Ceres' cost exactly the graph error of schur and gtsam (Ceres'
+  own initial cost of the three final BA problems equals `robust_cost` to 1e-15 relative). pycolmap observations
+  have no weight of their own; this is exact, not an approximation.
 - Same schedule: the two passes (`iterations // 2`, outlier test, `iterations`), fixed keyframes constant. Not the
   same path: Ceres counts rejected steps as iterations, damps by the diagonal of `J^T J` within a trust region, and
   drops the step that meets its function tolerance (schur and gtsam keep it), so it needs a tighter tolerance to end
