@@ -25,7 +25,7 @@ import numpy as np
 from vslam.camera import Camera
 from vslam.slam.config import SlamConfig
 from vslam.slam.features import Features, scale_sigma2
-from vslam.slam.geometry import CHI2_2DOF, POSE_STEP_TOL, PoseEstimate
+from vslam.slam.geometry import CHI2_2DOF, POSE_STEP_TOL, PoseEstimate, fill_pixel_jacobian
 from vslam.transforms import invert_pose, orthonormalize_pose, so3_exp
 
 log = logging.getLogger(__name__)
@@ -185,17 +185,7 @@ def optimize_pose_depth(
             chi2 = (res[0] * res[0] + res[1] * res[1] + res[2] * res[2]) * info
             w = info * np.minimum(1.0, delta / np.sqrt(np.maximum(chi2, 1e-300)))
             w[z <= 0] = 0.0
-            xy = xz * yz
-            jac[0, 0] = -fx * xy
-            jac[1, 0] = fx * (1.0 + xz * xz)
-            jac[2, 0] = -fx * yz
-            jac[3, 0] = fx * iz
-            jac[5, 0] = -fx * xz * iz
-            jac[0, 1] = -fy * (1.0 + yz * yz)
-            jac[1, 1] = fy * xy
-            jac[2, 1] = fy * xz
-            jac[4, 1] = fy * iz
-            jac[5, 1] = -fy * yz * iz
+            fill_pixel_jacobian(jac, fx, fy, xz, yz, iz)
             # u_R = u - bf / z: the u row plus the derivative of -bf / z (pc <- pc + omega x pc + v); 0 without depth
             b_iz = bfs * iz
             np.multiply(jac[:, 0], stf, out=jac[:, 2])

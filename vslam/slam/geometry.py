@@ -116,6 +116,24 @@ class PoseEstimate:
         return int(self.inliers.sum())
 
 
+def fill_pixel_jacobian(jac: np.ndarray, fx: float, fy: float, xz: np.ndarray, yz: np.ndarray,
+                        iz: np.ndarray) -> None:
+    """Write ``d(u, v) / d(omega, v)`` of the update ``pc <- pc + omega x pc + v`` (closed form) into rows 0
+    and 1 of ``jac`` ``(6, R, M)`` (``R >= 2``; entries that are always 0 are left as they are), for camera
+    points with normalized coordinates ``xz``, ``yz`` and inverse depths ``iz`` ``(M,)``."""
+    xy = xz * yz
+    jac[0, 0] = -fx * xy
+    jac[1, 0] = fx * (1.0 + xz * xz)
+    jac[2, 0] = -fx * yz
+    jac[3, 0] = fx * iz
+    jac[5, 0] = -fx * xz * iz
+    jac[0, 1] = -fy * (1.0 + yz * yz)
+    jac[1, 1] = fy * xy
+    jac[2, 1] = fy * xz
+    jac[4, 1] = fy * iz
+    jac[5, 1] = -fy * yz * iz
+
+
 def optimize_pose(
     K: np.ndarray,  # noqa: N803
     cam_from_world: np.ndarray,
@@ -162,18 +180,7 @@ def optimize_pose(
             # Huber: weight 1 inside delta, delta / e outside; points behind the camera weigh nothing
             w = info * np.minimum(1.0, delta_huber / np.sqrt(np.maximum(chi2, 1e-300)))
             w[z <= 0] = 0.0
-            # pc <- pc + omega x pc + v, in closed form
-            xy = xz * yz
-            jac[0, 0] = -fx * xy
-            jac[1, 0] = fx * (1.0 + xz * xz)
-            jac[2, 0] = -fx * yz
-            jac[3, 0] = fx * iz
-            jac[5, 0] = -fx * xz * iz
-            jac[0, 1] = -fy * (1.0 + yz * yz)
-            jac[1, 1] = fy * xy
-            jac[2, 1] = fy * xz
-            jac[4, 1] = fy * iz
-            jac[5, 1] = -fy * yz * iz
+            fill_pixel_jacobian(jac, fx, fy, xz, yz, iz)
             flat = jac.reshape(6, 2 * m)
             weighted = (jac * w).reshape(6, 2 * m)
             h = weighted @ flat.T
