@@ -101,6 +101,8 @@ class Tracker:
         self._weak = 0
         self._last_kf_frame = 0
         self._last_kf_inliers = 0
+        self._relocalized_at: int | None = None
+        """Frame index of the last relocalization."""
 
     @property
     def reference_keyframe(self) -> int | None:
@@ -278,6 +280,7 @@ class Tracker:
         cfg = self.config
         if self.state == TrackingState.LOST:
             self.relocalizations += 1
+            self._relocalized_at = index
             log.info("frame %d: relocalized (%d inliers)", index, result.n_inliers)
         self.state = TrackingState.OK
         assert counts or last is not None, "a tracked frame shares landmarks with some keyframe"
@@ -321,10 +324,19 @@ class Tracker:
         since = index - self._last_kf_frame
         if since < self._min_interval() or result.n_inliers < min_inliers:
             return False
+        if self._settling(index) and result.n_inliers >= cfg.tracking_margin * cfg.min_tracked:
+            return False
         return bool(result.n_inliers < cfg.keyframe_tracked_ratio * ref_tracked
                     or result.n_inliers < cfg.keyframe_urgent_ratio * self._last_kf_inliers
                     or (features is not None and depth.needs_close_keyframe(features, result.point_ids,
                                                                             self.camera, cfg)))
+
+    def _settling(self, index: int) -> bool:
+        """Whether frame ``index`` comes less than ``relocalization_keyframe_gap_s`` after a relocalization."""
+        if self._relocalized_at is None:
+            return False
+        fps = self.camera.fps or 30.0
+        return index - self._relocalized_at < self.config.relocalization_keyframe_gap_s * fps
 
     def _min_interval(self) -> int:
         if self.config.keyframe_min_interval > 0:
