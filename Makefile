@@ -17,7 +17,7 @@ demo: $(VENV)/.installed
 	$(BIN)/vslam run datasets/tum_fr3_teddy_sample --out out/demo --no-viewer
 
 test: $(VENV)/.installed
-	$(BIN)/python -m pytest -q -n 2
+	$(BIN)/python -m pytest -q -n 2 --dist loadgroup
 
 lint: $(VENV)/.installed
 	$(BIN)/ruff check vslam tests tools

@@ -16,6 +16,10 @@ from vslam.cli import main
 from vslam.errors import InputError
 from vslam.slam.config import SlamConfig
 
+pytestmark = pytest.mark.xdist_group("servers")
+"""These tests start servers and process trees (viser, a local Ray instance): they run one after another on one
+xdist worker (``--dist loadgroup``), not beside each other, where each slowed the other past its timeouts."""
+
 REPO_ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = REPO_ROOT / "datasets" / "tum_fr3_teddy_sample"
 

@@ -19,6 +19,10 @@ import pytest
 
 from vslam.viewer.scene import LAYERS, free_port
 
+pytestmark = pytest.mark.xdist_group("servers")
+"""These tests start servers and process trees (viser, a local Ray instance): they run one after another on one
+xdist worker (``--dist loadgroup``), not beside each other, where each slowed the other past its timeouts."""
+
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / "datasets" / "tum_fr3_teddy_sample"
 CHROMIUM = "/usr/bin/chromium"
@@ -52,7 +56,7 @@ def served(run_dir: Path) -> Iterator[str]:
         yield line.split()[1]
     finally:
         proc.send_signal(signal.SIGINT)
-        assert proc.wait(20) == 0
+        assert proc.wait(90) == 0
 
 
 def test_view_serves_the_client(served: str) -> None:
@@ -121,7 +125,7 @@ def test_live_viewer_during_a_run(tmp_path: Path) -> None:
             assert r.status == 200
     finally:
         proc.send_signal(signal.SIGINT)
-        code = proc.wait(30)
+        code = proc.wait(90)
     assert code == 0
     summary = (tmp_path / "out" / "summary.json").read_text()
     assert '"viewer_snapshot_ms_median": null' not in summary
