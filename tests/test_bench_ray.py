@@ -33,6 +33,12 @@ pytestmark = pytest.mark.xdist_group("servers")
 """These tests start servers and process trees (viser, a local Ray instance): they run one after another on one
 xdist worker (``--dist loadgroup``), not beside each other, where each slowed the other past its timeouts."""
 
+def _interruptible() -> None:
+    """In the child before it runs: Ctrl-C (SIGINT) acts, even when this test process was started with it
+    ignored (a background job of a non-interactive shell), which the child would inherit."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 REPO_ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = REPO_ROOT / "datasets" / "tum_fr3_teddy_sample"
 CAMERA = REPO_ROOT / "calib" / "tum_fr3.yaml"
@@ -308,7 +314,7 @@ def test_ctrl_c_cancels_the_runs_left_and_tables_the_finished(sequences: dict[st
     with (tmp_path / "stdout").open("w") as so, (tmp_path / "stderr").open("w") as se:
         proc = subprocess.Popen([sys.executable, "-m", "vslam", "bench", str(suite), "--ray", "--runs", "1", "--out",
                                  str(out), "--table", str(table)], cwd=REPO_ROOT, env=env, start_new_session=True,
-                                stdout=so, stderr=se)
+                                stdout=so, stderr=se, preexec_fn=_interruptible)
     try:
         assert _wait_until(lambda: (out / "first" / "run1" / "summary.json").is_file(), 90, 0.2)
         assert _wait_until(lambda: bool(_runs_of(long)), 30, 0.05)

@@ -23,6 +23,12 @@ pytestmark = pytest.mark.xdist_group("servers")
 """These tests start servers and process trees (viser, a local Ray instance): they run one after another on one
 xdist worker (``--dist loadgroup``), not beside each other, where each slowed the other past its timeouts."""
 
+def _interruptible() -> None:
+    """In the child before it runs: Ctrl-C (SIGINT) acts, even when this test process was started with it
+    ignored (a background job of a non-interactive shell), which the child would inherit."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / "datasets" / "tum_fr3_teddy_sample"
 CHROMIUM = "/usr/bin/chromium"
@@ -50,7 +56,8 @@ def _wait_for_line(proc: subprocess.Popen[str], prefix: str, timeout: float) -> 
 def served(run_dir: Path) -> Iterator[str]:
     port = free_port("127.0.0.1", 8600)
     proc = subprocess.Popen([sys.executable, "-m", "vslam", "view", str(run_dir), "--port", str(port)],
-                            stdout=subprocess.PIPE, text=True, cwd=ROOT)
+                            stdout=subprocess.PIPE, text=True, cwd=ROOT,
+                            preexec_fn=_interruptible)
     try:
         line = _wait_for_line(proc, "viewer: http://", 60)
         yield line.split()[1]
@@ -113,7 +120,8 @@ def test_live_viewer_during_a_run(tmp_path: Path) -> None:
     port = free_port("127.0.0.1", 8700)
     proc = subprocess.Popen([sys.executable, "-m", "vslam", "run", str(SAMPLE), "--out", str(tmp_path / "out"),
                              "--sync", "--max-frames", "40", "--viewer", "--port", str(port), "--quiet"],
-                            stdout=subprocess.PIPE, text=True, cwd=ROOT)
+                            stdout=subprocess.PIPE, text=True, cwd=ROOT,
+                            preexec_fn=_interruptible)
     try:
         url = _wait_for_line(proc, "viewer: http://", 60).split()[1]
         assert url == f"http://127.0.0.1:{port}"
