@@ -76,11 +76,12 @@ class SlamConfig:
     relocalization_sample: int = 200
     """Keypoints of a lost frame whose descriptors rank the keyframes (against every landmark's)."""
     relocalization_keyframe_gap_s: float = 1.0
-    """After a relocalization no keyframe is made for this long unless tracking comes close to being lost
-    (``tracking_margin``): a relocalized pose rests on one keyframe's matches, and tracking against the map
-    settles it before the map is extended from it (ORB-SLAM waits a second too). teddy with frames 100-114 black
-    (``--sync``): ATE 21.1 mm making keyframes at once, 6.0 mm with the wait; with the jump back 140 -> 60,
-    6.7 and 6.8 mm."""
+    """After a relocalization no keyframe is made for this long unless the frame is nearly lost (fewer than twice
+    ``min_tracked`` inliers): a relocalized pose rests on one keyframe's matches, and tracking against the map
+    settles it before the map is extended from it (ORB-SLAM waits a second too, without exception). A frame just
+    relocalized tracks about as many landmarks as ``tracking_margin`` asks for before waiting for the mapper, so
+    that margin would void the wait. teddy with frames 100-114 black: ATE 21.1 mm (``--sync``) making keyframes
+    at once; 7.0 mm (``--sync``) and 7.6 / 17.2 / 7.9 mm (seeds 0-2, asynchronous) with the wait."""
     new_map_after_s: float = 1.0
     """Seconds of lost frames (relocalization failing) after which a new map is started; the old map is kept
     (``maps/<k>/`` in the output folder)."""

@@ -324,7 +324,7 @@ class Tracker:
         since = index - self._last_kf_frame
         if since < self._min_interval() or result.n_inliers < min_inliers:
             return False
-        if self._settling(index) and result.n_inliers >= cfg.tracking_margin * cfg.min_tracked:
+        if self._settling(index) and result.n_inliers >= 2 * cfg.min_tracked:
             return False
         return bool(result.n_inliers < cfg.keyframe_tracked_ratio * ref_tracked
                     or result.n_inliers < cfg.keyframe_urgent_ratio * self._last_kf_inliers
