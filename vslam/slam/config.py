@@ -81,7 +81,8 @@ class SlamConfig:
     settles it before the map is extended from it (ORB-SLAM waits a second too, without exception). A frame just
     relocalized tracks about as many landmarks as ``tracking_margin`` asks for before waiting for the mapper, so
     that margin would void the wait. teddy with frames 100-114 black: ATE 21.1 mm (``--sync``) making keyframes
-    at once; 7.0 mm (``--sync``) and 7.6 / 17.2 / 7.9 mm (seeds 0-2, asynchronous) with the wait."""
+    at once, 7.0 mm with the wait; asynchronous (bench, 3 runs) 13.5 mm [8.0-17.0], 14.2 [13.7-15.8] with the
+    margin as the exception."""
     new_map_after_s: float = 1.0
     """Seconds of lost frames (relocalization failing) after which a new map is started; the old map is kept
     (``maps/<k>/`` in the output folder)."""
