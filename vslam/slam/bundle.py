@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from vslam.slam.geometry import CHI2_2DOF
-from vslam.transforms import invert_pose
+from vslam.transforms import invert_pose, orthonormalize_pose
 
 if TYPE_CHECKING:
     import gtsam
@@ -143,6 +143,19 @@ class _StereoFactors:
             self.models[s] = model
         measured = gtsam.StereoPoint2(float(p.obs_uv[m, 0]), float(p.obs_right[m]), float(p.obs_uv[m, 1]))
         return gtsam.GenericStereoFactor3D(measured, model, pose_key, point_key, self.k)
+
+
+def finish_result(problem: BundleProblem, poses: np.ndarray, points: np.ndarray, initial_error: float,
+                  final_error: float) -> BundleResult:
+    """The :class:`BundleResult` of solved ``poses`` ``(K, 4, 4)`` and ``points`` ``(P, 3)`` (changed in place):
+    the free keyframes that have observations re-orthonormalized, every observation classified by the residual
+    test (the two numpy-side solvers end the same way)."""
+    moved = np.zeros(len(poses), dtype=bool)
+    moved[problem.obs_kf] = True
+    for k in np.flatnonzero(moved & ~problem.fixed):
+        poses[k] = orthonormalize_pose(poses[k])
+    inlier = _residual_test(problem, poses, points)
+    return BundleResult(problem.kf_ids, poses, problem.point_ids, points, inlier, initial_error, final_error)
 
 
 def _residual_test(problem: BundleProblem, poses: np.ndarray, points: np.ndarray) -> np.ndarray:

@@ -26,9 +26,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from vslam.slam.bundle import BundleProblem, BundleResult, _residual_test
+from vslam.slam.bundle import BundleProblem, BundleResult, _residual_test, finish_result
 from vslam.slam.geometry import CHI2_2DOF
-from vslam.transforms import orthonormalize_pose
 
 if TYPE_CHECKING:
     import pycolmap
@@ -188,9 +187,4 @@ def solve(problem: BundleProblem) -> BundleResult:
         final_error = robust_cost(problem, poses, points, use)
         if then_filter:
             use &= _residual_test(problem, poses, points)
-    moved = np.zeros(len(poses), dtype=bool)
-    moved[problem.obs_kf] = True
-    for k in np.flatnonzero(moved & ~problem.fixed):
-        poses[k] = orthonormalize_pose(poses[k])
-    inlier = _residual_test(problem, poses, points)
-    return BundleResult(problem.kf_ids, poses, problem.point_ids, points, inlier, initial_error, final_error)
+    return finish_result(problem, poses, points, initial_error, final_error)

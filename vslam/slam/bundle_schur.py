@@ -51,10 +51,10 @@ from collections.abc import Callable
 
 import numpy as np
 
-from vslam.slam.bundle import BundleProblem, BundleResult, _residual_test
+from vslam.slam.bundle import BundleProblem, BundleResult, _residual_test, finish_result
 from vslam.slam.depth import CHI2_3DOF
 from vslam.slam.geometry import CHI2_2DOF
-from vslam.transforms import orthonormalize_pose, so3_exp
+from vslam.transforms import so3_exp
 
 HUBER_K = float(np.sqrt(CHI2_2DOF))
 HUBER_K_DEPTH = float(np.sqrt(CHI2_3DOF))
@@ -357,9 +357,4 @@ def solve(problem: BundleProblem, should_stop: Callable[[], bool] | None = None)
             break
         if then_filter:
             use &= _residual_test(problem, poses, points)
-    moved = np.zeros(len(poses), dtype=bool)
-    moved[problem.obs_kf] = True
-    for k in np.flatnonzero(moved & ~problem.fixed):
-        poses[k] = orthonormalize_pose(poses[k])
-    inlier = _residual_test(problem, poses, points)
-    return BundleResult(problem.kf_ids, poses, problem.point_ids, points, inlier, initial_error, final_error)
+    return finish_result(problem, poses, points, initial_error, final_error)

@@ -25,8 +25,8 @@ import numpy as np
 from vslam.camera import Camera
 from vslam.slam.config import SlamConfig
 from vslam.slam.features import Features, scale_sigma2
-from vslam.slam.geometry import CHI2_2DOF, POSE_STEP_TOL, PoseEstimate, fill_pixel_jacobian
-from vslam.transforms import invert_pose, orthonormalize_pose, so3_exp
+from vslam.slam.geometry import CHI2_2DOF, PoseEstimate, fill_pixel_jacobian, pose_step
+from vslam.transforms import invert_pose, orthonormalize_pose
 
 log = logging.getLogger(__name__)
 
@@ -192,18 +192,11 @@ def optimize_pose_depth(
             jac[0, 2] += b_iz * yz
             jac[1, 2] -= b_iz * xz
             jac[5, 2] += b_iz * iz
-            flat = jac.reshape(6, 3 * m)
-            weighted = (jac * w).reshape(6, 3 * m)
-            try:
-                d = np.linalg.solve(weighted @ flat.T + 1e-9 * np.eye(6), weighted @ res.reshape(-1))
-            except np.linalg.LinAlgError:
+            stepped = pose_step(jac, w, res, pose)
+            if stepped is None:
                 break
-            step = np.eye(4)
-            step[:3, :3] = so3_exp(d[:3])
-            step[:3, 3] = d[3:]
-            pose = step @ pose
-            if np.linalg.norm(d) < POSE_STEP_TOL:
-                converged = True
+            pose, converged = stepped
+            if converged:
                 break
         pc = points_w @ pose[:3, :3].T + pose[:3, 3]
         z = pc[:, 2]

@@ -134,6 +134,24 @@ def fill_pixel_jacobian(jac: np.ndarray, fx: float, fy: float, xz: np.ndarray, y
     jac[5, 1] = -fy * yz * iz
 
 
+def pose_step(jac: np.ndarray, w: np.ndarray, res: np.ndarray,
+              pose: np.ndarray) -> tuple[np.ndarray, bool] | None:
+    """One weighted Gauss-Newton update ``T <- exp(delta) T`` of a pose from Jacobians ``jac`` ``(6, R, M)``
+    (``delta = (omega, v)`` in the camera frame), weights ``w`` ``(M,)`` and residuals ``res`` ``(R, M)``:
+    ``(new pose, whether |delta|`` is under ``POSE_STEP_TOL``), or None when the normal equations are singular."""
+    rows = jac.shape[1] * jac.shape[2]
+    flat = jac.reshape(6, rows)
+    weighted = (jac * w).reshape(6, rows)
+    try:
+        d = np.linalg.solve(weighted @ flat.T + 1e-9 * np.eye(6), weighted @ res.reshape(-1))
+    except np.linalg.LinAlgError:
+        return None
+    step = np.eye(4)
+    step[:3, :3] = so3_exp(d[:3])
+    step[:3, 3] = d[3:]
+    return step @ pose, bool(np.linalg.norm(d) < POSE_STEP_TOL)
+
+
 def optimize_pose(
     K: np.ndarray,  # noqa: N803
     cam_from_world: np.ndarray,
@@ -181,20 +199,11 @@ def optimize_pose(
             w = info * np.minimum(1.0, delta_huber / np.sqrt(np.maximum(chi2, 1e-300)))
             w[z <= 0] = 0.0
             fill_pixel_jacobian(jac, fx, fy, xz, yz, iz)
-            flat = jac.reshape(6, 2 * m)
-            weighted = (jac * w).reshape(6, 2 * m)
-            h = weighted @ flat.T
-            g = weighted @ res.reshape(-1)
-            try:
-                d = np.linalg.solve(h + 1e-9 * np.eye(6), g)
-            except np.linalg.LinAlgError:
+            stepped = pose_step(jac, w, res, pose)
+            if stepped is None:
                 break
-            step = np.eye(4)
-            step[:3, :3] = so3_exp(d[:3])
-            step[:3, 3] = d[3:]
-            pose = step @ pose
-            if np.linalg.norm(d) < POSE_STEP_TOL:
-                converged = True
+            pose, converged = stepped
+            if converged:
                 break
         pc = points_w @ pose[:3, :3].T + pose[:3, 3]
         z = pc[:, 2]

@@ -27,7 +27,7 @@ import numpy as np
 from vslam.camera import Camera
 from vslam.slam.config import SlamConfig
 from vslam.slam.features import Features, scale_sigma2
-from vslam.slam.geometry import CHI2_2DOF
+from vslam.slam.geometry import CHI2_2DOF, project
 from vslam.slam.keyframe_mapping import MERGE, OBSERVE, KeyframeView, LandmarkTable
 from vslam.slam.matching import (
     PixelGrid,
@@ -266,9 +266,8 @@ class _Verifier:
         return ids[facing][li[keep]], kp[keep]
 
     def _chi2(self, pose: np.ndarray, pos: np.ndarray, feats: Features, kp: np.ndarray) -> np.ndarray:
-        pc = _transform(pose, pos)
-        z = np.where(pc[:, 2] > 1e-9, pc[:, 2], 1e-9)
-        uv = np.stack([self.k[0, 0] * pc[:, 0] / z + self.k[0, 2], self.k[1, 1] * pc[:, 1] / z + self.k[1, 2]], 1)
+        """Reprojection chi-square of matched points (in front of the camera: ``_search`` kept only those)."""
+        uv, _ = project(self.k, pose, pos)
         return ((uv - feats.undistorted[kp]) ** 2).sum(1) / scale_sigma2(self.cfg, feats.octaves[kp])
 
     def try_candidate(self, index: int) -> tuple[np.ndarray, int, int] | None:
