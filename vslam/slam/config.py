@@ -46,6 +46,13 @@ class SlamConfig:
     """Largest rotation or translation-direction difference between the runs' poses, degrees."""
     init_max_frames_apart: int = 30
     """A new reference frame is taken when initialization has failed this many frames against the old one."""
+    init_direction_min_angle_deg: float = 30.0
+    """Translation directions at least this far from an essential matrix's are scored against it."""
+    init_direction_margin: float = 0.0
+    """Score per match (chi-square units over both images) by which an essential matrix's translation direction
+    must beat every direction ``init_direction_min_angle_deg`` away; a smaller margin means the pair does not
+    determine the direction (distant points only, or a wrong RANSAC optimum) and initialization waits
+    (:mod:`vslam.slam.two_view_direction`)."""
     search_radius_px: float = 15.0
     """Search radius of the constant-velocity projection search at level 0, pixels."""
     local_map_radius_px: float = 4.0

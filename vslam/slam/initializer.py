@@ -3,16 +3,17 @@
 Matches between a reference frame and the current frame are searched in a window that follows the motion (around
 where each reference keypoint was matched last). A homography and an essential matrix are estimated and scored on
 every match (:mod:`vslam.slam.two_view`); the winner is decomposed (a homography into up to four poses, of which
-the one that triangulates the matches wins, unless a second one does nearly as well), inlier matches are
-triangulated with cheirality, parallax and reprojection checks, and the pair is accepted only when enough points
-with enough parallax result and independent RANSAC runs agree. The map scale is then set so that the median scene
-depth in the first frame is 1.
+the one that triangulates the matches wins, unless a second one does nearly as well); inlier matches are
+triangulated with cheirality, parallax and reprojection checks; a pose is dropped when a translation direction far
+from its own explains the matches better (:mod:`vslam.slam.two_view_direction`); and the pair is accepted only
+when enough points with enough parallax result and independent RANSAC runs agree. The map scale is then set so
+that the median scene depth in the first frame is 1.
 """
 
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import pycolmap
@@ -23,6 +24,7 @@ from vslam.slam.config import SlamConfig
 from vslam.slam.features import Features, scale_sigma2
 from vslam.slam.geometry import triangulate_checked
 from vslam.slam.matching import PixelGrid, match_by_radius
+from vslam.slam.two_view_direction import direction_profile
 from vslam.transforms import rotation_angle
 
 log = logging.getLogger(__name__)
@@ -34,6 +36,13 @@ def _pose_difference_deg(a: np.ndarray, b: np.ndarray) -> float:
     rotation = float(rotation_angle(a[:3, :3] @ b[:3, :3].T))
     direction = float(np.arctan2(np.linalg.norm(np.cross(a[:3, 3], b[:3, 3])), a[:3, 3] @ b[:3, 3]))
     return float(np.degrees(max(rotation, direction)))
+
+
+def _ranked_parallax_deg(candidate: _Reconstruction, config: SlamConfig) -> float:
+    """Parallax of the ``init_parallax_rank``-th best-triangulated good point of a candidate, degrees."""
+    good = candidate.cos_parallax[candidate.good]
+    parallax = np.sort(np.degrees(np.arccos(np.clip(good, -1, 1))))[::-1]
+    return float(parallax[min(config.init_parallax_rank, len(parallax)) - 1])
 
 
 @dataclass(frozen=True)
@@ -78,6 +87,8 @@ class _Reconstruction:
     """``(I,)`` bool: in front of both cameras, within the reprojection threshold, with some parallax."""
     cos_parallax: np.ndarray
     """``(I,)`` cosine of each point's parallax angle."""
+    direction_margin: float = float("nan")
+    """:meth:`DirectionProfile.margin_per_match` of the pose, once checked."""
 
 
 class Initializer:
@@ -113,22 +124,73 @@ class Initializer:
         return qi, pi
 
     def _reconstruct(self, uv1: np.ndarray, uv2: np.ndarray, s1: np.ndarray, s2: np.ndarray,
-                     options: pycolmap.RANSACOptions) -> _Reconstruction | None:
-        """The chosen two-view model's pose with its inliers triangulated, or None (no model, or an ambiguous
-        planar decomposition)."""
-        model = two_view.select(uv1, uv2, np.maximum(s1, s2), self._cam, self.camera.K, options)
+                     options: pycolmap.RANSACOptions, min_parallax_deg: float | None = None,
+                     checked: np.ndarray | None = None) -> _Reconstruction | None:
+        """The chosen two-view model's pose with its inliers triangulated, or None (no model, no candidate with
+        enough well-triangulated points of enough parallax, a pose whose translation direction the matches do
+        not determine, or an ambiguous planar decomposition).
+
+        The candidates (the essential matrix's pose, or a homography's decompositions) are tried by the number
+        of points they triangulate well; a candidate is dropped when a translation direction far from its own
+        explains the matches better (:mod:`vslam.slam.two_view_direction`): under forward motion, the sideways
+        decomposition of a homography triangulates more points (it has parallax everywhere, the true one none
+        near the epipole) but does not explain the points off the plane, and the essential matrix's RANSAC can
+        stop in the sideways optimum when the matches are distant. That check (the costly one) is made last,
+        and not again for a pose within ``init_consensus_deg`` of ``checked`` ``(4, 4)``, one that passed it."""
+        cfg = self.config
+        sigma2 = np.maximum(s1, s2)
+        model = two_view.select(uv1, uv2, sigma2, self._cam, self.camera.K, options)
         if model is None:
             log.debug("init: no two-view model")
             return None
         inl = np.flatnonzero(model.inliers)
         found = sorted((self._triangulate(model.kind, pose, inl, uv1, uv2, s1, s2) for pose in model.poses),
                        key=lambda r: -int(r.good.sum()))
-        best = found[0]
-        if len(found) > 1 and found[1].good.sum() > AMBIGUOUS_SHARE * best.good.sum():
-            log.debug("init: homography decompositions ambiguous (%d and %d good points)", best.good.sum(),
-                      found[1].good.sum())
+        kept: list[_Reconstruction] = []
+        for candidate in found:
+            if not candidate.good.any() or kept and candidate.good.sum() <= AMBIGUOUS_SHARE * kept[0].good.sum():
+                break  # too few points to make the choice ambiguous: its direction need not be checked
+            if not self._enough_parallax(candidate, min_parallax_deg):
+                continue
+            if checked is not None and _pose_difference_deg(checked, candidate.cam2_from_cam1) <= \
+                    cfg.init_consensus_deg:
+                kept.append(candidate)
+                continue
+            margin = self._direction_margin(candidate, uv1, uv2, sigma2)
+            if margin < cfg.init_direction_margin:
+                log.debug("init: %s pose dropped: a translation direction %.0f deg or more away explains the "
+                          "matches %.2f per match better", model.kind, cfg.init_direction_min_angle_deg, -margin)
+                continue
+            kept.append(replace(candidate, direction_margin=margin))
+        if len(kept) > 1:
+            log.debug("init: homography decompositions ambiguous (%d and %d good points)", kept[0].good.sum(),
+                      kept[1].good.sum())
             return None
-        return best
+        return kept[0] if kept else None
+
+    def _enough_parallax(self, candidate: _Reconstruction, min_parallax_deg: float | None) -> bool:
+        """Whether a candidate triangulates ``init_min_triangulated`` points well and its
+        ``init_parallax_rank``-th point's parallax reaches ``min_parallax_deg`` (by default the config's)."""
+        cfg = self.config
+        n_ok = int(candidate.good.sum())
+        if n_ok < cfg.init_min_triangulated:
+            log.debug("init: %s model, %d good points of %d inliers, too few", candidate.kind, n_ok,
+                      len(candidate.inliers))
+            return False
+        ranked = _ranked_parallax_deg(candidate, cfg)
+        if ranked < (cfg.init_min_parallax_deg if min_parallax_deg is None else min_parallax_deg):
+            log.debug("init: parallax of point %d is %.2f deg, too small", cfg.init_parallax_rank, ranked)
+            return False
+        return True
+
+    def _direction_margin(self, candidate: _Reconstruction, uv1: np.ndarray, uv2: np.ndarray, sigma2: np.ndarray
+                          ) -> float:
+        """:meth:`DirectionProfile.margin_per_match` of a candidate pose (infinite for a pure rotation)."""
+        if not np.any(candidate.cam2_from_cam1[:3, 3]):
+            return float("inf")
+        profile = direction_profile(uv1, uv2, sigma2, self.camera.K, candidate.cam2_from_cam1,
+                                    self.config.init_direction_min_angle_deg)
+        return profile.margin_per_match()
 
     def _triangulate(self, kind: str, rel: np.ndarray, inl: np.ndarray, uv1: np.ndarray, uv2: np.ndarray,
                      s1: np.ndarray, s2: np.ndarray) -> _Reconstruction:
@@ -150,24 +212,14 @@ class Initializer:
         uv2 = f2.undistorted[i2]
         s1 = scale_sigma2(cfg, f1.octaves[i1])
         s2 = scale_sigma2(cfg, f2.octaves[i2])
-        found = self._reconstruct(uv1, uv2, s1, s2, self._options[0])
+        found = self._reconstruct(uv1, uv2, s1, s2, self._options[0], min_parallax_deg)
         if found is None:
             return None
-        ok, inl, cos_par = found.good, found.inliers, found.cos_parallax
-        n_ok = int(ok.sum())
-        if n_ok < cfg.init_min_triangulated:
-            log.debug("init: %s model, %d good points of %d inliers, too few", found.kind, n_ok, len(inl))
-            return None
-        parallax = np.sort(np.degrees(np.arccos(np.clip(cos_par[ok], -1, 1))))[::-1]
-        ranked = float(parallax[min(cfg.init_parallax_rank, len(parallax)) - 1])
-        median_parallax = float(np.median(parallax))
-        if ranked < (cfg.init_min_parallax_deg if min_parallax_deg is None else min_parallax_deg):
-            log.debug("init: parallax of point %d is %.2f deg, too small", cfg.init_parallax_rank, ranked)
-            return None
+        ok, inl = found.good, found.inliers
         rel = found.cam2_from_cam1.copy()
         # the other RANSAC runs must find the same pose (only asked of a pair that passed everything else)
         for options in self._options[1:]:
-            other = self._reconstruct(uv1, uv2, s1, s2, options)
+            other = self._reconstruct(uv1, uv2, s1, s2, options, min_parallax_deg, checked=rel)
             if other is None or other.kind != found.kind:
                 log.debug("init: RANSAC runs disagree on the model")
                 return None
@@ -178,9 +230,11 @@ class Initializer:
         pts = found.points[ok]
         scale = 1.0 / float(np.median(pts[:, 2]))
         rel[:3, 3] *= scale
+        parallax = np.degrees(np.arccos(np.clip(found.cos_parallax[ok], -1, 1)))
         log.info("initialized with the %s model: %d points of %d matches (%d inliers), median parallax %.1f deg, "
-                 "parallax of point %d %.1f deg", found.kind, n_ok, len(i1), len(inl), median_parallax,
-                 cfg.init_parallax_rank, ranked)
+                 "parallax of point %d %.1f deg, direction margin %.2f per match", found.kind, int(ok.sum()), len(i1),
+                 len(inl), float(np.median(parallax)), cfg.init_parallax_rank, _ranked_parallax_deg(found, cfg),
+                 found.direction_margin)
         return TwoViewInit(rel, i1[inl][ok], i2[inl][ok], pts * scale, found.kind)
 
 
