@@ -95,9 +95,11 @@ class FrameRecords:
                 rec.cam_from_ref[:3, 3] *= s
 
     def trajectory(self, the_map: Map) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Every tracked frame: ``(frame indices (T,), timestamps (T,), cam_from_world (T, 4, 4))``."""
+        """Every tracked frame, in frame order: ``(frame indices (T,), timestamps (T,), cam_from_world (T, 4,
+        4))`` (the frames tracked after initialization against the initial map come after its keyframes in the
+        records)."""
         idx, ts, poses = [], [], []
-        for r in self.records:
+        for r in sorted(self.records, key=lambda r: r.index):
             kf = the_map.keyframes.get(r.ref_kf)
             if kf is None:
                 continue

@@ -13,13 +13,14 @@ from __future__ import annotations
 import contextlib
 import logging
 import time
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
 from threadpoolctl import ThreadpoolController
 
 from vslam.camera import Camera
-from vslam.slam import bundle
+from vslam.slam import backfill, bundle
 from vslam.slam import depth as rgbd
 from vslam.slam.backend import Backend, Job, Result, Vocabularies
 from vslam.slam.clock import StageClock
@@ -119,6 +120,8 @@ class Slam:
         self._blas = ThreadpoolController()
         self._waited_s = 0.0
         self._init_colors = np.zeros((0, 3), np.uint8)
+        self._init_frames: deque[tuple[int, float, Features]] = deque(maxlen=cfg.init_max_frames_apart + 2)
+        """The latest frames of a monocular initialization, tracked once the initial map exists."""
         self._done_maps: list[tuple[Map, FrameRecords]] = []
         """The maps left behind when tracking stayed lost, with their frame records, oldest first."""
         self._lost_since: float | None = None
@@ -244,6 +247,7 @@ class Slam:
         for job, outcome in self.backend.drain():  # the attempt of the previous frame
             if self._take_init_outcome(job, outcome):
                 return self._track_frame(frame, StageClock())
+        self._init_frames.append((frame.index, frame.timestamp, frame.features))
         job = self.tracker.init_job(frame.index, frame.timestamp, frame.features)
         if job is None:
             return None
@@ -420,8 +424,20 @@ class Slam:
         self.records.add(i0, t0, kf0.id, np.eye(4))
         self._last_record = self.records.add(i1, t1, kf1.id, np.eye(4))
         self._index_words(m, [kf0, kf1])
+        self._track_between(kf0, kf1)
         self.tracker.initialized(i1, i0, f1, kf1.id, kf1.cam_from_world, kf1.point_ids)
         return kf1.cam_from_world, len(ids)
+
+    def _track_between(self, kf0: KeyFrame, kf1: KeyFrame) -> None:
+        """Record the poses of the frames between the two initial keyframes (:mod:`vslam.slam.backfill`), each
+        relative to the nearer keyframe in time."""
+        between = [f for f in self._init_frames if kf0.frame_index < f[0] < kf1.frame_index]
+        self._init_frames.clear()
+        for done in backfill.track_between(self.tracker.stages, self.map, kf0, kf1, between, self.config.min_tracked):
+            ref = kf0 if done.timestamp - kf0.timestamp <= kf1.timestamp - done.timestamp else kf1
+            self.records.add(done.index, done.timestamp, ref.id,
+                             done.result.cam_from_world @ invert_pose(ref.cam_from_world),
+                             (done.features, done.result.point_ids))
 
     def _after_tracking(self, index: int, timestamp: float, features: Features, colors: np.ndarray,
                         tracked: Tracked) -> bool:
