@@ -33,10 +33,10 @@ mode; 0 otherwise), ``realtime``, ``frames_tracked`` (poses in ``trajectory.tum`
 (0-based, counted in frames fed; ``null`` when never initialized), ``keyframes``, ``landmarks``,
 ``lost_events``, ``relocalizations`` (lost frames that found their place again in the map), ``loops_closed``,
 ``loop_checks`` (keyframes whose loop candidates were verified geometrically), ``loop_step_ms_max`` (the
-longest step of loop closing on the tracking thread), ``maps_merged`` (always 0 for now: maps are not merged
-yet), ``loop_closure``, ``maps`` (a new map starts when
-tracking stays lost; the outputs describe the one with the most frames, ``maps/<k>/trajectory.tum`` each map's
-frames when there are several), ``map_frames`` (frames of each),
+longest step of loop closing on the tracking thread), ``maps_merged`` (older maps merged into the current one
+when it found their places, :mod:`vslam.slam.map_merger`), ``loop_closure``, ``maps`` (a new map starts when
+tracking stays lost; the maps left after merging; the outputs describe the one with the most frames,
+``maps/<k>/trajectory.tum`` each map's frames when there are several), ``map_frames`` (frames of each),
 ``frames_tracked_all_maps``, ``wall_s`` (the whole run: opening, feeding, final refinement) and ``fps`` (frames /
 wall_s),
 ``feed_s`` (wall time from the first frame fed to the return of the last track call) and ``feed_fps`` (frames /
@@ -608,7 +608,7 @@ def run_config(config: RunConfig, viewer: LiveViewer | None = None) -> RunResult
     from vslam.lost_runs import lost_runs, relocalization_frames_max
 
     lost = lost_runs([r.state == TrackingState.OK for r in results])
-    map_of = {int(i): m for m, (idx, _, _) in enumerate(per_map) for i in idx}
+    map_of = slam.frame_maps()  # the map each frame was tracked in (a merged map's frames keep theirs)
     ev = evaluation
     summary: dict[str, Any] = {
         "sequence": sequence.name,
@@ -638,7 +638,7 @@ def run_config(config: RunConfig, viewer: LiveViewer | None = None) -> RunResult
         "loops_closed": slam.loops_closed,
         "loop_checks": slam.loop_stats()[1],
         "loop_step_ms_max": slam.loop_stats()[2],
-        "maps_merged": 0,  # map merging is not implemented yet: maps stay apart
+        "maps_merged": slam.maps_merged,
         "loop_closure": config.loop_closure,
         "localize": config.localize,
         "map_loaded": None if config.map is None else str(config.map),

@@ -83,6 +83,15 @@ class LandmarkArrays:
         self.colors[ids] = 0 if colors is None else colors
         return ids
 
+    def append(self, other: LandmarkArrays, rows: np.ndarray) -> np.ndarray:
+        """New landmarks copying every attribute of ``other``'s landmarks ``rows`` ``(P,)`` (another map's, moved
+        into this one by a merge); returns their ids ``(P,)`` here."""
+        rows = np.asarray(rows, dtype=np.int64)
+        ids = self.add(other.positions[rows], other.descriptors[rows], 0)
+        for name, _, _ in _FIELDS:
+            getattr(self, name)[ids] = getattr(other, name)[rows]
+        return ids
+
 
 def representative_descriptors(descs: np.ndarray, starts: np.ndarray, counts: np.ndarray) -> np.ndarray:
     """The representative descriptor ``(P, 32)`` of each of ``P`` landmarks.

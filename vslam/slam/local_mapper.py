@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -33,6 +34,9 @@ from vslam.slam.loop_closer import LoopCloser
 from vslam.slam.map import KeyFrame, Map
 from vslam.transforms import invert_pose
 
+if TYPE_CHECKING:
+    from vslam.slam.map_merger import MapMerger
+
 log = logging.getLogger(__name__)
 
 
@@ -53,6 +57,9 @@ class LocalMapper:
         self.loops = LoopCloser(camera, config, the_map, backend, self._apply_ops, _view, self._table,
                                 self.global_problem)
         """Loop detection and correction in this map."""
+        self.merger: MapMerger | None = None
+        """Map merging, when the run has one (set by :meth:`MapMerger.start_map`): a mapped keyframe is looked for
+        in the run's older maps before loop detection, and the merge checks' results are its own."""
 
     # ------------------------------------------------------------------ state
     @property
@@ -93,7 +100,9 @@ class LocalMapper:
                 self._apply(job, result, protected)
 
     def _apply(self, job: Job, result: Result, protected: set[int]) -> None:
-        if self.loops.handles(job):
+        if self.merger is not None and self.merger.handles(job):
+            self.merger.apply(job, result)
+        elif self.loops.handles(job):
             self.loops.apply(job, result)
         elif isinstance(job, MappingJob):
             assert isinstance(result, MappingResult)
@@ -135,7 +144,8 @@ class LocalMapper:
             problem = self.local_problem(kf)
             if problem is not None:
                 self.backend.submit(problem)
-        self.loops.keyframe_mapped(kf)
+        if self.merger is None or not self.merger.keyframe_mapped(kf):
+            self.loops.keyframe_mapped(kf)
         if len(touched):
             log.debug("keyframe %d: %d landmarks touched by mapping", kf.id, len(touched))
 
@@ -174,6 +184,11 @@ class LocalMapper:
         ids = np.union1d(new_ids[new_ids >= 0], self._apply_ops(result.ops, new_ids, update=False))
         m.update_landmarks(ids)
         return ids
+
+    def fuse(self, ops: np.ndarray) -> np.ndarray:
+        """Apply fusion operations ``(F, 4)`` of existing landmarks (a loop's, a merge's) that still make sense in
+        the map as it is now; returns the landmarks touched (their attributes updated)."""
+        return self._apply_ops(ops)
 
     def _apply_ops(self, ops: np.ndarray, new_ids: np.ndarray | None = None, update: bool = True) -> np.ndarray:
         """Apply a job's fusion operations (``(F, 4)``, see :data:`OBSERVE` and :data:`MERGE`) that still make

@@ -177,6 +177,17 @@ class LoopCloser:
         self.loops_closed += 1
         self.detector.reset()
 
+    def merged(self, kf_id: int, other_kf_id: int, links: set[tuple[int, int]]) -> None:
+        """Older map merged into this one (:mod:`vslam.slam.map_merger`) at keyframe ``kf_id`` with
+        ``other_kf_id``: the essential graph and the global bundle adjustment follow as after a loop, the new
+        ``links`` ``(i, j)`` between the two maps' keyframes measured on the merged poses (the merge edge
+        among them), ``other_kf_id`` fixed; no loop is looked for in the next keyframes."""
+        poses = {k: f.cam_from_world.copy() for k, f in self.map.keyframes.items()}
+        self.backend.submit(self._graph_job(poses, {}, links, other_kf_id, kf_id))
+        self._busy = True
+        self._last_loop_kf = kf_id
+        self.detector.reset()
+
     def _graph_job(self, old: dict[int, np.ndarray], corrected: dict[int, np.ndarray],
                    links: set[tuple[int, int]], loop_kf: int, cur_kf: int) -> EssentialGraphJob:
         """The essential graph: odometry edges measured on the poses before the correction, loop links on the

@@ -75,11 +75,16 @@ class LoopJob:
     """The camera (ideal pinhole pixels with its K)."""
     config: SlamConfig
     """The run's settings."""
+    merge_map: int = -1
+    """For a map merge (:mod:`vslam.slam.map_merger`): the number of the older map the candidates belong to (their
+    poses and landmarks in its frame, their landmark ids offset by
+    :data:`~vslam.slam.map_merger.MERGE_ID_BASE`); -1 for a loop in the current map. A merge has no drift check:
+    the two maps' frames differ by any similarity."""
 
     def with_views(self, kf: KeyframeView, views: tuple[KeyframeView, ...]) -> LoopJob:
         """The same job with other views (features stripped or restored in transit)."""
         return LoopJob(kf, views, self.candidates, self.groups, self.connected, self.landmarks, self.camera,
-                       self.config)
+                       self.config, self.merge_map)
 
 
 @dataclass(frozen=True, eq=False)
@@ -296,7 +301,8 @@ class _Verifier:
             return None
         pose = rigid_from_similarity(s12 @ cand.cam_from_world)
         turn = float(np.degrees(rotation_angle((pose @ invert_pose(cur.cam_from_world))[:3, :3])))
-        if turn > self.cfg.loop_max_rotation_deg:
+        merge = job.merge_map >= 0
+        if turn > self.cfg.loop_max_rotation_deg and not merge:
             self.notes.append(f"candidate {cand.id}: the loop would turn the keyframe by {turn:.0f} degrees "
                               f"(> {self.cfg.loop_max_rotation_deg:.0f}: not drift, a look-alike place)")
             return None
@@ -306,8 +312,8 @@ class _Verifier:
             self.notes.append(f"candidate {cand.id}: {total} matches with its group (< {MIN_LOOP_MATCHES})")
             return None
         scale = float(np.cbrt(np.linalg.det(s12[:3, :3])))
-        self.notes.append(f"candidate {cand.id}: loop accepted, {inliers} similarity inliers, {total} group "
-                          f"matches, scale {scale:.3f}, rotation {turn:.1f} degrees")
+        self.notes.append(f"candidate {cand.id}: {'merge' if merge else 'loop'} accepted, {inliers} similarity "
+                          f"inliers, {total} group matches, scale {scale:.3f}, rotation {turn:.1f} degrees")
         return s12, inliers, total
 
     def fusion_ops(self, s_cur_from_world: np.ndarray, group: np.ndarray) -> np.ndarray:

@@ -14,6 +14,10 @@ On the map's owner, once a keyframe's bag of words is known (its mapping job cam
    group found for the previous keyframe, for ``SlamConfig.loop_consistency`` keyframes in a row. Only then is
    the candidate handed to geometric verification (:mod:`vslam.slam.loop_closing`).
 
+Map merging (:mod:`vslam.slam.map_merger`) runs the same steps against an older map of the run (``target``): its
+keyframes are the candidates, grouped and tested for consistency by its own covisibility, and none is excluded
+(the two maps share no keyframe).
+
 This is the scheme of Galvez-Lopez and Tardos (2012, "Bags of binary words for fast place recognition") and of
 ORB-SLAM's loop detection (Mur-Artal et al. 2015), written from the papers.
 """
@@ -56,19 +60,22 @@ class LoopDetector:
         """Forget the consistent groups (after a loop is closed, or on a new map)."""
         self._groups = []
 
-    def candidates(self, the_map: Map, kf: KeyFrame) -> list[int]:
-        """Candidates of ``kf`` that passed the consistency test, best first (may be empty)."""
-        db = the_map.database
-        if kf.id not in db:
+    def candidates(self, the_map: Map, kf: KeyFrame, target: Map | None = None) -> list[int]:
+        """Candidates of ``kf`` (a keyframe of ``the_map``) that passed the consistency test, best first (may be
+        empty): keyframes of ``the_map`` itself, or of ``target`` (another map of the run, for a merge)."""
+        own = the_map.database
+        if kf.id not in own:
             return []
-        bow = db.vector(kf.id)
-        neighbours = [k for k in the_map.neighbours(kf.id, len(kf.covisibility)) if k in db]
+        bow = own.vector(kf.id)
+        neighbours = [k for k in the_map.neighbours(kf.id, len(kf.covisibility)) if k in own]
         if not neighbours:
             return []
-        min_score = min(l1_score(bow, db.vector(k)) for k in neighbours)
-        exclude = {kf.id, *kf.covisibility}
+        min_score = min(l1_score(bow, own.vector(k)) for k in neighbours)
+        target = the_map if target is None else target
+        exclude = {kf.id, *kf.covisibility} if target is the_map else set()
         log.debug("kf %d min_score %.4f over %d neighbours", kf.id, min_score, len(neighbours))
-        found = [(k, s) for k, s in db.query(bow, exclude=exclude, min_score=min_score) if k in the_map.keyframes]
+        found = [(k, s) for k, s in target.database.query(bow, exclude=exclude, min_score=min_score)
+                 if k in target.keyframes]
         if not found:
             self._groups = []
             return []
@@ -77,7 +84,7 @@ class LoopDetector:
         best_of_group: list[tuple[float, int]] = []
         for k, s in found:
             acc, best, best_s = s, k, s
-            for n in the_map.keyframes[k].best_covisible(GROUP_NEIGHBOURS):
+            for n in target.keyframes[k].best_covisible(GROUP_NEIGHBOURS):
                 if n in score:
                     acc += score[n]
                     if score[n] > best_s:
@@ -86,7 +93,7 @@ class LoopDetector:
         top = max(a for a, _ in best_of_group)
         kept = list(dict.fromkeys(b for a, b in sorted(best_of_group, key=lambda ab: (-ab[0], ab[1]))
                                   if a >= GROUP_SCORE_RATIO * top))
-        return self._consistent(the_map, kept)
+        return self._consistent(target, kept)
 
     def _consistent(self, the_map: Map, kept: list[int]) -> list[int]:
         """Update the groups with this keyframe's candidates; those consistent long enough are returned."""

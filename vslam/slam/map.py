@@ -423,6 +423,55 @@ class Map:
         self.version += 1
         return scales
 
+    def absorb(self, other: Map) -> np.ndarray:
+        """Move every keyframe and live landmark of ``other`` into this map (a merge: ``other`` is another map of
+        the run, already in this map's frame, see :meth:`transform_by_similarity`; the run's maps share no
+        keyframe id). Keyframes keep their ids, covisibility, spanning tree (a second root until
+        :meth:`join_trees`), loop edges and bag-of-words vectors; landmarks get new ids. ``other`` is left
+        unusable. Returns the new id ``(other's ids,)`` of each landmark id of ``other``, fused ones resolved (-1
+        for removed ones)."""
+        if set(self.keyframes) & set(other.keyframes):
+            raise ValueError("maps to merge share keyframe ids")
+        live = other.live_ids()
+        id_map = np.full(other.points.size, -1, dtype=np.int64)
+        id_map[live] = self.points.append(other.points, live)
+        for pid in np.flatnonzero(id_map < 0).tolist():
+            root = other.resolve_one(pid)
+            id_map[pid] = id_map[root] if root >= 0 else -1
+        for pid, new in zip(live.tolist(), id_map[live].tolist(), strict=True):
+            self.observations[new] = other.observations[pid]
+        for k, kf in other.keyframes.items():
+            kf.point_ids = np.where(kf.point_ids >= 0, id_map[np.maximum(kf.point_ids, 0)], -1)
+            self.parent[k], self.children[k] = other.parent[k], other.children[k]
+            if k in other.database:
+                self.database.add(k, other.database.vector(k))
+        merged = sorted([*self.keyframes.items(), *other.keyframes.items()])  # keyframes by id, as inserted
+        self.keyframes.clear()
+        self.keyframes.update(merged)
+        self.loop_edges |= other.loop_edges
+        self._next_kf = max(self._next_kf, other.next_keyframe_id)
+        self.epoch += 1
+        self.version += 1
+        return id_map
+
+    def join_trees(self, kf_id: int, parent: int) -> None:
+        """Join two spanning trees of the map (after :meth:`absorb`): ``kf_id``'s tree is re-rooted at ``kf_id``
+        (the parent links of its path to the root reversed) and hung under ``parent``, a keyframe of the other."""
+        path = [kf_id]
+        while (up := self.parent[path[-1]]) is not None:
+            path.append(up)
+        root = parent
+        while (up := self.parent[root]) is not None:
+            root = up
+        if root == path[-1]:
+            raise ValueError(f"keyframes {kf_id} and {parent} are in the same tree")
+        for child, up in zip(path[:-1], path[1:], strict=True):
+            self.children[up].discard(child)
+            self.parent[up] = child
+            self.children[child].add(up)
+        self._attach(kf_id, parent)
+        self.version += 1
+
     def apply_bundle(self, problem: BundleProblem, result: BundleResult) -> None:
         """Write a bundle adjustment's poses and positions back (for what still exists) and drop its outlier
         observations.

@@ -40,21 +40,25 @@ class FrameRecord:
     """``(M, 2)`` their keypoints, ideal pixels."""
     sigma2: np.ndarray | None = None
     """``(M,)`` keypoint variances, pixels^2."""
+    map_number: int = 0
+    """The map of the run the frame was tracked in (numbered as they were started; a merge keeps it)."""
 
 
 class FrameRecords:
     """The records of all tracked frames, indexed by reference keyframe."""
 
-    def __init__(self, camera: Camera, config: SlamConfig) -> None:
+    def __init__(self, camera: Camera, config: SlamConfig, map_number: int = 0) -> None:
+        """``map_number``: the map of the run these records are made in (:attr:`FrameRecord.map_number`)."""
         self.camera = camera
         self.config = config
+        self.map_number = map_number
         self.records: list[FrameRecord] = []
         self._by_kf: dict[int, list[int]] = {}
 
     def add(self, index: int, timestamp: float, ref_kf: int, cam_from_ref: np.ndarray,
             matches: tuple[Features, np.ndarray] | None = None) -> int:
         """Append a record (``matches``: the frame's features and landmark id per keypoint); returns its index."""
-        rec = FrameRecord(index, timestamp, ref_kf, cam_from_ref)
+        rec = FrameRecord(index, timestamp, ref_kf, cam_from_ref, map_number=self.map_number)
         if matches is not None:
             self._set_matches(rec, *matches)
         self._by_kf.setdefault(ref_kf, []).append(len(self.records))
@@ -94,10 +98,26 @@ class FrameRecords:
                 rec.cam_from_ref = rec.cam_from_ref.copy()
                 rec.cam_from_ref[:3, 3] *= s
 
+    def absorb(self, other: FrameRecords, id_map: np.ndarray) -> None:
+        """Take the records of an older map merged into this one (:meth:`vslam.slam.map.Map.absorb`, whose
+        ``id_map`` ``(other's landmark ids,)`` gives their landmarks' new ids). They are appended (the indices of
+        this map's records stay valid); :meth:`trajectory` orders the frames."""
+        for rec in other.records:
+            if rec.point_ids is not None:
+                ids = id_map[rec.point_ids]
+                keep = ids >= 0
+                assert rec.uv is not None and rec.sigma2 is not None
+                rec.point_ids, rec.uv, rec.sigma2 = ids[keep], rec.uv[keep], rec.sigma2[keep]
+        offset = len(self.records)
+        for k, indices in other._by_kf.items():
+            self._by_kf.setdefault(k, []).extend(i + offset for i in indices)
+        self.records.extend(other.records)
+
     def trajectory(self, the_map: Map) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Every tracked frame: ``(frame indices (T,), timestamps (T,), cam_from_world (T, 4, 4))``."""
+        """Every tracked frame, in the order of the frames: ``(frame indices (T,), timestamps (T,), cam_from_world
+        (T, 4, 4))``."""
         idx, ts, poses = [], [], []
-        for r in self.records:
+        for r in sorted(self.records, key=lambda r: r.index):  # a merged map's records come after the others
             kf = the_map.keyframes.get(r.ref_kf)
             if kf is None:
                 continue

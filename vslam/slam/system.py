@@ -28,6 +28,7 @@ from vslam.slam.features import Features, OrbExtractor
 from vslam.slam.initializer import InitialMap, InitJob, InitOutcome, attempt_initialization
 from vslam.slam.local_mapper import LocalMapper, build_problem
 from vslam.slam.map import KeyFrame, Map
+from vslam.slam.map_merger import MapMerger
 from vslam.slam.records import FrameRecords
 from vslam.slam.snapshot import MapSnapshot
 from vslam.slam.tracker import Tracked, Tracker, TrackingState
@@ -111,6 +112,12 @@ class Slam:
         """Loops closed, loop checks and the longest loop-closing step (ms) of the maps left behind."""
         self.tracker = Tracker(camera, cfg, vocabularies.get(cfg.vocabulary))
         self.backend = Backend(backend or ("process" if asynchronous else "inline"), cfg.vocabulary, vocabularies)
+        self._done_maps: list[tuple[Map, FrameRecords]] = []
+        """The maps left behind when tracking stayed lost, with their frame records, oldest first (a map merged
+        into the current one leaves the list)."""
+        self._maps_started = 0
+        self.merger = MapMerger(camera, cfg, self.backend, self._done_maps)
+        """Map merging: the older maps join the current one where it finds their places."""
         self._start_map(Map(cfg.scale_factor, cfg.n_levels, cfg.covisibility_min_weight))
         self._n_frames = 0
         self._last_record = -1
@@ -119,8 +126,6 @@ class Slam:
         self._blas = ThreadpoolController()
         self._waited_s = 0.0
         self._init_colors = np.zeros((0, 3), np.uint8)
-        self._done_maps: list[tuple[Map, FrameRecords]] = []
-        """The maps left behind when tracking stayed lost, with their frame records, oldest first."""
         self._lost_since: float | None = None
         """Timestamp of the first frame of the current run of lost frames."""
         self.localize = localize
@@ -313,8 +318,19 @@ class Slam:
 
     @property
     def n_maps(self) -> int:
-        """Maps of the run: a new one is started when tracking stays lost (``SlamConfig.new_map_after_s``)."""
+        """Maps of the run: a new one is started when tracking stays lost (``SlamConfig.new_map_after_s``), and
+        an older one merged into the current one when it is found again (:attr:`maps_merged`)."""
         return len(self._done_maps) + 1
+
+    @property
+    def maps_merged(self) -> int:
+        """Older maps merged into the current one (:mod:`vslam.slam.map_merger`)."""
+        return self.merger.maps_merged
+
+    def frame_maps(self) -> dict[int, int]:
+        """Frame index -> the map each tracked frame was tracked in (numbered as the maps were started; a merged
+        map's frames keep their number)."""
+        return {r.index: r.map_number for _, records in self._maps() for r in records.records}
 
     @property
     def main_map(self) -> Map:
@@ -353,6 +369,7 @@ class Slam:
         """Start on a map made before: its keyframes join the keyframe database (from their words, or their
         descriptors), and the tracker relocalizes in it."""
         self._index_words(the_map, list(the_map.keyframes.values()))
+        self._maps_started = 0  # it replaces the empty first map
         self._start_map(the_map)
         self.tracker.start_lost(0)
 
@@ -361,8 +378,10 @@ class Slam:
         if hasattr(self, "mapper"):
             self._loops_before = self.loop_stats()
         self.map = the_map
-        self.records = FrameRecords(self.camera, self.config)
+        self.records = FrameRecords(self.camera, self.config, self._maps_started)
+        self._maps_started += 1
         self.mapper = LocalMapper(self.camera, self.config, the_map, self.backend, self._remove_keyframe)
+        self.merger.start_map(self.mapper, self.records)
 
     def _index_words(self, the_map: Map, kfs: list[KeyFrame]) -> None:
         """Put keyframes in the map's keyframe database, from their words (computed from their descriptors where
