@@ -21,7 +21,7 @@ from vslam.slam.records import FrameRecords
 from vslam.trajectory.align import umeyama
 from vslam.transforms import make_pose, make_similarity, rotation_angle, so3_exp
 
-CAMERA = Camera(640, 480, 400.0, 400.0, 320.0, 240.0, fps=30.0)
+CAMERA = Camera(640, 480, 400.0, 400.0, 320.0, 240.0, fps=30.0, rgbd_baseline=0.08)
 WALL_RADIUS = 3.0
 """The room: points on a vertical cylinder of this radius around the origin (metres)."""
 PATH_RADIUS = 1.0
@@ -60,12 +60,12 @@ def _in_frame(cam_from_world: np.ndarray, map_from_world: np.ndarray) -> np.ndar
 
 
 def _build(world: tuple[np.ndarray, np.ndarray], phis: list[float], map_from_world: np.ndarray, first_kf: int,
-           rng: np.random.Generator) -> tuple[Map, FrameRecords, dict[int, np.ndarray]]:
+           rng: np.random.Generator, sensor: str = "mono") -> tuple[Map, FrameRecords, dict[int, np.ndarray]]:
     """A map of keyframes at path angles ``phis`` (ids from ``first_kf``) in frame ``map_from_world``: a landmark
     for every wall point two of them see, observed at its exact projection (descriptor: the point's, 3 bits
-    flipped); each keyframe's frame and a frame between it and the next are recorded. Also returns the true
+    flipped; RGB-D: with its exact depth); each keyframe's frame is recorded. Also returns the true
     ``cam_from_world`` of each keyframe id."""
-    cfg = SlamConfig.for_image(CAMERA.width, CAMERA.height)
+    cfg = SlamConfig.for_image(CAMERA.width, CAMERA.height, sensor=sensor)
     points, descriptors = world
     m = Map(cfg.scale_factor, cfg.n_levels, cfg.covisibility_min_weight, first_kf)
     vocabulary = default_vocabulary()
@@ -81,7 +81,8 @@ def _build(world: tuple[np.ndarray, np.ndarray], phis: list[float], map_from_wor
             byte, bit = flips[:, j] // 8, flips[:, j] % 8
             desc[np.arange(len(seen)), byte] ^= (1 << bit).astype(np.uint8)
         n = len(seen)
-        features = Features(uv[seen], uv[seen].copy(), np.zeros(n, np.int64), np.zeros(n, np.float32), desc)
+        features = Features(uv[seen], uv[seen].copy(), np.zeros(n, np.int64), np.zeros(n, np.float32), desc,
+                            pc[seen, 2].copy() if sensor == "rgbd" else None)
         kf = m.insert_keyframe(len(truth) + first_kf, float(phi), features, _in_frame(pose, map_from_world),
                                np.full(n, -1, np.int64))
         truth[kf.id] = pose
@@ -108,24 +109,28 @@ def _build(world: tuple[np.ndarray, np.ndarray], phis: list[float], map_from_wor
     return m, records, truth
 
 
-def _merge_setup(current_phis: list[float], seed: int = 0) -> tuple[MapMerger, LocalMapper, Map, FrameRecords,
-                                                                     dict[int, np.ndarray], np.ndarray]:
+def _merge_setup(current_phis: list[float], sensor: str = "mono") -> tuple[MapMerger, LocalMapper, Map,
+                                                                             FrameRecords, dict[int, np.ndarray]]:
     """An older map over the first third of the circle in one frame, and a current map over ``current_phis`` in
-    another (scale 0.55, turned by 100 degrees), with the merger and the current map's local mapper in line."""
-    rng = np.random.default_rng(seed)
+    another (turned by 100 degrees; monocular: scales 1.8 and 0.55, RGB-D: both metric), with the merger and the
+    current map's local mapper in line."""
+    rng = np.random.default_rng(0)
     world = _world(rng)
-    frame_old = make_similarity(1.8, so3_exp([0.1, -0.2, 0.3]), [0.5, -1.0, 2.0])
-    frame_cur = make_similarity(0.55, so3_exp(np.radians(100.0) * np.array([0.0, 0.6, 0.8])), [3.0, 1.0, -2.0])
-    old_map, old_records, truth = _build(world, [STEP_DEG * k for k in range(13)], frame_old, 0, rng)
-    cur_map, cur_records, truth_cur = _build(world, current_phis, frame_cur, 100, rng)
+    mono = sensor == "mono"
+    frame_old = make_similarity(1.8 if mono else 1.0, so3_exp([0.1, -0.2, 0.3]), [0.5, -1.0, 2.0])
+    frame_cur = make_similarity(0.55 if mono else 1.0, so3_exp(np.radians(100.0) * np.array([0.0, 0.6, 0.8])),
+                                [3.0, 1.0, -2.0])
+    old_map, old_records, truth = _build(world, [STEP_DEG * k for k in range(13)], frame_old, 0, rng, sensor)
+    cur_map, cur_records, truth_cur = _build(world, current_phis, frame_cur, 100, rng, sensor)
     truth.update(truth_cur)
-    cfg = SlamConfig.for_image(CAMERA.width, CAMERA.height, loop_ba_iterations=3)  # exact data: at the optimum
+    # exact data: the global bundle adjustment starts at the optimum, a few iterations do
+    cfg = SlamConfig.for_image(CAMERA.width, CAMERA.height, loop_ba_iterations=3, sensor=sensor)
     backend = Backend("inline", "")
     older = [(old_map, old_records)]
     merger = MapMerger(CAMERA, cfg, backend, older)
     mapper = LocalMapper(CAMERA, cfg, cur_map, backend, cur_map.remove_keyframe)
     merger.start_map(mapper, cur_records)
-    return merger, mapper, cur_map, cur_records, truth, frame_cur
+    return merger, mapper, cur_map, cur_records, truth
 
 
 def _feed(merger: MapMerger, mapper: LocalMapper, m: Map) -> list[int]:
@@ -145,18 +150,21 @@ def _feed(merger: MapMerger, mapper: LocalMapper, m: Map) -> list[int]:
     return checked
 
 
-def _aligned_error(poses: dict[int, np.ndarray], truth: dict[int, np.ndarray]) -> float:
-    """Largest camera-centre error (metres) after the Sim(3) alignment of the estimated centres on the true ones."""
+def _aligned_error(poses: dict[int, np.ndarray], truth: dict[int, np.ndarray], with_scale: bool) -> float:
+    """Largest camera-centre error (metres) after the Sim(3) (else SE(3)) alignment of the estimated centres on
+    the true ones."""
     ids = sorted(poses)
     est = np.array([-poses[k][:3, :3].T @ poses[k][:3, 3] for k in ids])
     ref = np.array([-truth[k][:3, :3].T @ truth[k][:3, 3] for k in ids])
-    rot, t, c = umeyama(est, ref, with_scale=True)
+    rot, t, c = umeyama(est, ref, with_scale=with_scale)
     return float(np.abs(est @ (c * rot).T + t - ref).max())
 
 
-def test_current_map_coming_back_merges_the_older_map_at_the_same_place() -> None:
+@pytest.mark.parametrize("sensor", ["mono", "rgbd"])
+def test_current_map_coming_back_merges_the_older_map_at_the_same_place(sensor: str) -> None:
     # the current map starts opposite the older one and walks round to where the older one started
-    merger, mapper, m, records, truth, _ = _merge_setup([180.0 + STEP_DEG * k for k in range(21)])
+    merger, mapper, m, records, truth = _merge_setup([180.0 + STEP_DEG * k for k in range(21)], sensor)
+    mono = sensor == "mono"
     n_old_frames = 13
     checked = _feed(merger, mapper, m)
     assert merger.maps_merged == 1 and not merger.older
@@ -171,13 +179,13 @@ def test_current_map_coming_back_merges_the_older_map_at_the_same_place() -> Non
     assert sum(p is None for p in m.parent.values()) == 1
     assert set(m.database.keyframes()) == set(m.keyframes)
     poses = {k: kf.cam_from_world for k, kf in m.keyframes.items()}
-    assert _aligned_error(poses, truth) < 1e-6
+    assert _aligned_error(poses, truth, mono) < 1e-6
     # the frames of both maps, in order, agree with the truth too
     idx, _, frame_poses = records.trajectory(m)
     assert len(idx) == n_old_frames + 21 and np.all(np.diff(idx) > 0)
     by_frame = {kf.frame_index: kf.id for kf in m.keyframes.values()}
     assert _aligned_error(dict(zip(idx.tolist(), frame_poses, strict=True)),
-                          {i: truth[by_frame[i]] for i in idx.tolist()}) < 1e-6
+                          {i: truth[by_frame[i]] for i in idx.tolist()}, mono) < 1e-6
     # the seam is fused: no landmark of the merge keyframe has a duplicate (another live landmark at its place),
     # and many of them are the older map's
     kf = m.keyframes[b]
@@ -190,7 +198,7 @@ def test_current_map_coming_back_merges_the_older_map_at_the_same_place() -> Non
 
 def test_a_map_that_never_comes_back_is_not_merged() -> None:
     # the current map stays on the far side of the room: it never sees the older map's walls
-    merger, mapper, m, _, _, _ = _merge_setup([200.0 + STEP_DEG * k for k in range(10)] +
+    merger, mapper, m, _, _ = _merge_setup([200.0 + STEP_DEG * k for k in range(10)] +
                                               [300.0 - STEP_DEG * k for k in range(1, 11)])
     _feed(merger, mapper, m)
     assert merger.maps_merged == 0 and len(merger.older) == 1
