@@ -34,7 +34,8 @@ mode; 0 otherwise), ``realtime``, ``frames_tracked`` (poses in ``trajectory.tum`
 ``lost_events``, ``relocalizations`` (lost frames that found their place again in the map), ``loops_closed``,
 ``loop_checks`` (keyframes whose loop candidates were verified geometrically), ``loop_step_ms_max`` (the
 longest step of loop closing on the tracking thread), ``maps_merged`` (older maps merged into the current one
-when it found their places, :mod:`vslam.slam.map_merger`), ``loop_closure``, ``maps`` (a new map starts when
+when it found their places, :mod:`vslam.slam.map_merger`), ``merge_step_ms_max`` (the longest step of merging
+on the tracking thread, ``null`` without one), ``loop_closure``, ``maps`` (a new map starts when
 tracking stays lost; the maps left after merging; the outputs describe the one with the most frames,
 ``maps/<k>/trajectory.tum`` each map's frames when there are several), ``map_frames`` (frames of each),
 ``frames_tracked_all_maps``, ``wall_s`` (the whole run: opening, feeding, final refinement) and ``fps`` (frames /
@@ -639,6 +640,7 @@ def run_config(config: RunConfig, viewer: LiveViewer | None = None) -> RunResult
         "loop_checks": slam.loop_stats()[1],
         "loop_step_ms_max": slam.loop_stats()[2],
         "maps_merged": slam.maps_merged,
+        "merge_step_ms_max": max(slam.merger.owner_ms, default=None),
         "loop_closure": config.loop_closure,
         "localize": config.localize,
         "map_loaded": None if config.map is None else str(config.map),

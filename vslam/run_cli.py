@@ -162,7 +162,8 @@ def summary_lines(result: RunResult) -> list[str]:
         + ("never initialized" if init is None else f"initialized at frame {init}")
         + f", {s['lost_events']} lost event{'s' if s['lost_events'] != 1 else ''}"
         + f", {s['relocalizations']} relocalization{'s' if s['relocalizations'] != 1 else ''}"
-        + f", {s['loops_closed']} loop{'s' if s['loops_closed'] != 1 else ''} closed",
+        + f", {s['loops_closed']} loop{'s' if s['loops_closed'] != 1 else ''} closed"
+        + (f", {s['maps_merged']} map{'s' if s['maps_merged'] != 1 else ''} merged" if s.get("maps_merged") else ""),
         f"{s['keyframes']} keyframes, {s['landmarks']} landmarks",
         f"feed {_num(s.get('feed_fps'), '.1f')} frames/s{finish}; "
         f"wall {s['wall_s']:.1f} s ({_num(s['fps'], '.1f')} frames/s), track ms median "

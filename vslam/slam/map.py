@@ -29,6 +29,7 @@ from vslam.slam.features import Features
 from vslam.slam.geometry import camera_center
 from vslam.slam.landmarks import LandmarkArrays, representative_descriptors
 from vslam.slam.snapshot import MapSnapshot
+from vslam.slam.spanning_tree import SpanningTree
 from vslam.transforms import invert_pose, orthonormalize_pose
 
 
@@ -89,10 +90,8 @@ class Map:
         """Live landmark id -> {keyframe id: keypoint index} (read only outside this class)."""
         self.merged_into: dict[int, int] = {}
         """Landmark id -> id of the landmark it was fused into (see :meth:`resolve`)."""
-        self.parent: dict[int, int | None] = {}
-        """Keyframe id -> its parent in the spanning tree (``None`` for the root)."""
-        self.children: dict[int, set[int]] = {}
-        """Keyframe id -> its children in the spanning tree."""
+        self.tree = SpanningTree()
+        """The spanning tree over the keyframes (read only outside this class)."""
         self.version = 0
         """Bumped by every change."""
         self.epoch = 0
@@ -102,6 +101,16 @@ class Map:
         self._next_kf = first_keyframe_id
 
     # ------------------------------------------------------------ properties
+    @property
+    def parent(self) -> dict[int, int | None]:
+        """Keyframe id -> its parent in the spanning tree (``None`` for the root; read only)."""
+        return self.tree.parent
+
+    @property
+    def children(self) -> dict[int, set[int]]:
+        """Keyframe id -> its children in the spanning tree (read only)."""
+        return self.tree.children
+
     @property
     def positions(self) -> np.ndarray:
         """``(capacity, 3)`` landmark positions in the world frame (rows of dead ids are stale)."""
@@ -157,13 +166,13 @@ class Map:
         self._next_kf += 1
         previous = max(self.keyframes) if self.keyframes else None
         self.keyframes[kf.id] = kf
-        self.children[kf.id] = set()
+        self.tree.add(kf.id)
         kps = np.flatnonzero(point_ids >= 0)
         for kp, pid in zip(kps.tolist(), point_ids[kps].tolist(), strict=True):
             if self.points.alive[pid] and kf.id not in self.observations[pid]:
                 self._observe(pid, kf.id, kp)
         best = kf.best_covisible(1)
-        self._attach(kf.id, best[0] if best else previous)
+        self.tree.attach(kf.id, best[0] if best else previous)
         ids = kf.point_ids[kf.point_ids >= 0]
         if len(ids):
             self.update_landmarks(np.unique(ids))
@@ -174,26 +183,7 @@ class Map:
         """Replace the spanning tree by ``edges`` ``(E, 2)`` ``(parent, child)`` over the map's keyframes (a saved
         map's tree); a keyframe that is no edge's child is a root. Raises ``ValueError`` for an unknown keyframe,
         a keyframe with two parents, or a cycle."""
-        edges = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
-        parent: dict[int, int | None] = dict.fromkeys(self.keyframes)
-        for p, c in edges.tolist():
-            if p not in self.keyframes or c not in self.keyframes:
-                raise ValueError(f"tree edge ({p}, {c}) names a keyframe the map does not have")
-            if parent[c] is not None:
-                raise ValueError(f"keyframe {c} has two parents in the tree")
-            parent[c] = p
-        for start in parent:
-            seen = {start}
-            up = parent[start]
-            while up is not None:
-                if up in seen:
-                    raise ValueError(f"the tree has a cycle through keyframe {up}")
-                seen.add(up)
-                up = parent[up]
-        self.parent = {}
-        self.children = {k: set() for k in self.keyframes}
-        for k, p in parent.items():
-            self._attach(k, p)
+        self.tree.replace(self.keyframes, edges)
         self.version += 1
 
     def set_landmark_attributes(self, ids: np.ndarray, normals: np.ndarray, min_distance: np.ndarray,
@@ -226,7 +216,7 @@ class Map:
 
     def remove_keyframe(self, kf_id: int) -> None:
         """Remove a keyframe and its observations; landmarks left with fewer than 2 observations are removed.
-        Its children in the spanning tree are re-parented (see :meth:`_reparent_children`)."""
+        Its children in the spanning tree are re-parented (see :meth:`SpanningTree.remove`)."""
         kf = self.keyframes[kf_id]
         for kp in np.flatnonzero(kf.point_ids >= 0).tolist():
             pid = int(kf.point_ids[kp])
@@ -234,7 +224,7 @@ class Map:
             if len(self.observations[pid]) < 2:
                 self._remove_landmark(pid)
         assert not kf.covisibility, "covisibility of a keyframe without observations"
-        self._reparent_children(kf_id)
+        self.tree.remove(kf_id, lambda k: self.keyframes[k].covisibility)
         self.loop_edges = {e for e in self.loop_edges if kf_id not in e}
         self.database.remove(kf_id)
         del self.keyframes[kf_id]
@@ -442,12 +432,12 @@ class Map:
             self.observations[new] = other.observations[pid]
         for k, kf in other.keyframes.items():
             kf.point_ids = np.where(kf.point_ids >= 0, id_map[np.maximum(kf.point_ids, 0)], -1)
-            self.parent[k], self.children[k] = other.parent[k], other.children[k]
             if k in other.database:
                 self.database.add(k, other.database.vector(k))
         merged = sorted([*self.keyframes.items(), *other.keyframes.items()])  # keyframes by id, as inserted
         self.keyframes.clear()
         self.keyframes.update(merged)
+        self.tree.take(other.tree)
         self.loop_edges |= other.loop_edges
         self._next_kf = max(self._next_kf, other.next_keyframe_id)
         self.epoch += 1
@@ -456,20 +446,8 @@ class Map:
 
     def join_trees(self, kf_id: int, parent: int) -> None:
         """Join two spanning trees of the map (after :meth:`absorb`): ``kf_id``'s tree is re-rooted at ``kf_id``
-        (the parent links of its path to the root reversed) and hung under ``parent``, a keyframe of the other."""
-        path = [kf_id]
-        while (up := self.parent[path[-1]]) is not None:
-            path.append(up)
-        root = parent
-        while (up := self.parent[root]) is not None:
-            root = up
-        if root == path[-1]:
-            raise ValueError(f"keyframes {kf_id} and {parent} are in the same tree")
-        for child, up in zip(path[:-1], path[1:], strict=True):
-            self.children[up].discard(child)
-            self.parent[up] = child
-            self.children[child].add(up)
-        self._attach(kf_id, parent)
+        and hung under ``parent``, a keyframe of the other (:meth:`SpanningTree.join`)."""
+        self.tree.join(kf_id, parent)
         self.version += 1
 
     def apply_bundle(self, problem: BundleProblem, result: BundleResult) -> None:
@@ -634,47 +612,6 @@ class Map:
             self._unobserve(pid, kf_id)
         del self.observations[pid]
         self.points.alive[pid] = False
-
-    def _attach(self, kf_id: int, parent: int | None) -> None:
-        self.parent[kf_id] = parent
-        if parent is not None:
-            self.children[parent].add(kf_id)
-
-    def _reparent_children(self, kf_id: int) -> None:
-        """Detach ``kf_id`` from the tree, giving each of its children a new parent.
-
-        Starting from ``kf_id``'s parent, the orphan with the strongest covisibility edge to a keyframe already
-        re-attached (or to that parent) is attached there, and becomes a candidate parent for the others; orphans
-        with no edge to any candidate go to ``kf_id``'s parent. A root's orphans first elect the oldest of them
-        as the new root.
-        """
-        parent = self.parent.pop(kf_id)
-        orphans = set(self.children.pop(kf_id))
-        if parent is not None:
-            self.children[parent].discard(kf_id)
-        elif orphans:
-            parent = min(orphans)
-            orphans.discard(parent)
-            self.parent[parent] = None
-        if parent is None:
-            return
-        candidates = [parent]
-        while orphans:
-            best: tuple[int, int, int] | None = None  # weight, child, candidate
-            for child in sorted(orphans):
-                cov = self.keyframes[child].covisibility
-                for cand in candidates:
-                    w = cov.get(cand, 0)
-                    if w > 0 and (best is None or w > best[0]):
-                        best = (w, child, cand)
-            if best is None:
-                break
-            _, child, cand = best
-            self._attach(child, cand)
-            orphans.discard(child)
-            candidates.append(child)
-        for child in sorted(orphans):
-            self._attach(child, parent)
 
 
 def _decrement(weights: dict[int, int], key: int) -> None:

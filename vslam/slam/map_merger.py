@@ -79,6 +79,7 @@ class MapMerger:
         """The map now tracked (its local mapper) and its frame records: older maps merge into it."""
         self._mapper, self._records = mapper, records
         mapper.merger = self
+        self._detectors.clear()  # their consistency was over the keyframes of the map before
 
     @property
     def busy(self) -> bool:
@@ -182,9 +183,10 @@ class MapMerger:
         mapper.loops.merged(kf.id, loop.id, links)
         self.maps_merged += 1
         self.owner_ms.append(1000 * (time.perf_counter() - t0))
-        log.info("maps merged: keyframe %d of the current map with keyframe %d of map %d (%d similarity inliers, "
-                 "%d group matches, scale %.3f): %d keyframes and %d frames joined, %d landmarks fused, %d merge "
-                 "links; essential graph queued (%.1f ms)", kf.id, loop.id, old_records.map_number,
+        log.info("maps merged at frame %d: keyframe %d of the current map with keyframe %d of map %d (%d "
+                 "similarity inliers, %d group matches, scale %.3f): %d keyframes and %d frames joined, %d landmarks "
+                 "fused, %d merge links; essential graph queued (%.1f ms)", kf.frame_index, kf.id, loop.id,
+                 old_records.map_number,
                  outcome.inliers, outcome.group_matches, scale, n_old, n_old_frames, len(touched), len(links),
                  self.owner_ms[-1])
 
