@@ -13,6 +13,9 @@ job. :func:`verify_loop` tries the candidates in order:
 4. the landmarks of the candidate's covisible group projected into the current keyframe with the corrected pose
    ``S12 T_cand_from_world``: enough matches in all confirm the loop.
 
+A map merge (:mod:`vslam.slam.map_merger`) is verified by the same steps, its candidates in an older map of the
+run (:attr:`LoopJob.merge_map`), without the drift check.
+
 The accepted loop comes back as a :class:`LoopOutcome` with the fusion operations (the current keyframe's and its
 neighbours' keypoints matched to the loop group's landmarks, in the corrected poses), in the operation format of
 :mod:`vslam.slam.keyframe_mapping`; every decision is in :attr:`LoopOutcome.notes` for the owner to log.
