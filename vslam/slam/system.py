@@ -116,6 +116,7 @@ class Slam:
         """The maps left behind when tracking stayed lost, with their frame records, oldest first (a map merged
         into the current one leaves the list)."""
         self._maps_started = 0
+        """Maps started so far: the next one's number (:attr:`FrameRecord.map_number`)."""
         self.merger = MapMerger(camera, cfg, self.backend, self._done_maps)
         """Map merging: the older maps join the current one where it finds their places."""
         self._start_map(Map(cfg.scale_factor, cfg.n_levels, cfg.covisibility_min_weight))
