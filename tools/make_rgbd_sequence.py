@@ -1,4 +1,5 @@
-"""Generate a synthetic RGB-D sequence with exact ground truth, in the TUM RGB-D layout.
+"""Generate a synthetic RGB-D sequence (TUM RGB-D layout) or rectified stereo sequence (KITTI layout, ``--stereo``)
+with exact ground truth.
 
 Usage (from the repository root)::
 
@@ -15,6 +16,13 @@ centre's ray, :meth:`synthetic.render.Renderer.depth`, times ``--depth-scale``, 
 ``rgb.txt``, ``depth.txt`` (the same timestamps), ``groundtruth.txt`` (TUM, world_from_cam), ``camera.yaml``
 (with ``depth_scale`` and ``rgbd_baseline``) and ``scenario.json``. Seeded (``--seed``): the same seed gives
 identical files.
+
+``--stereo`` writes a rectified stereo pair instead (``tools/synthetic/stereo_writer.py``): the same renderer seen
+from the camera and from the camera moved ``--baseline`` metres along its x axis, in the KITTI odometry layout
+(``sequences/00/{image_0, image_1, calib.txt, times.txt, camera.yaml}``, ``poses/00.txt`` exact)::
+
+    python tools/make_rgbd_sequence.py --stereo --small --out out/stereo_small
+    vslam run out/stereo_small/sequences/00 --mode stereo --out out/stereo_small_run   # auto picks stereo too
 """
 
 from __future__ import annotations
@@ -31,6 +39,7 @@ if str(TOOLS) not in sys.path:
     sys.path.insert(0, str(TOOLS))
 
 from synthetic.scenarios import SCENARIOS, Scenario  # noqa: E402
+from synthetic.stereo_writer import write_stereo_scenario  # noqa: E402
 from synthetic.writer import write_scenario  # noqa: E402
 
 
@@ -44,7 +53,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--small", action="store_true", help="the test size: --frames 30 --supersample 1")
     parser.add_argument("--noise", type=float, default=0.0, help="image noise sigma, gray levels (default 0)")
     parser.add_argument("--depth-scale", type=float, default=5000.0, help="depth PNG value per metre (TUM: 5000)")
-    parser.add_argument("--baseline", type=float, default=0.08, help="rgbd_baseline of camera.yaml, metres")
+    parser.add_argument("--baseline", type=float, default=0.08,
+                        help="rgbd_baseline of camera.yaml, or with --stereo the stereo baseline, metres")
+    parser.add_argument("--stereo", action="store_true", help="a rectified stereo pair in the KITTI layout")
     parser.add_argument("--supersample", type=int, default=2, help="render samples per pixel per axis (default 2)")
     parser.add_argument("--seed", type=int, default=0, help="seed of trajectory, world, textures and noise")
     parser.add_argument("--data", type=Path, default=ROOT.parent / "shared" / "data", help="photos for textures")
@@ -52,8 +63,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     args = parser.parse_args(argv)
     if args.small:
         args.frames, args.supersample = 30, 1
-    if args.frames <= 0 or not args.scale > 0 or not args.depth_scale > 0:
-        parser.error("--frames, --scale and --depth-scale must be positive")
+    if args.frames <= 0 or not args.scale > 0 or not args.depth_scale > 0 or not args.baseline > 0:
+        parser.error("--frames, --scale, --depth-scale and --baseline must be positive")
     return args
 
 
@@ -76,6 +87,11 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(message)s")
     scenario = build_rgbd(args.scenario, args.seed, args.frames, args.scale, args.noise, args.data, args.supersample)
+    if args.stereo:
+        summary = write_stereo_scenario(scenario, args.out, args.baseline)
+        print(f"{args.scenario}: {summary['frames']} stereo frames {summary['width']}x{summary['height']}, baseline "
+              f"{args.baseline:g} m, path {summary['path_length_m']:.2f} m -> {args.out / summary['sequence']}")
+        return 0
     summary = write_scenario(scenario, args.out, depth_scale=args.depth_scale, rgbd_baseline=args.baseline)
     print(f"{args.scenario}: {summary['frames']} frames {summary['width']}x{summary['height']} with depth, path "
           f"{summary['path_length_m']:.2f} m -> {args.out}")

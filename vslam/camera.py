@@ -21,6 +21,7 @@ The YAML file (what ``vslam run --camera`` reads)::
     fps: 30                       # optional
     depth_scale: 5000             # optional, depth image value per metre (RGB-D)
     rgbd_baseline: 0.0747         # optional, virtual stereo baseline of RGB-D input, metres (bf = baseline * fx)
+    stereo_baseline: 0.537        # optional, baseline of a rectified stereo pair (this camera the left), metres
     cam1_from_cam0: [16 numbers]  # optional, row-major 4x4 (stereo)
 """
 
@@ -68,6 +69,11 @@ class Camera:
     """Baseline of the virtual stereo camera of RGB-D input, metres: a keypoint at depth ``z`` gets the right
     coordinate ``u - baseline * fx / z`` (as ORB-SLAM's ``Stereo.b``), and points closer than
     ``SlamConfig.close_depth_baselines`` baselines count as close."""
+    stereo_baseline: float | None = None
+    """Baseline of a rectified stereo pair whose left camera this is, metres: the right camera sits at ``x =
+    +baseline`` in this camera's frame with the same intrinsics and orientation, so a point at depth ``z`` is seen
+    ``baseline * fx / z`` pixels to the left in the right image. Set on the rectified camera of a stereo run
+    (``--mode stereo``); a camera file with it is taken as already rectified."""
     cam1_from_cam0: tuple[float, ...] | None = None
     """Stereo extrinsics: the 4x4 pose of camera 0 in camera 1, row-major (16 numbers)."""
     extra: dict[str, Any] = field(default_factory=dict, compare=False, hash=False)
@@ -87,6 +93,8 @@ class Camera:
             raise ValueError(f"depth_scale must be positive (depth image value per metre), got {self.depth_scale:g}")
         if self.rgbd_baseline is not None and not self.rgbd_baseline > 0:
             raise ValueError(f"rgbd_baseline must be positive (metres), got {self.rgbd_baseline:g}")
+        if self.stereo_baseline is not None and not self.stereo_baseline > 0:
+            raise ValueError(f"stereo_baseline must be positive (metres), got {self.stereo_baseline:g}")
 
     # ----------------------------------------------------------------- matrices
     @property
@@ -222,6 +230,8 @@ class Camera:
             d["depth_scale"] = float(self.depth_scale)
         if self.rgbd_baseline is not None:
             d["rgbd_baseline"] = float(self.rgbd_baseline)
+        if self.stereo_baseline is not None:
+            d["stereo_baseline"] = float(self.stereo_baseline)
         if self.cam1_from_cam0 is not None:
             d["cam1_from_cam0"] = [float(v) for v in self.cam1_from_cam0]
         d.update(self.extra)
@@ -239,7 +249,8 @@ class Camera:
         missing = [k for k in _REQUIRED if k not in data]
         if missing:
             raise InputError(f"camera file is missing key(s): {', '.join(missing)}", path=source)
-        known = {"model", "distortion", "fps", "depth_scale", "rgbd_baseline", "cam1_from_cam0", *_REQUIRED}
+        known = {"model", "distortion", "fps", "depth_scale", "rgbd_baseline", "stereo_baseline", "cam1_from_cam0",
+                 *_REQUIRED}
         try:
             dist = data.get("distortion") or []
             if not isinstance(dist, list | tuple):
@@ -261,6 +272,7 @@ class Camera:
                 fps=None if data.get("fps") is None else float(data["fps"]),
                 depth_scale=None if data.get("depth_scale") is None else float(data["depth_scale"]),
                 rgbd_baseline=None if data.get("rgbd_baseline") is None else float(data["rgbd_baseline"]),
+                stereo_baseline=None if data.get("stereo_baseline") is None else float(data["stereo_baseline"]),
                 cam1_from_cam0=c1c0,
                 extra={k: v for k, v in data.items() if k not in known},
             )

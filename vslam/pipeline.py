@@ -90,24 +90,32 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
-MODES: tuple[str, ...] = ("mono", "rgbd")
+MODES: tuple[str, ...] = ("mono", "rgbd", "stereo")
 #: ``--mode`` values: a sensor mode, or ``auto`` (:func:`resolve_mode`)
 MODE_CHOICES: tuple[str, ...] = ("auto", *MODES)
 #: the map folder inside the output folder
 MAP_DIR = "map"
 #: alignment of the evaluation against ground truth: a monocular trajectory's scale is free, an RGB-D one's metric
 EVAL_ALIGN = "sim3"
-EVAL_ALIGN_BY_MODE: dict[str, str] = {"mono": "sim3", "rgbd": "se3"}
+EVAL_ALIGN_BY_MODE: dict[str, str] = {"mono": "sim3", "rgbd": "se3", "stereo": "se3"}
 
 
 def resolve_mode(mode: str, path: Path) -> str:
     """The sensor mode of ``mode`` for a sequence: ``auto`` is ``rgbd`` for a TUM folder with ``depth.txt``,
+    ``stereo`` for a KITTI sequence with ``image_1/`` and for an EuRoC ``mav0`` with ``cam0/`` and ``cam1/``,
     else ``mono``."""
     if mode != "auto":
         return mode
     from vslam.sources import detect_layout
+    from vslam.sources.euroc import euroc_root, is_euroc_stereo
+    from vslam.sources.kitti import is_kitti_stereo
 
-    return "rgbd" if detect_layout(path) == "tum" and (path / "depth.txt").is_file() else "mono"
+    layout = detect_layout(path)
+    if layout == "tum" and (path / "depth.txt").is_file():
+        return "rgbd"
+    if (layout == "kitti" and is_kitti_stereo(path)) or (layout == "euroc" and is_euroc_stereo(euroc_root(path))):
+        return "stereo"
+    return "mono"
 
 
 @dataclass(frozen=True)
@@ -135,7 +143,9 @@ class RunConfig:
     """Show a tqdm progress bar on stderr (it turns itself off when stderr is not a terminal)."""
     mode: str = "mono"
     """Sensor mode: ``"mono"`` (monocular), ``"rgbd"`` (colour and registered depth images: a TUM folder with
-    ``depth.txt``; frames without a usable depth image are skipped and counted in ``skipped_frames``) or
+    ``depth.txt``; frames without a usable depth image are skipped and counted in ``skipped_frames``),
+    ``"stereo"`` (a rectified pair: a KITTI sequence with ``image_1/`` or an EuRoC ``mav0`` with ``cam1/``,
+    :mod:`vslam.sources.stereo`; frames without a usable right image are skipped and counted likewise) or
     ``"auto"`` (:func:`resolve_mode`)."""
     realtime: bool = False
     """Live-camera mode: feed frames at the sequence's rate, dropping the ones that arrive while the tracker is
@@ -328,10 +338,17 @@ def _load_camera(camera: Camera | Path | None) -> Camera | None:
     return Camera.load(camera)
 
 
-def _world_from_cam(timestamps: np.ndarray, cam_from_world: np.ndarray) -> Trajectory:
+def _world_from_cam(timestamps: np.ndarray, cam_from_world: np.ndarray,
+                    cam_from_output: np.ndarray | None = None) -> Trajectory:
+    """The trajectory ``world_from_cam`` of poses ``cam_from_world`` ``(T, 4, 4)``; with ``cam_from_output``
+    ``(4, 4)``, of the camera at that pose in the tracked one (stereo: the original left camera in the rectified
+    one): ``world_from_cam @ cam_from_output``."""
     if len(timestamps) == 0:
         return Trajectory(np.zeros(0), np.zeros((0, 4, 4)))
-    return Trajectory(np.asarray(timestamps, dtype=float), invert_pose(cam_from_world))
+    world_from_cam = invert_pose(cam_from_world)
+    if cam_from_output is not None:
+        world_from_cam = world_from_cam @ cam_from_output
+    return Trajectory(np.asarray(timestamps, dtype=float), world_from_cam)
 
 
 def _evaluate(groundtruth: Trajectory, estimate: Trajectory, frames: int, align: str = EVAL_ALIGN
@@ -389,7 +406,10 @@ class _Feed:
         camera = self._sequence.camera
         check_size(camera, image.shape[1], image.shape[0], ref.path)
         depth = read_depth(ref, camera.depth_scale or 5000.0, image.shape) if self._sequence.with_depth else None
-        return Frame(ref.index, ref.timestamp, image, str(ref.path), depth)
+        right = None
+        if self._sequence.info.stereo is not None:
+            image, right = self._sequence.info.stereo.pair(ref, image)
+        return Frame(ref.index, ref.timestamp, image, str(ref.path), depth, right)
 
     def __iter__(self) -> Iterator[Frame]:
         from vslam.sources import FileSequence
@@ -455,9 +475,9 @@ def run_config(config: RunConfig, viewer: LiveViewer | None = None) -> RunResult
         raise InputError(f"mode '{config.mode}' is not supported (choose from {', '.join(MODE_CHOICES)})")
     start = time.perf_counter()
     mode = resolve_mode(config.mode, config.path.expanduser())
-    rgbd = mode == "rgbd"
+    rgbd, stereo = mode == "rgbd", mode == "stereo"
     sequence = open_sequence(config.path, _load_camera(config.camera), config.fps, config.max_frames,
-                             with_depth=rgbd)
+                             with_depth=rgbd, stereo=stereo)
     if config.edit is not None:
         from vslam.sources.edit import edit_sequence
 
@@ -474,8 +494,8 @@ def run_config(config: RunConfig, viewer: LiveViewer | None = None) -> RunResult
     slam_config = SlamConfig.for_image(camera.width, camera.height, seed=config.seed,
                                        vocabulary=None if config.vocabulary is None else str(config.vocabulary),
                                        loop_closure=config.loop_closure,
-                                       **({"sensor": "rgbd"} if rgbd else {}))
-    without_depth = 0  # RGB-D frames skipped for want of a depth image
+                                       **({"sensor": mode} if rgbd or stereo else {}))
+    without_depth = 0  # RGB-D frames skipped for want of a depth image, stereo frames for want of a right image
     log.info("running %r (%s, seed %d)", sequence, "asynchronous" if config.asynchronous else "synchronous",
              config.seed)
     results: list[FrameResult] = []
@@ -518,6 +538,11 @@ def run_config(config: RunConfig, viewer: LiveViewer | None = None) -> RunResult
                         log.info("skipping frame %d: no depth image (none within 20 ms, unreadable or of "
                                  "another size)", frame.index)
                         continue
+                    if stereo and frame.right is None:
+                        without_depth += 1
+                        log.info("skipping frame %d: no right image (missing, unreadable or of another size)",
+                                 frame.index)
+                        continue
                     if viewer is not None:
                         viewer.gate(lambda: stop.requested)
                     if frame.path:
@@ -527,7 +552,7 @@ def run_config(config: RunConfig, viewer: LiveViewer | None = None) -> RunResult
                     if feed_start is None:
                         feed_start = time.perf_counter()
                     with _sigint_deferred():
-                        result = slam.track(frame.image, frame.timestamp, frame.depth)
+                        result = slam.track(frame.image, frame.timestamp, frame.depth, frame.right)
                     feed_end = time.perf_counter()
                     results.append(result)
                     bar.update(frame.index, result.state.value, len(slam.map.keyframes), slam.map.n_landmarks)
@@ -561,7 +586,8 @@ def run_config(config: RunConfig, viewer: LiveViewer | None = None) -> RunResult
             bar.close()
         interrupted = stop.requested
         if without_depth:
-            log.warning("%s: skipped %d frames without a usable depth image", sequence.name, without_depth)
+            log.warning("%s: skipped %d frames without a usable %s image", sequence.name, without_depth,
+                        "right" if stereo else "depth")
         if interrupted:
             log.warning("interrupted after %d frames: finishing the map, writing the outputs", len(results))
         finish_start = time.perf_counter()
@@ -580,15 +606,17 @@ def run_config(config: RunConfig, viewer: LiveViewer | None = None) -> RunResult
             viewer.close_updates()
     wall = time.perf_counter() - start
 
+    # stereo: the run's camera is the rectified left one; the outputs are of the original left camera
+    out_from_cam = None if sequence.info.stereo is None else sequence.info.stereo.rect_from_cam0
     feed_idx, stamps, cam_from_world = slam.trajectory()
-    trajectory = _world_from_cam(stamps, cam_from_world)
+    trajectory = _world_from_cam(stamps, cam_from_world, out_from_cam)
     kf_stamps, kf_cam_from_world = slam.keyframe_poses()
-    keyframes = _world_from_cam(kf_stamps, kf_cam_from_world)
+    keyframes = _world_from_cam(kf_stamps, kf_cam_from_world, out_from_cam)
     main_map = slam.main_map
     live = main_map.live_ids()
     landmarks = np.array(main_map.positions[live], dtype=float).reshape(-1, 3)
     per_map = slam.map_trajectories()
-    map_trajectories = [_world_from_cam(t, poses) for _, t, poses in per_map]
+    map_trajectories = [_world_from_cam(t, poses, out_from_cam) for _, t, poses in per_map]
     frame_indices = np.array([dataset_index[i] for i in feed_idx], dtype=int)
 
     groundtruth = None

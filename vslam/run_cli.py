@@ -41,8 +41,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--mode",
         choices=MODE_CHOICES,
         default="auto",
-        help="sensor mode: mono, rgbd (colour + registered depth) or auto (default: rgbd for a TUM folder with "
-        "depth.txt, else mono)",
+        help="sensor mode: mono, rgbd (colour + registered depth), stereo (rectified pair) or auto (default: rgbd "
+        "for a TUM folder with depth.txt, stereo for a KITTI sequence with image_1/ or an EuRoC mav0 with cam1/, "
+        "else mono)",
     )
     parser.add_argument(
         "--sync",

@@ -146,12 +146,30 @@ class SlamConfig:
     final_ba_iterations: int = 20
     """Iterations of the global bundle adjustment at the end of a run (0 disables it)."""
     sensor: str = "mono"
-    """``mono`` or ``rgbd``: with ``rgbd`` frames carry keypoint depths (:mod:`vslam.slam.depth`), the map
-    starts from one frame, close keypoints make landmarks at once, and pose optimization and bundle adjustment
-    add the virtual right coordinate of each observation with depth."""
+    """``mono``, ``rgbd`` or ``stereo``: with ``rgbd`` and ``stereo`` frames carry keypoint depths (from a
+    registered depth image, :mod:`vslam.slam.depth`, or from matching the right image of a rectified pair,
+    :mod:`vslam.slam.stereo`), the map starts from one frame, close keypoints make landmarks at once, and pose
+    optimization and bundle adjustment add the right coordinate of each observation with depth."""
     close_depth_baselines: float = 40.0
-    """RGB-D: a keypoint closer than this many baselines (``Camera.rgbd_baseline``) is close (ORB-SLAM's
-    ``ThDepth``): close keypoints make landmarks from one keyframe, far ones only by triangulation."""
+    """RGB-D and stereo: a keypoint closer than this many baselines (``Camera.stereo_baseline``, else
+    ``Camera.rgbd_baseline``) is close (ORB-SLAM's ``ThDepth``): close keypoints make landmarks from one keyframe,
+    far ones only by triangulation."""
+    stereo_match_threshold: int = 75
+    """Stereo: largest Hamming distance of a left-right match (between ``match_threshold_low`` and
+    ``match_threshold_high``, as ORB-SLAM2's stereo matching)."""
+    stereo_row_band_px: float = 2.0
+    """Stereo: a right keypoint is a candidate for the left keypoints within this many rows of its own, times its
+    pyramid scale (rectified rows agree to the keypoint's localization error)."""
+    stereo_min_depth_baselines: float = 1.0
+    """Stereo: nearest depth matched, in baselines: the largest disparity searched is ``fx /`` this."""
+    stereo_sad_radius: int = 5
+    """Stereo: half side of the square patch compared by SAD in the sub-pixel refinement, pixels of the
+    keypoint's pyramid level (11 x 11)."""
+    stereo_sad_search: int = 5
+    """Stereo: the refinement slides the right patch this many level pixels either way along the row."""
+    stereo_sad_outlier_factor: float = 2.1
+    """Stereo: a match whose best SAD exceeds this many times the frame's median is dropped (ORB-SLAM2's
+    ``1.5 * 1.4`` robust threshold)."""
     rgbd_init_min_points: int = 300
     """RGB-D: fewest keypoints with depth for a frame to start the map."""
     rgbd_min_new_points: int = 100
@@ -159,6 +177,11 @@ class SlamConfig:
     least this many counting matched ones (ORB-SLAM's 100), far ones included when the close ones are too few."""
     seed: int = 0
     """Seed of every random choice (RANSAC); the same seed and input give the same result in synchronous mode."""
+
+    @property
+    def has_depth(self) -> bool:
+        """Whether keypoints carry a depth (RGB-D or stereo): a metric map started from one frame."""
+        return self.sensor in ("rgbd", "stereo")
 
     @staticmethod
     def for_image(width: int, height: int, **overrides: object) -> SlamConfig:

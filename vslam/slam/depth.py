@@ -39,8 +39,10 @@ DEFAULT_RGBD_BASELINE_M = 0.0747
 
 
 def baseline(camera: Camera) -> float:
-    """The virtual stereo baseline of an RGB-D camera, metres (:data:`DEFAULT_RGBD_BASELINE_M` when the camera
-    file has no ``rgbd_baseline``)."""
+    """The stereo baseline, metres: a rectified stereo camera's ``stereo_baseline``, else the virtual one of an
+    RGB-D camera (:data:`DEFAULT_RGBD_BASELINE_M` when the camera file has no ``rgbd_baseline``)."""
+    if camera.stereo_baseline is not None:
+        return float(camera.stereo_baseline)
     return DEFAULT_RGBD_BASELINE_M if camera.rgbd_baseline is None else float(camera.rgbd_baseline)
 
 

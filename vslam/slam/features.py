@@ -41,8 +41,9 @@ class Features:
     descriptors: np.ndarray
     """``(N, 32)`` uint8 ORB descriptors."""
     depth: np.ndarray | None = None
-    """``(N,)`` float64 depth of each keypoint in metres from a registered depth image (RGB-D), 0 where the
-    image has none; ``None`` for a monocular frame (see :mod:`vslam.slam.depth`)."""
+    """``(N,)`` float64 depth of each keypoint in metres from a registered depth image (RGB-D) or a stereo match
+    (:mod:`vslam.slam.stereo`), 0 where there is none; ``None`` for a monocular frame (see
+    :mod:`vslam.slam.depth`)."""
 
     def __len__(self) -> int:
         return len(self.pixels)
@@ -132,6 +133,10 @@ class OrbExtractor:
 
     def __call__(self, image: np.ndarray) -> Features:
         """Features ``(N <= n_features, fewer where the image has too few corners)`` of a ``(H, W)`` uint8 image."""
+        return self.extract(image)[0]
+
+    def extract(self, image: np.ndarray) -> tuple[Features, list[np.ndarray]]:
+        """:meth:`__call__` and the pyramid the features were found on (:meth:`pyramid`, finest first)."""
         levels = self.pyramid(image)
         keypoints, pts, score, octaves = self.candidates(levels)
         keep = self.distribute(pts, score, octaves)
@@ -159,7 +164,7 @@ class OrbExtractor:
         keep = keep[described]  # none is dropped (detection kept clear of the border), but never trust a row
         pixels = pts[keep]
         undistorted = self.camera.undistort_pixels(pixels) if self.camera.is_distorted else pixels.copy()
-        return Features(pixels, undistorted, octaves[keep].astype(int), angles[described], desc[described])
+        return Features(pixels, undistorted, octaves[keep].astype(int), angles[described], desc[described]), levels
 
     def distribute(self, pts: np.ndarray, score: np.ndarray, octaves: np.ndarray) -> np.ndarray:
         """Indices ``(K,)`` into the ``N`` candidates of the keypoints kept, level by level.

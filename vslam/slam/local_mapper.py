@@ -234,7 +234,7 @@ class LocalMapper:
         counts = np.bincount(kfs[outside]) if outside.any() else np.zeros(0, np.int64)
         order = np.argsort(-counts, kind="stable")
         fixed = [int(k) for k in order[counts[order] > 0][:max_fixed]]
-        gauge = 1 if self.config.sensor == "rgbd" else 2  # depth fixes the scale: one keyframe holds the gauge
+        gauge = 1 if self.config.has_depth else 2  # depth fixes the scale: one keyframe holds the gauge
         if len(fixed) < gauge:
             # gauge of a monocular map: position, orientation and scale; two fixed keyframes hold all three
             # (with one, the solver is free to shrink a low-parallax map towards it)
@@ -342,7 +342,7 @@ def build_problem(the_map: Map, camera: Camera, config: SlamConfig, free: list[i
     obs_kf, obs_pt, obs_kp = obs_kf[keep], rows[keep], kps[keep]
     uv = np.zeros((len(obs_kf), 2))
     octaves = np.zeros(len(obs_kf), dtype=np.int64)
-    right = np.full(len(obs_kf), np.nan) if config.sensor == "rgbd" else None
+    right = np.full(len(obs_kf), np.nan) if config.has_depth else None
     for i, k in enumerate(kf_ids.tolist()):
         sel = np.flatnonzero(obs_kf == i)
         f = m.keyframes[k].features

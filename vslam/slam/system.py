@@ -13,13 +13,14 @@ from __future__ import annotations
 import contextlib
 import logging
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
 from threadpoolctl import ThreadpoolController
 
 from vslam.camera import Camera
-from vslam.slam import bundle
+from vslam.slam import bundle, stereo
 from vslam.slam import depth as rgbd
 from vslam.slam.backend import Backend, Job, Result, Vocabularies
 from vslam.slam.clock import StageClock
@@ -93,7 +94,7 @@ class _Step:
 
 
 class Slam:
-    """Visual SLAM, monocular or RGB-D (``config.sensor``). Feed frames in time order with :meth:`track`; call
+    """Visual SLAM, monocular, RGB-D or stereo (``config.sensor``). Feed frames in time order with :meth:`track`; call
     :meth:`finish` at the end."""
 
     def __init__(self, camera: Camera, config: SlamConfig | None = None, asynchronous: bool = False,
@@ -106,6 +107,15 @@ class Slam:
         self.config = config or SlamConfig.for_image(camera.width, camera.height)
         cfg = self.config
         self.extractor = OrbExtractor(camera, cfg)
+        self.right_extractor: OrbExtractor | None = None
+        """Stereo: the extractor of the right images (the same settings as the left's)."""
+        self._right_pool: ThreadPoolExecutor | None = None
+        """Stereo: the thread extracting the right image's features beside the left's (OpenCV frees the GIL)."""
+        if cfg.sensor == "stereo":
+            if camera.stereo_baseline is None or camera.is_distorted:
+                raise ValueError("stereo needs a rectified camera: no distortion and a stereo_baseline")
+            self.right_extractor = OrbExtractor(camera, cfg)
+            self._right_pool = ThreadPoolExecutor(1, thread_name_prefix="vslam-right")
         vocabularies = Vocabularies()  # one load of the file, shared with a back end in this process
         self._loops_before = (0, 0, 0.0)
         """Loops closed, loop checks and the longest loop-closing step (ms) of the maps left behind."""
@@ -172,22 +182,24 @@ class Slam:
               right: np.ndarray | None = None) -> FrameResult:
         """Track one ``(H, W)`` uint8 gray image taken at ``timestamp`` seconds. RGB-D (``config.sensor ==
         "rgbd"``): ``depth`` is the ``(H, W)`` depth image registered to it, float metres, 0 where none (a frame
-        without one is tracked from its image alone, and cannot start a map). ``right``, the right image of a
-        rectified stereo pair, is not supported yet."""
-        if right is not None:
-            raise ValueError("stereo input (right=) is not supported yet")
-        if depth is not None and depth.shape[:2] != image.shape[:2]:
-            raise ValueError(f"depth image is {depth.shape[1]}x{depth.shape[0]}, the image "
-                             f"{image.shape[1]}x{image.shape[0]}")
+        without one is tracked from its image alone, and cannot start a map). Stereo (``config.sensor ==
+        "stereo"``, a rectified camera with ``stereo_baseline``): ``right`` is the ``(H, W)`` uint8 right image of
+        the rectified pair, ``image`` the left (a frame without one is tracked as monocular)."""
+        for name, other in (("depth", depth), ("right", right)):
+            if other is not None and other.shape[:2] != image.shape[:2]:
+                raise ValueError(f"{name} image is {other.shape[1]}x{other.shape[0]}, the image "
+                                 f"{image.shape[1]}x{image.shape[0]}")
         with self._one_blas_thread():
-            return self._track(image, timestamp, depth if self.config.sensor == "rgbd" else None)
+            return self._track(image, timestamp, depth if self.config.sensor == "rgbd" else None,
+                               right if self.config.sensor == "stereo" else None)
 
     def _one_blas_thread(self) -> contextlib.AbstractContextManager[object]:
         """BLAS on one thread while the system works: its products are small and the second core belongs to the
         back end; a multi-threaded BLAS is many times slower here (docs/benchmarks_bundle.md)."""
         return self._blas.limit(limits=1, user_api="blas")
 
-    def _track(self, image: np.ndarray, timestamp: float, depth: np.ndarray | None = None) -> FrameResult:
+    def _track(self, image: np.ndarray, timestamp: float, depth: np.ndarray | None = None,
+               right: np.ndarray | None = None) -> FrameResult:
         index = self._n_frames
         self._n_frames += 1
         clock = StageClock()
@@ -197,7 +209,10 @@ class Slam:
                 self._apply_backend(wait=False)
         t1 = time.perf_counter()
         with clock.stage("extraction"):
-            features = self.extractor(image)
+            if right is not None and self.right_extractor is not None:
+                features = self._stereo_features(image, right, clock)
+            else:
+                features = self.extractor(image)
             if depth is not None:
                 features = rgbd.with_depth(features, depth)
             colors = _colors_at(image, features.pixels)
@@ -217,6 +232,15 @@ class Slam:
             log.info("frame %d took %.0f ms: %s", index, 1000 * (track_s + map_s), clock.describe())
         return FrameResult(index, timestamp, self.tracker.state, None if pose is None else pose.copy(), inliers,
                            keyframe, track_s * 1000, map_s * 1000)
+
+    def _stereo_features(self, left: np.ndarray, right: np.ndarray, clock: StageClock) -> Features:
+        """The left image's features with depths from their matches in the right image."""
+        assert self.right_extractor is not None and self._right_pool is not None
+        pending = self._right_pool.submit(self.right_extractor.extract, right)
+        features, left_levels = self.extractor.extract(left)
+        right_features, right_levels = pending.result()
+        with clock.stage("stereo matching"):
+            return stereo.with_stereo(features, left_levels, right_features, right_levels, self.camera, self.config)
 
     def _track_frame(self, frame: _Frame, clock: StageClock) -> _Step:
         """Track a frame against the map (and make it a keyframe when it should be one)."""
@@ -239,7 +263,7 @@ class Slam:
         for it (so every frame is tried, in order, as in line) and, when it succeeded, is tracked against the new
         map. Returns what became of this frame once there is a map (None while there is none). RGB-D: the map
         starts from the frame itself when it has enough keypoints with depth (:meth:`_initialize_from_depth`)."""
-        if self.config.sensor == "rgbd":
+        if self.config.has_depth:
             return self._initialize_from_depth(frame)
         for job, outcome in self.backend.drain():  # the attempt of the previous frame
             if self._take_init_outcome(job, outcome):
@@ -300,7 +324,7 @@ class Slam:
                 if len(kf_ids) < 2:
                     continue
                 # two fix the scale of a monocular map too; depth fixes an RGB-D map's
-                n_fixed = 2 if len(kf_ids) > 2 and self.config.sensor != "rgbd" else 1
+                n_fixed = 2 if len(kf_ids) > 2 and not self.config.has_depth else 1
                 problem = build_problem(the_map, self.camera, self.config, kf_ids[n_fixed:], kf_ids[:n_fixed],
                                         the_map.live_ids(), self.config.final_ba_iterations)
                 the_map.apply_bundle(problem, bundle.solve_any(problem))
@@ -310,6 +334,8 @@ class Slam:
     def close(self) -> None:
         """Stop the back-end worker without a final bundle adjustment."""
         self.backend.close()
+        if self._right_pool is not None:
+            self._right_pool.shutdown()
 
     @property
     def n_maps(self) -> int:
@@ -431,7 +457,7 @@ class Slam:
             m.count_tracking(tracked.visible, r.point_ids[r.point_ids >= 0])
         if tracked.wants_keyframe and not self.localize and self.mapper.mapping_pending == 0:
             kf = m.insert_keyframe(index, timestamp, features, r.cam_from_world, r.point_ids, colors)
-            if self.config.sensor == "rgbd":  # close keypoints make landmarks at once (tracked from the next frame)
+            if self.config.has_depth:  # close keypoints make landmarks at once (tracked from the next frame)
                 self.mapper.add_recent(rgbd.add_depth_landmarks(m, kf.id, self.camera, self.config))
             self._last_record = self.records.add(index, timestamp, kf.id, np.eye(4))
             self.tracker.keyframe_made(index, features, kf.id, kf.cam_from_world, kf.point_ids)

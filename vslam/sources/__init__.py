@@ -91,6 +91,7 @@ def open_sequence(
     fps: float | None = None,
     max_frames: int | None = None,
     with_depth: bool = False,
+    stereo: bool = False,
 ) -> Sequence:
     """Open an image folder, a video or a dataset sequence.
 
@@ -102,6 +103,8 @@ def open_sequence(
             timestamps); takes precedence over ``camera.fps``. Datasets with timestamps ignore it (warning).
         max_frames: read only the first ``max_frames`` frames.
         with_depth: make plain iteration load depth images (TUM RGB-D); ``Sequence.frames`` can ask per pass.
+        stereo: open a KITTI sequence or an EuRoC folder as a rectified stereo pair (:mod:`vslam.sources.stereo`):
+            the camera is the rectified left one, and frames carry the right image.
 
     Raises:
         InputError: a missing path, an empty folder, no images, a missing or bad dataset file (named, with its
@@ -115,15 +118,18 @@ def open_sequence(
         raise InputError(f"max_frames must be positive, got {max_frames}")
     if fps is not None and not fps > 0:
         raise InputError(f"fps must be positive, got {fps}")
+    if stereo and layout not in ("euroc", "kitti"):
+        raise InputError(f"--mode stereo needs a KITTI sequence with image_1/ or an EuRoC mav0 with cam0 and cam1 "
+                         f"(this is a {layout} {'file' if layout == 'video' else 'folder'})", path=p)
     sequence: Sequence
     if layout == "video":
         sequence = open_video(p, camera, fps, max_frames)
     elif layout == "tum":
         sequence = open_tum(p, camera, fps, max_frames, with_depth)
     elif layout == "euroc":
-        sequence = open_euroc(p, camera, fps, max_frames, with_depth)
+        sequence = open_euroc(p, camera, fps, max_frames, with_depth, stereo)
     elif layout == "kitti":
-        sequence = open_kitti(p, camera, fps, max_frames, with_depth)
+        sequence = open_kitti(p, camera, fps, max_frames, with_depth, stereo)
     else:
         sequence = open_image_folder(p, camera, fps, max_frames, with_depth)
     log.info("opened %r", sequence)

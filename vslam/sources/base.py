@@ -23,6 +23,7 @@ from vslam.camera import Camera
 from vslam.errors import InputError
 
 if TYPE_CHECKING:
+    from vslam.sources.stereo import StereoRig
     from vslam.trajectory.io import Trajectory
 
 log = logging.getLogger(__name__)
@@ -69,6 +70,9 @@ class Frame:
     depth: np.ndarray | None = None
     """``(H, W)`` float32 depth in metres, 0 where the sensor has no measurement. Only for TUM RGB-D read
     with ``with_depth=True``, when a depth image lies within 20 ms of the colour image; otherwise ``None``."""
+    right: np.ndarray | None = None
+    """``(H, W)`` uint8 right image of a rectified stereo pair (``image`` the left, both rectified), for a sequence
+    opened as stereo (:mod:`vslam.sources.stereo`) when the frame has a readable right image; otherwise ``None``."""
 
 
 @dataclass(frozen=True)
@@ -94,6 +98,10 @@ class SequenceInfo:
     with ``times.txt``, EuRoC ``state_groundtruth_estimate0/data.csv`` moved from the body into the cam0
     frame), or ``None`` when the dataset has none. It covers the whole file, not only the first ``max_frames``
     frames."""
+    stereo: StereoRig | None = field(default=None, compare=False)
+    """For a sequence opened as stereo: the rectified left camera (also :attr:`camera`), its pose from the
+    original left camera and the rectification maps; frames then carry :attr:`Frame.right`. ``None``: one
+    camera."""
 
 
 @dataclass(frozen=True)
@@ -108,6 +116,8 @@ class FrameRef:
     """The image file."""
     depth_path: Path | None = None
     """The associated depth image (TUM), if any."""
+    right_path: Path | None = None
+    """The right image of the stereo pair (KITTI ``image_1``, EuRoC ``cam1``), if any."""
 
 
 # ------------------------------------------------------------------------------------------------ helpers
@@ -302,7 +312,10 @@ class FileSequence(Sequence):
                 continue
             check_size(camera, image.shape[1], image.shape[0], ref.path)
             depth = read_depth(ref, scale, image.shape) if with_depth else None
-            yield Frame(ref.index, ref.timestamp, image, str(ref.path), depth)
+            right = None
+            if self.info.stereo is not None:
+                image, right = self.info.stereo.pair(ref, image)
+            yield Frame(ref.index, ref.timestamp, image, str(ref.path), depth, right)
         if self.skipped:
             log.warning(
                 "%s: skipped %d of %d frames (unreadable images)",

@@ -51,7 +51,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Iterator, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -281,7 +281,8 @@ class EditedSequence(Sequence):
 
     def _black_frame(self, position: int, timestamp: float, shape: tuple[int, int], with_depth: bool) -> Frame:
         depth = np.zeros(shape, dtype=np.float32) if with_depth and self.info.has_depth else None
-        return Frame(position, timestamp, np.zeros(shape, dtype=np.uint8), "", depth)
+        right = None if self.info.stereo is None else np.zeros(shape, dtype=np.uint8)
+        return Frame(position, timestamp, np.zeros(shape, dtype=np.uint8), "", depth, right)
 
     def frames(self, with_depth: bool = False) -> Iterator[Frame]:
         """Yield the edited frames (``with_depth``: with depth images, as the base sequence reads them)."""
@@ -299,7 +300,7 @@ class EditedSequence(Sequence):
         refs = self.base.refs
         stamps = self.timestamps
         inner = FileSequence(self.base.info, [
-            FrameRef(k, float(stamps[k]), refs[s].path, refs[s].depth_path)
+            FrameRef(k, float(stamps[k]), refs[s].path, refs[s].depth_path, refs[s].right_path)
             for k, s in enumerate(self.sources.tolist()) if k not in black])
         pending = iter(self.black.tolist())
         nxt = next(pending, None)
@@ -340,8 +341,7 @@ def edit_sequence(sequence: Sequence, edit: SequenceEdit) -> Sequence:
             raise InputError(f"{' / '.join(edit.order_fields)} needs the list of frames, and a {info.layout} is "
                              "decoded in order: extract its frames to an image folder first", path=info.path)
         black = _black_positions(edit, info.num_frames or None, sequence)
-        edited = SequenceInfo(info.name, info.layout, info.path, info.camera, info.num_frames, info.has_depth,
-                              info.groundtruth)
+        edited = replace(info)
         log.info("editing %s: %s", info.name, edit.describe())
         return EditedSequence(sequence, edit, edited, None, None, black)
     n = len(sequence.refs)
@@ -360,7 +360,7 @@ def edit_sequence(sequence: Sequence, edit: SequenceEdit) -> Sequence:
         ok, idx = source_groundtruth(info.groundtruth, stamps[order], order)
         if ok.any():
             groundtruth = Trajectory(times[ok], info.groundtruth.poses[idx[ok]])
-    edited = SequenceInfo(info.name, info.layout, info.path, info.camera, len(order), info.has_depth, groundtruth)
+    edited = replace(info, num_frames=len(order), groundtruth=groundtruth)
     log.info("editing %s: %s (%d frames from %d, %s ground-truth poses)", info.name, edit.describe(), len(order),
              n, "no" if groundtruth is None else len(groundtruth))
     return EditedSequence(sequence, edit, edited, order, times, black)

@@ -5,12 +5,14 @@ fu fv cu cv, ``resolution``, ``distortion_model`` radial-tangential or equidista
 ``distortion_coefficients``, ``rate_hz``; ``T_BS`` is ``body_from_cam``). When ``cam1/sensor.yaml`` exists the
 camera also gets ``cam1_from_cam0 = inverse(T_BS cam1) @ T_BS cam0``. Ground truth is
 ``state_groundtruth_estimate0/data.csv`` (``world_from_body``), moved into the camera frame: ``world_from_cam0
-= world_from_body @ body_from_cam0``.
+= world_from_body @ body_from_cam0``. With ``stereo`` (``--mode stereo``) cam0 and cam1 are rectified into a
+stereo pair (:mod:`vslam.sources.stereo`); cam1's image of a frame is the one with cam0's timestamp.
 """
 
 from __future__ import annotations
 
 import logging
+from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -27,6 +29,13 @@ from vslam.sources.base import (
     check_size,
     data_lines,
     first_readable,
+)
+from vslam.sources.stereo import (
+    StereoRig,
+    already_rectified,
+    check_right_images,
+    rectified_camera,
+    rectify_pinhole_pair,
 )
 
 if TYPE_CHECKING:
@@ -155,10 +164,41 @@ def euroc_groundtruth(mav0: Path, body_from_cam: np.ndarray) -> Trajectory | Non
     return Trajectory(gt.timestamps, world_from_sensor @ body_from_cam)
 
 
+def is_euroc_stereo(mav0: Path) -> bool:
+    """Whether an EuRoC ``mav0`` folder has both cameras (``cam0/`` and ``cam1/``)."""
+    return (mav0 / "cam0").is_dir() and (mav0 / "cam1").is_dir()
+
+
+def euroc_stereo(mav0: Path, camera: Camera | None, refs: list[FrameRef]) -> tuple[StereoRig, list[FrameRef]]:
+    """The rectified stereo rig of cam0 and cam1 and the frames with their cam1 images (by timestamp; a cam0
+    image without a cam1 one at its time has none). An explicit ``camera`` must be rectified already (the
+    images are then used as they are). InputError for a missing cam1 or a pair that cannot be rectified."""
+    cam1_dir = mav0 / "cam1"
+    if not cam1_dir.is_dir():
+        raise InputError("--mode stereo needs the right camera: no cam1/ folder", path=mav0)
+    stamps, files, _ = read_data_csv(cam1_dir / "data.csv")
+    by_time = dict(zip(stamps.tolist(), files, strict=True))
+    refs = [replace(r, right_path=by_time.get(r.timestamp)) for r in refs]
+    if camera is not None:
+        rig = already_rectified(rectified_camera(camera, mav0 / "cam0" / "sensor.yaml"))
+    else:
+        cam0, body_from_cam0 = euroc_camera(mav0, "cam0")
+        cam1, body_from_cam1 = euroc_camera(mav0, "cam1")
+        rig = rectify_pinhole_pair(cam0, cam1, np.linalg.inv(body_from_cam1) @ body_from_cam0,
+                                   cam1_dir / "sensor.yaml")
+    missing = sum(r.right_path is None for r in refs)
+    if missing:
+        log.warning("%s: %d of %d cam0 images have no cam1 image at their time", mav0, missing, len(refs))
+    check_right_images(refs, rig.camera.size, cam1_dir)
+    return rig, refs
+
+
 def open_euroc(
-    path: Path, camera: Camera | None, fps: float | None, max_frames: int | None, with_depth: bool = False
+    path: Path, camera: Camera | None, fps: float | None, max_frames: int | None, with_depth: bool = False,
+    stereo: bool = False,
 ) -> FileSequence:
-    """An EuRoC ``mav0`` folder (or its parent): cam0 images, cam0 calibration, ground truth if present."""
+    """An EuRoC ``mav0`` folder (or its parent): cam0 images, cam0 calibration, ground truth if present; with
+    ``stereo`` the rectified pair of cam0 and cam1 (:func:`euroc_stereo`)."""
     mav0 = euroc_root(path)
     if mav0 is None:
         raise InputError("not an EuRoC folder (no mav0/)", path=path)
@@ -168,10 +208,14 @@ def open_euroc(
     if max_frames is not None:
         stamps, files = stamps[:max_frames], files[:max_frames]
     own, body_from_cam = euroc_camera(mav0)
-    camera = camera or own
     refs = [FrameRef(k, float(t), f) for k, (t, f) in enumerate(zip(stamps, files, strict=True))]
+    rig = None
+    if stereo:
+        rig, refs = euroc_stereo(mav0, camera, refs)
+    camera = rig.camera if rig is not None else camera or own
     first_ref, first = first_readable(refs, mav0)
     check_size(camera, first.shape[1], first.shape[0], first_ref.path)
     name = mav0.parent.name or "mav0"
-    info = SequenceInfo(name, "euroc", mav0, camera, len(refs), False, euroc_groundtruth(mav0, body_from_cam))
+    info = SequenceInfo(name, "euroc", mav0, camera, len(refs), False, euroc_groundtruth(mav0, body_from_cam),
+                        rig)
     return FileSequence(info, refs, with_depth)

@@ -1,6 +1,8 @@
 """KITTI odometry sequences: ``sequences/XX/{image_0/, times.txt, calib.txt}``, ground truth ``poses/XX.txt``.
 
-Only the left gray camera (``image_0``, cam0) is read. ``calib.txt`` lines are ``P0: 12 numbers`` (3x4
+The left gray camera (``image_0``, cam0) is read, and with ``stereo`` (``--mode stereo``) the right one
+(``image_1``, the same file names; :mod:`vslam.sources.stereo`: KITTI's pairs are rectified, the baseline is
+``-P1[0, 3] / P1[0, 0]``). ``calib.txt`` lines are ``P0: 12 numbers`` (3x4
 row-major projection matrices of the rectified cameras): ``P0`` gives fx, fy, cx, cy (no distortion), ``P1``
 the stereo extrinsics ``cam1_from_cam0`` (translation ``inverse(K1) @ P1[:, 3]``, no rotation). The image size
 is that of the first image. The ground truth ``../../poses/XX.txt`` (relative to ``sequences/XX``) holds
@@ -11,6 +13,7 @@ KITTI's 10 Hz (or ``fps``), with a warning, and pose k belongs to frame k.
 from __future__ import annotations
 
 import logging
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -26,6 +29,14 @@ from vslam.sources.base import (
     data_lines,
     first_readable,
     natural_key,
+)
+from vslam.sources.stereo import (
+    StereoRig,
+    already_rectified,
+    check_right_images,
+    kitti_baseline,
+    rectified_camera,
+    with_baseline,
 )
 
 log = logging.getLogger(__name__)
@@ -85,6 +96,29 @@ def kitti_camera(calib: Path, width: int, height: int) -> Camera:
     )
 
 
+def is_kitti_stereo(path: Path) -> bool:
+    """Whether a KITTI sequence folder has the right gray camera's images (``image_1/``)."""
+    return (path / "image_1").is_dir()
+
+
+def kitti_stereo(path: Path, camera: Camera, refs: list[FrameRef]) -> tuple[StereoRig, list[FrameRef]]:
+    """The stereo rig of a KITTI sequence and its frames with their ``image_1`` files; InputError for a folder
+    without ``image_1/``, or a ``calib.txt`` whose ``P1`` is not the rectified right camera of ``P0``."""
+    right = path / "image_1"
+    if not right.is_dir():
+        raise InputError("--mode stereo needs the right camera's images: no image_1/ folder", path=path)
+    calib = path / "calib.txt"
+    if camera.stereo_baseline is None:
+        mats = read_calib(calib)
+        if "P0" not in mats or "P1" not in mats:
+            raise InputError("--mode stereo needs the 'P0:' and 'P1:' lines (the stereo baseline)", path=calib)
+        camera = with_baseline(camera, kitti_baseline(mats["P0"], mats["P1"], calib))
+    camera = rectified_camera(camera, calib)
+    refs = [replace(r, right_path=right / r.path.name) for r in refs]
+    check_right_images(refs, camera.size, right)
+    return already_rectified(camera, calib), refs
+
+
 def read_times(path: Path) -> tuple[np.ndarray, list[int]]:
     """``times.txt``: ``(N,)`` seconds and the line numbers; must increase."""
     stamps: list[float] = []
@@ -100,9 +134,11 @@ def read_times(path: Path) -> tuple[np.ndarray, list[int]]:
 
 
 def open_kitti(
-    path: Path, camera: Camera | None, fps: float | None, max_frames: int | None, with_depth: bool = False
+    path: Path, camera: Camera | None, fps: float | None, max_frames: int | None, with_depth: bool = False,
+    stereo: bool = False,
 ) -> FileSequence:
-    """A KITTI odometry sequence folder ``sequences/XX``: cam0 images, calib.txt camera, ground truth."""
+    """A KITTI odometry sequence folder ``sequences/XX``: cam0 images, calib.txt camera, ground truth; with
+    ``stereo`` the ``image_1`` images too (:func:`kitti_stereo`)."""
     if not (path / "calib.txt").is_file():
         raise InputError("KITTI sequence folder without calib.txt (image_0/ is there)", path=path)
     has_times = (path / "times.txt").is_file()
@@ -130,6 +166,10 @@ def open_kitti(
     if camera is None:
         camera = kitti_camera(path / "calib.txt", first.shape[1], first.shape[0])
     check_size(camera, first.shape[1], first.shape[0], first_ref.path)
+    rig = None
+    if stereo:
+        rig, refs = kitti_stereo(path, camera, refs)
+        camera = rig.camera
     groundtruth = None
     poses = path.parent.parent / "poses" / f"{path.name}.txt"
     if poses.is_file():
@@ -143,5 +183,5 @@ def open_kitti(
     else:
         log.info("%s: no ground truth (%s not found)", path, poses)
     name = f"kitti_{path.name}" if path.parent.name == "sequences" else path.name
-    info = SequenceInfo(name, "kitti", path, camera, len(refs), False, groundtruth)
+    info = SequenceInfo(name, "kitti", path, camera, len(refs), False, groundtruth, rig)
     return FileSequence(info, refs, with_depth)
