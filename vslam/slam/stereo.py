@@ -40,10 +40,6 @@ from vslam.slam.features import Features
 
 log = logging.getLogger(__name__)
 
-_POPCOUNT = np.array([bin(i).count("1") for i in range(256)], dtype=np.uint8)
-"""Set bits of each byte value (Hamming distances of ORB descriptors)."""
-
-
 @dataclass(frozen=True)
 class StereoMatches:
     """The left-right matches of one rectified pair."""
@@ -109,7 +105,9 @@ def best_matches(left: Features, right: Features, li: np.ndarray, rj: np.ndarray
     (inclusive), then each right keypoint's best left one; ``(left (M,), right (M,), hamming (M,))`` by left."""
     if len(li) == 0:
         return li, rj, np.zeros(0, np.int64)
-    ham = _POPCOUNT[left.descriptors[li] ^ right.descriptors[rj]].sum(axis=1, dtype=np.int64)
+    words_l = np.ascontiguousarray(left.descriptors).view(np.uint64)  # (N, 4): 256 bits in four words
+    words_r = np.ascontiguousarray(right.descriptors).view(np.uint64)
+    ham = np.bitwise_count(words_l[li] ^ words_r[rj]).sum(axis=1, dtype=np.int64)
     keep = ham <= threshold
     li, rj, ham = li[keep], rj[keep], ham[keep]
     for by_right in (False, True):  # best per left keypoint, then per right keypoint (ties: first candidate)
@@ -123,55 +121,69 @@ def best_matches(left: Features, right: Features, li: np.ndarray, rj: np.ndarray
     return li[order], rj[order], ham[order]
 
 
+def _stacked(levels: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The level images in one flat buffer: ``(buffer, start of each level (L,), widths (L,), heights (L,))``."""
+    sizes = np.array([lv.size for lv in levels], np.int64)
+    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+    widths = np.array([lv.shape[1] for lv in levels], np.int64)
+    heights = np.array([lv.shape[0] for lv in levels], np.int64)
+    return np.concatenate([lv.ravel() for lv in levels]), starts, widths, heights
+
+
 def refine(left_levels: list[np.ndarray], right_levels: list[np.ndarray], u_left: np.ndarray, v_left: np.ndarray,
            u_right: np.ndarray, octaves: np.ndarray, config: SlamConfig) -> tuple[np.ndarray, np.ndarray]:
     """Sub-pixel right columns (step 4 of the module docstring): ``(u_right (M,) level-0 pixels, NaN where
     rejected; least SAD (M,), NaN where rejected)`` for matches at left ``(u_left, v_left)`` and right column
-    ``u_right`` (level-0 pixels, ``(M,)`` each) on pyramid levels ``octaves`` ``(M,)``."""
+    ``u_right`` (level-0 pixels, ``(M,)`` each) on pyramid levels ``octaves`` ``(M,)``. The two pyramids have
+    the same level sizes (images of one size)."""
     w, search = config.stereo_sad_radius, config.stereo_sad_search
     side = 2 * w + 1
     out_u = np.full(len(u_left), np.nan)
     out_sad = np.full(len(u_left), np.nan)
+    n_levels = min(len(left_levels), len(right_levels))
+    at = np.flatnonzero(octaves < n_levels)
+    if len(at) == 0:
+        return out_u, out_sad
+    flat_l, starts, widths, heights = _stacked(left_levels[:n_levels])
+    flat_r = np.concatenate([lv.ravel() for lv in right_levels[:n_levels]])
+    lv = octaves[at]
+    s = config.scale_factor ** lv.astype(np.float64)
+    ul, vl, ur = (np.rint(x[at] / s).astype(np.int64) for x in (u_left, v_left, u_right))
+    wd, h = widths[lv], heights[lv]
+    inside = ((vl - w >= 0) & (vl + w < h) & (ul - w >= 0) & (ul + w < wd)
+              & (ur - w - search >= 0) & (ur + w + search < wd))
+    at, lv, s, ul, vl, ur, wd = at[inside], lv[inside], s[inside], ul[inside], vl[inside], ur[inside], wd[inside]
+    if len(at) == 0:
+        return out_u, out_sad
     offsets = np.arange(-w, w + 1)
     strip = np.arange(-w - search, w + search + 1)
-    for lv in np.unique(octaves).tolist():
-        if lv >= len(left_levels) or lv >= len(right_levels):
-            continue
-        at = np.flatnonzero(octaves == lv)
-        img_l, img_r = left_levels[lv], right_levels[lv]
-        h, wd = img_l.shape
-        s = config.scale_factor**lv
-        ul = np.rint(u_left[at] / s).astype(np.int64)
-        vl = np.rint(v_left[at] / s).astype(np.int64)
-        ur = np.rint(u_right[at] / s).astype(np.int64)
-        inside = ((vl - w >= 0) & (vl + w < h) & (ul - w >= 0) & (ul + w < wd)
-                  & (ur - w - search >= 0) & (ur + w + search < img_r.shape[1]))
-        at, ul, vl, ur = at[inside], ul[inside], vl[inside], ur[inside]
-        if len(at) == 0:
-            continue
-        flat, row_step = img_l.ravel(), offsets[None, :, None] * wd
-        patch = flat[(vl * wd + ul)[:, None, None] + row_step + offsets[None, None, :]].astype(np.float32)
-        flat_r, row_r = img_r.ravel(), offsets[None, :, None] * img_r.shape[1]
-        band = flat_r[(vl * img_r.shape[1] + ur)[:, None, None] + row_r + strip[None, None, :]].astype(np.float32)
-        patch -= patch.mean(axis=(1, 2), keepdims=True)  # (P, side, side), zero mean
-        cols = np.zeros((len(at), band.shape[2] + 1), np.float32)
-        np.cumsum(band.sum(axis=1), axis=1, out=cols[:, 1:])
-        means = (cols[:, side:] - cols[:, :-side]) / np.float32(side * side)  # (P, 2 search + 1) window means
-        sad = np.empty((len(at), 2 * search + 1), np.float32)
-        for k in range(2 * search + 1):  # zero-mean SAD of the right window k level pixels from the left end
-            sad[:, k] = np.abs(band[:, :, k:k + side] - patch - means[:, k, None, None]).sum(axis=(1, 2))
-        sad = sad.astype(np.float64)
-        best = np.argmin(sad, axis=1)
-        interior = (best > 0) & (best < 2 * search)
-        k = np.clip(best, 1, 2 * search - 1)
-        rows_p = np.arange(len(at))
-        d1, d2, d3 = sad[rows_p, k - 1], sad[rows_p, k], sad[rows_p, k + 1]
-        curvature = d1 + d3 - 2.0 * d2
-        with np.errstate(divide="ignore", invalid="ignore"):
-            delta = np.where(curvature > 0, (d1 - d3) / (2.0 * curvature), np.nan)
-        good = interior & (np.abs(delta) <= 1.0)
-        out_u[at[good]] = s * (ur[good] + (k[good] - search) + delta[good])
-        out_sad[at[good]] = d2[good]
+    row_step = offsets[None, :, None] * wd[:, None, None]
+    base = starts[lv] + vl * wd
+    patch = flat_l[(base + ul)[:, None, None] + row_step + offsets[None, None, :]].astype(np.float32)
+    band = flat_r[(base + ur)[:, None, None] + row_step + strip[None, None, :]].astype(np.float32)
+    patch -= patch.mean(axis=(1, 2), keepdims=True)  # (P, side, side), zero mean
+    cols = np.zeros((len(at), band.shape[2] + 1), np.float32)
+    np.cumsum(band.sum(axis=1), axis=1, out=cols[:, 1:])
+    means = (cols[:, side:] - cols[:, :-side]) / np.float32(side * side)  # (P, 2 search + 1) window means
+    sad = np.empty((len(at), 2 * search + 1), np.float32)
+    diff = np.empty_like(patch)
+    for k in range(2 * search + 1):  # zero-mean SAD of the right window k level pixels from the strip's start
+        np.subtract(band[:, :, k:k + side], patch, out=diff)
+        diff -= means[:, k, None, None]
+        np.abs(diff, out=diff)
+        sad[:, k] = diff.sum(axis=(1, 2))
+    sad64 = sad.astype(np.float64)
+    best = np.argmin(sad64, axis=1)
+    interior = (best > 0) & (best < 2 * search)
+    k = np.clip(best, 1, 2 * search - 1)
+    rows = np.arange(len(at))
+    d1, d2, d3 = sad64[rows, k - 1], sad64[rows, k], sad64[rows, k + 1]
+    curvature = d1 + d3 - 2.0 * d2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        delta = np.where(curvature > 0, (d1 - d3) / (2.0 * curvature), np.nan)
+    good = interior & (np.abs(delta) <= 1.0)
+    out_u[at[good]] = s[good] * (ur[good] + (k[good] - search) + delta[good])
+    out_sad[at[good]] = d2[good]
     return out_u, out_sad
 
 
