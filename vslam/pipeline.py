@@ -41,7 +41,8 @@ frames when there are several), ``map_frames`` (frames of each),
 wall_s),
 ``feed_s`` (wall time from the first frame fed to the return of the last track call) and ``feed_fps`` (frames /
 feed_s), ``finish_s`` (the final refinement, ``Slam.finish``), ``track_ms_median``, ``track_ms_p95``,
-``mapping_ms_median``, ``peak_rss_mb``, ``skipped_frames`` (unreadable images), ``states`` (frames per tracking
+``mapping_ms_median``, ``peak_rss_mb``, ``skipped_frames`` (unreadable images; RGB-D and stereo frames without a
+usable depth or right image), ``states`` (frames per tracking
 state) and, against ground truth, ``ate_rmse_m``, ``ate_matched`` and ``scale`` (``null`` without ground truth).
 It also has ``lost_runs`` (``[first frame, length]``, in frames fed, of each run of frames not tracked after the
 first tracked one: :mod:`vslam.lost_runs`), ``relocalization_frames_max`` (the longest of those runs after which
