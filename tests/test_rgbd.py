@@ -122,5 +122,5 @@ def test_slam_track_refuses_a_depth_image_of_another_size() -> None:
     image = np.zeros((480, 640), np.uint8)
     with pytest.raises(ValueError, match="depth image is 320x240"):
         slam.track(image, 0.0, depth=np.zeros((240, 320), np.float32))
-    with pytest.raises(ValueError, match="stereo"):
-        slam.track(image, 0.0, right=image)
+    with pytest.raises(ValueError, match="right image is 640x479"):  # stereo: tests/test_stereo.py
+        slam.track(image, 0.0, right=image[:-1])
