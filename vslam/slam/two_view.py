@@ -62,16 +62,26 @@ def epipolar_score(f: np.ndarray, uv1: np.ndarray, uv2: np.ndarray, sigma2: np.n
                    ) -> tuple[float, np.ndarray]:
     """``(score, inliers (M,))`` of a fundamental matrix ``x2^T f x1 = 0`` on pixel matches ``(M, 2)`` with
     variances ``sigma2`` ``(M,)`` pixels^2."""
+    score, inliers = _epipolar(f[None], uv1, uv2, sigma2)
+    return float(score[0]), inliers[0]
+
+
+def epipolar_scores(f: np.ndarray, uv1: np.ndarray, uv2: np.ndarray, sigma2: np.ndarray) -> np.ndarray:
+    """:func:`epipolar_score` of fundamental matrices ``(D, 3, 3)`` at once: ``(D,)`` scores."""
+    return _epipolar(f, uv1, uv2, sigma2)[0]
+
+
+def _epipolar(f: np.ndarray, uv1: np.ndarray, uv2: np.ndarray, sigma2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     x1 = np.c_[uv1, np.ones(len(uv1))]
     x2 = np.c_[uv2, np.ones(len(uv2))]
-    line2 = x1 @ f.T  # epipolar lines in image 2
+    line2 = x1 @ f.transpose(0, 2, 1)  # epipolar lines in image 2, (D, M, 3)
     line1 = x2 @ f  # and in image 1
-    num = (x2 * line2).sum(1) ** 2
-    d2 = num / np.maximum(line2[:, 0] ** 2 + line2[:, 1] ** 2, 1e-300) / sigma2
-    d1 = num / np.maximum(line1[:, 0] ** 2 + line1[:, 1] ** 2, 1e-300) / sigma2
+    num = (x2 * line2).sum(-1) ** 2
+    d2 = num / np.maximum(line2[..., 0] ** 2 + line2[..., 1] ** 2, 1e-300) / sigma2
+    d1 = num / np.maximum(line1[..., 0] ** 2 + line1[..., 1] ** 2, 1e-300) / sigma2
     ok2, ok1 = d2 < CHI2_1DOF, d1 < CHI2_1DOF
-    score = np.where(ok2, GAMMA - d2, 0.0).sum() + np.where(ok1, GAMMA - d1, 0.0).sum()
-    return float(score), ok1 & ok2
+    score = np.where(ok2, GAMMA - d2, 0.0).sum(-1) + np.where(ok1, GAMMA - d1, 0.0).sum(-1)
+    return score, ok1 & ok2
 
 
 def homography_poses(h: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, ...]:  # noqa: N803

@@ -23,7 +23,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from vslam.slam.geometry import CHI2_1DOF
-from vslam.slam.two_view import epipolar_score
+from vslam.slam.two_view import epipolar_scores
+
+FIT_MATCHES = 300
+"""Matches the descent uses at most (evenly spread over the list); the scores count every match."""
 
 N_DIRECTIONS = 200
 """Directions of the sphere's Fibonacci lattice (half of them are tried: a translation and its opposite have the
@@ -60,6 +63,13 @@ def _tangent_bases(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return e1, np.cross(t, e1)
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``a x b`` over the last axis of broadcastable ``(..., 3)`` arrays (np.cross's overhead matters here)."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], -1)
+
+
 def fit_poses(x1: np.ndarray, x2: np.ndarray, inv_var: np.ndarray, r0: np.ndarray, directions: np.ndarray,
               iterations: int = 3) -> tuple[np.ndarray, np.ndarray]:
     """From each translation direction ``(D, 3)`` (unit) with the rotation ``r0`` ``(3, 3)`` (``x2 ~ R x1 + t``),
@@ -73,21 +83,22 @@ def fit_poses(x1: np.ndarray, x2: np.ndarray, inv_var: np.ndarray, r0: np.ndarra
     t = directions.copy()
     eye5 = np.eye(5)
     for _ in range(iterations):
-        rx1 = np.einsum("dij,nj->dni", rot, x1)  # (D, N, 3)
-        m = np.einsum("dji,dnj->dni", rot, np.cross(x2[None], t[:, None]))  # R^T (x2 x t) = E^T x2
+        rx1 = x1 @ rot.transpose(0, 2, 1)  # R x1, (D, N, 3)
+        m = _cross(x2[None], t[:, None]) @ rot  # R^T (x2 x t) = E^T x2
         a = (m * x1[None]).sum(-1)  # algebraic error x2^T [t]x R x1, (D, N)
-        line = np.cross(t[:, None], rx1)  # E x1
+        line = _cross(t[:, None], rx1)  # E x1
         sampson = np.maximum(line[..., 0] ** 2 + line[..., 1] ** 2 + m[..., 0] ** 2 + m[..., 1] ** 2, 1e-300)
         chi2 = a * a * inv_var[None] / sampson
         weight = inv_var[None] / sampson / (1.0 + chi2 / CHI2_1DOF)
         e1, e2 = _tangent_bases(t)
-        q = np.cross(rx1, x2[None])  # d a / d t = (R x1) x x2
-        jac = np.concatenate([np.cross(x1[None], m),  # d a / d w for R <- R exp([w]x)
+        q = _cross(rx1, x2[None])  # d a / d t = (R x1) x x2
+        jac = np.concatenate([_cross(x1[None], m),  # d a / d w for R <- R exp([w]x)
                               (q * e1[:, None]).sum(-1, keepdims=True), (q * e2[:, None]).sum(-1, keepdims=True)], -1)
-        lhs = np.einsum("dn,dni,dnj->dij", weight, jac, jac)
+        weighted = (jac * weight[..., None]).transpose(0, 2, 1)  # (D, 5, N)
+        lhs = weighted @ jac
         # damped relative to the problem's scale: a start with too few informative matches barely moves
         lhs += (1e-6 * np.trace(lhs, axis1=1, axis2=2) + 1e-12)[:, None, None] * eye5
-        step = np.linalg.solve(lhs, -np.einsum("dn,dni,dn->di", weight, jac, a)[..., None])[..., 0]
+        step = np.linalg.solve(lhs, -(weighted @ a[..., None]))[..., 0]
         rot = rot @ _rodrigues(step[:, :3])
         t = t + step[:, 3:4] * e1 + step[:, 4:5] * e2
         t /= np.linalg.norm(t, axis=1)[:, None]
@@ -129,13 +140,12 @@ def direction_profile(uv1: np.ndarray, uv2: np.ndarray, sigma2: np.ndarray, K: n
     k_inv = np.linalg.inv(K)
     x1 = np.c_[uv1, np.ones(len(uv1))] @ k_inv.T
     x2 = np.c_[uv2, np.ones(len(uv2))] @ k_inv.T
-    rotations, found = fit_poses(x1, x2, K[0, 0] * K[1, 1] / sigma2, cam2_from_cam1[:3, :3], starts)
-    scores = np.empty(len(starts))
-    for i, (r, d) in enumerate(zip(rotations, found, strict=True)):
-        e = np.cross(d[:, None], r, axis=0)  # [d]x R
-        scores[i] = epipolar_score(k_inv.T @ e @ k_inv, uv1, uv2, sigma2)[0]
-    own = max(float(scores[0]), epipolar_score(k_inv.T @ np.cross(t[:, None], cam2_from_cam1[:3, :3], axis=0)
-                                               @ k_inv, uv1, uv2, sigma2)[0])
+    fit = np.unique(np.linspace(0, len(x1) - 1, min(len(x1), FIT_MATCHES)).astype(np.int64))
+    rotations, found = fit_poses(x1[fit], x2[fit], K[0, 0] * K[1, 1] / sigma2[fit], cam2_from_cam1[:3, :3], starts)
+    fundamentals = k_inv.T @ _cross(found[:, None, :], rotations.transpose(0, 2, 1)).transpose(0, 2, 1) @ k_inv
+    scores = epipolar_scores(fundamentals, uv1, uv2, sigma2)
+    own_f = k_inv.T @ _cross(t[None], cam2_from_cam1[:3, :3].T).T @ k_inv  # [t]x R
+    own = max(float(scores[0]), float(epipolar_scores(own_f[None], uv1, uv2, sigma2)[0]))
     far = np.flatnonzero(np.abs(found @ t) < cos_min)
     far = far[far > 0]
     if len(far) == 0:
