@@ -147,6 +147,19 @@ def test_keypoint_depths_read_the_nearest_pixel_and_zero_where_none() -> None:
     assert depth.keypoint_depths(image, px[:1])[0] == 1.5
 
 
+def test_keypoint_depths_drop_keypoints_on_a_depth_edge() -> None:
+    """A box 1 m away in front of a wall 2 m away: keypoints on the outline (a neighbour on the other side) get no
+    depth; keypoints inside either surface, including one beside a hole, get theirs."""
+    image = np.full((20, 20), 2.0, np.float32)
+    image[5:15, 5:15] = 1.0
+    image[10, 3] = 0.0  # a hole in the wall
+    px = np.array([[10.0, 10.0], [2.0, 2.0], [5.0, 10.0], [4.0, 10.0], [14.0, 14.0], [2.0, 10.0], [10.0, 4.4]])
+    np.testing.assert_array_equal(depth.keypoint_depths(image, px), [1.0, 2.0, 0.0, 0.0, 0.0, 2.0, 0.0])
+    # a smooth slope (a floor seen at an angle) keeps its depths: 1 % per pixel is far under the edge test
+    slope = np.tile(np.linspace(1.0, 1.2, 20, dtype=np.float32), (20, 1))
+    assert (depth.keypoint_depths(slope, px) > 0).all()
+
+
 def test_right_coordinate_and_backprojection_invert_projection() -> None:
     pose = make_pose(so3_exp(np.array([0.1, -0.2, 0.05])), np.array([0.3, -0.1, 0.5]))
     world = np.array([[0.2, 0.1, 3.0], [-0.5, 0.4, 1.2]])

@@ -56,16 +56,30 @@ def close_depth(camera: Camera, config: SlamConfig) -> float:
     return config.close_depth_baselines * baseline(camera)
 
 
+DEPTH_EDGE_RATIO = 0.05
+"""A keypoint's depth is dropped when the depths of its 3 x 3 pixel neighbourhood spread by more than this share
+of it: at a depth discontinuity (an object's outline, where corners are found most) a depth camera mixes the
+foreground and the background, and the pixel's depth may be either or neither."""
+
+
 def keypoint_depths(depth_image: np.ndarray, pixels: np.ndarray) -> np.ndarray:
     """Depth ``(N,)`` float64 metres at keypoints ``pixels`` ``(N, 2)`` (distorted image pixels, as registered)
-    from a ``(H, W)`` depth image in metres; 0 where the image has none (0, negative, not finite)."""
+    from a ``(H, W)`` depth image in metres; 0 where the image has none (0, negative, not finite) or where the
+    keypoint is on a depth edge (:data:`DEPTH_EDGE_RATIO`)."""
     h, w = depth_image.shape[:2]
     if len(pixels) == 0:
         return np.zeros(0)
-    x = np.clip(np.rint(pixels[:, 0]).astype(np.int64), 0, w - 1)
-    y = np.clip(np.rint(pixels[:, 1]).astype(np.int64), 0, h - 1)
-    z = depth_image[y, x].astype(np.float64)
-    return np.where(np.isfinite(z) & (z > 0), z, 0.0)
+    x = np.rint(pixels[:, 0]).astype(np.int64)
+    y = np.rint(pixels[:, 1]).astype(np.int64)
+    offsets = np.array([-1, 0, 1])
+    xs = np.clip(x[:, None, None] + offsets[None, None, :], 0, w - 1)
+    ys = np.clip(y[:, None, None] + offsets[None, :, None], 0, h - 1)
+    patch = depth_image[ys, xs].astype(np.float64).reshape(len(pixels), 9)
+    valid = np.isfinite(patch) & (patch > 0)
+    z = patch[:, 4]
+    spread = np.where(valid, patch, -np.inf).max(1) - np.where(valid, patch, np.inf).min(1)
+    ok = valid[:, 4] & (spread <= DEPTH_EDGE_RATIO * np.where(valid[:, 4], z, 0.0))
+    return np.where(ok, z, 0.0)
 
 
 def with_depth(features: Features, depth_image: np.ndarray) -> Features:

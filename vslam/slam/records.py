@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from vslam.camera import Camera
+from vslam.slam import depth
 from vslam.slam.config import SlamConfig
 from vslam.slam.features import Features, scale_sigma2
 from vslam.slam.geometry import optimize_pose
@@ -40,6 +41,9 @@ class FrameRecord:
     """``(M, 2)`` their keypoints, ideal pixels."""
     sigma2: np.ndarray | None = None
     """``(M,)`` keypoint variances, pixels^2."""
+    u_right: np.ndarray | None = None
+    """``(M,)`` their (virtual) right-image columns where they have a depth, NaN elsewhere; None for a frame
+    without depth (monocular)."""
     map_number: int = 0
     """The map of the run the frame was tracked in (numbered as they were started; a merge keeps it)."""
 
@@ -108,6 +112,8 @@ class FrameRecords:
                 keep = ids >= 0
                 assert rec.uv is not None and rec.sigma2 is not None
                 rec.point_ids, rec.uv, rec.sigma2 = ids[keep], rec.uv[keep], rec.sigma2[keep]
+                if rec.u_right is not None:
+                    rec.u_right = rec.u_right[keep]
         offset = len(self.records)
         for k, indices in other._by_kf.items():
             self._by_kf.setdefault(k, []).extend(i + offset for i in indices)
@@ -143,7 +149,12 @@ class FrameRecords:
                 continue
             assert rec.uv is not None and rec.sigma2 is not None
             start = rec.cam_from_ref @ kf.cam_from_world
-            est = optimize_pose(self.camera.K, start, the_map.positions[ids[ok]], rec.uv[ok], rec.sigma2[ok])
+            if rec.u_right is None:
+                est = optimize_pose(self.camera.K, start, the_map.positions[ids[ok]], rec.uv[ok], rec.sigma2[ok])
+            else:  # RGB-D / stereo: the depth residual too, as when the frame was tracked
+                est = depth.optimize_pose_depth(self.camera.K, depth.bf(self.camera), start,
+                                                the_map.positions[ids[ok]], rec.uv[ok], rec.u_right[ok],
+                                                rec.sigma2[ok])
             if est.n_inliers >= self.config.min_tracked:
                 rec.cam_from_ref = est.cam_from_world @ invert_pose(kf.cam_from_world)
                 refined += 1
@@ -155,3 +166,4 @@ class FrameRecords:
         rec.point_ids = point_ids[kp].copy()
         rec.uv = features.undistorted[kp]
         rec.sigma2 = scale_sigma2(self.config, features.octaves[kp])
+        rec.u_right = None if features.depth is None else depth.observation_rights(features, kp, self.camera)
