@@ -31,7 +31,8 @@ to ``Slam.track``), ``frames_listed`` (frames of the sequence's list), ``frames_
 through: fed, dropped or unreadable; ``frames_listed`` unless interrupted), ``frames_dropped`` (live-camera
 mode; 0 otherwise), ``realtime``, ``frames_tracked`` (poses in ``trajectory.tum``), ``initialized_at_frame``
 (0-based, counted in frames fed; ``null`` when never initialized), ``keyframes``, ``landmarks``,
-``lost_events``, ``relocalizations`` (lost frames that found their place again in the map), ``loops_closed``,
+``lost_events``, ``relocalizations`` (lost frames that found their place again in the map), ``scale_collapses``
+(monocular: scale collapses seen while mapping, :mod:`vslam.slam.scale_monitor`), ``loops_closed``,
 ``loop_checks`` (keyframes whose loop candidates were verified geometrically), ``loop_step_ms_max`` (the
 longest step of loop closing on the tracking thread), ``maps_merged`` (older maps merged into the current one
 when it found their places, :mod:`vslam.slam.map_merger`), ``merge_step_ms_max`` (the longest step of merging
@@ -666,6 +667,7 @@ def run_config(config: RunConfig, viewer: LiveViewer | None = None) -> RunResult
         "lost_events": slam.lost_events,
         "relocalizations": slam.relocalizations,
         "loops_closed": slam.loops_closed,
+        "scale_collapses": slam.scale_monitor.collapses,
         "loop_checks": slam.loop_stats()[1],
         "loop_step_ms_max": slam.loop_stats()[2],
         "maps_merged": slam.maps_merged,

@@ -32,6 +32,7 @@ from vslam.slam.keyframe_mapping import (
 )
 from vslam.slam.loop_closer import LoopCloser
 from vslam.slam.map import KeyFrame, Map
+from vslam.slam.scale_monitor import ScaleMonitor, depth_ratio
 from vslam.transforms import invert_pose
 
 if TYPE_CHECKING:
@@ -44,13 +45,15 @@ class LocalMapper:
     """Schedules and applies the mapping and local bundle-adjustment jobs of new keyframes."""
 
     def __init__(self, camera: Camera, config: SlamConfig, the_map: Map, backend: Backend,
-                 remove_keyframe: Callable[[int], None]) -> None:
-        """``remove_keyframe(kf_id)`` removes a culled keyframe (the owner re-anchors what refers to it)."""
+                 remove_keyframe: Callable[[int], None], scale_monitor: ScaleMonitor | None = None) -> None:
+        """``remove_keyframe(kf_id)`` removes a culled keyframe (the owner re-anchors what refers to it);
+        ``scale_monitor`` watches a monocular map's scale (:mod:`vslam.slam.scale_monitor`)."""
         self.camera = camera
         self.config = config
         self.map = the_map
         self.backend = backend
         self._remove_keyframe = remove_keyframe
+        self.scale_monitor = scale_monitor
         self._recent = np.zeros(0, dtype=np.int64)
         self.applied_stale = 0
         """Bundle results dropped because a similarity correction came after their problem."""
@@ -138,6 +141,15 @@ class LocalMapper:
             return
         if result.kf_words is not None and result.kf_nodes is not None and result.kf_bow is not None:
             m.set_words(kf.id, result.kf_words, result.kf_nodes, result.kf_bow)
+        if self.scale_monitor is not None:
+            kp = np.flatnonzero(kf.point_ids >= 0)
+            kp = kp[m.alive[kf.point_ids[kp]]]
+            uv = kf.features.undistorted
+            ratio = depth_ratio(self.camera.K, job.kf.cam_from_world, m.positions[kf.point_ids[kp]], uv[kp],
+                                result.positions, uv[result.kf_keypoints])
+            log.debug("keyframe %d: new landmarks at %s of the tracked ones' depth", kf.id,
+                      "-" if ratio is None else f"{ratio:.2f}")
+            self.scale_monitor.observe(kf.id, kf.frame_index, ratio)
         touched = self._apply_mapping(kf, result, job.kf.cam_from_world, kf.scale / job.kf_scale)
         self._cull_recent(kf.id)
         if not self.mapping_pending:  # else a newer keyframe's bundle adjustment will cover this one

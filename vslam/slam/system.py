@@ -32,6 +32,7 @@ from vslam.slam.local_mapper import LocalMapper, build_problem
 from vslam.slam.map import KeyFrame, Map
 from vslam.slam.map_merger import MapMerger
 from vslam.slam.records import FrameRecords
+from vslam.slam.scale_monitor import ScaleMonitor
 from vslam.slam.snapshot import MapSnapshot
 from vslam.slam.tracker import Tracked, Tracker, TrackingState
 from vslam.transforms import invert_pose
@@ -128,6 +129,8 @@ class Slam:
         into the current one leaves the list)."""
         self._maps_started = 0
         """Maps started so far: the next one's number (:attr:`FrameRecord.map_number`)."""
+        self.scale_monitor = ScaleMonitor()
+        """Scale collapses of the monocular maps, logged as they happen."""
         self.merger = MapMerger(camera, cfg, self.backend, self._done_maps)
         """Map merging: the older maps join the current one where it finds their places."""
         self._start_map(Map(cfg.scale_factor, cfg.n_levels, cfg.covisibility_min_weight))
@@ -411,7 +414,9 @@ class Slam:
         self.map = the_map
         self.records = FrameRecords(self.camera, self.config, self._maps_started)
         self._maps_started += 1
-        self.mapper = LocalMapper(self.camera, self.config, the_map, self.backend, self._remove_keyframe)
+        self.scale_monitor.forget()
+        self.mapper = LocalMapper(self.camera, self.config, the_map, self.backend, self._remove_keyframe,
+                                  None if self.config.has_depth else self.scale_monitor)
         self.merger.start_map(self.mapper, self.records)
 
     def _index_words(self, the_map: Map, kfs: list[KeyFrame]) -> None:
