@@ -513,6 +513,11 @@ def run_config(config: RunConfig, viewer: LiveViewer | None = None) -> RunResult
     slam = Slam(camera, slam_config, asynchronous=config.asynchronous, backend=config.backend,
                 initial_map=_initial_map(config, camera), localize=config.localize)
     image_paths: dict[int, str] = {}  # feed index -> image file (KeyFrame.frame_index is a feed index)
+    # images rectified here (EuRoC stereo): the map's camera and keypoints are the rectified images', which are
+    # not on disk, so the map names no image file (exports then say which images they lack) rather than the raw ones
+    remapped = sequence.info.stereo is not None and sequence.info.stereo.maps is not None
+    if remapped:
+        log.info("%s: the images are rectified in memory; the map names no image files", sequence.name)
     writer: CheckpointWriter | None = None
     take_ms: list[float] = []
     snapshot_ms: list[float] = []
@@ -548,7 +553,7 @@ def run_config(config: RunConfig, viewer: LiveViewer | None = None) -> RunResult
                         continue
                     if viewer is not None:
                         viewer.gate(lambda: stop.requested)
-                    if frame.path:
+                    if frame.path and not remapped:
                         image_paths[len(dataset_index)] = str(frame.path)
                     dataset_index.append(frame.index)  # before track: its index counts even if it fails
                     fed_stamps.append(frame.timestamp)
