@@ -14,6 +14,7 @@ from test_run import assert_one_line_error, vslam_run
 
 import vslam
 from vslam.camera import Camera
+from vslam.mapio import load_map
 from vslam.pipeline import resolve_mode
 from vslam.slam.config import SlamConfig
 from vslam.slam.features import OrbExtractor
@@ -90,6 +91,7 @@ def test_synthetic_stereo_run_is_metric_and_exact(synthetic: Path, tmp_path: Pat
     assert s["ate_rmse_m"] <= 0.001, s["ate_rmse_m"]
     saved = Camera.load(tmp_path / "run" / "map" / "camera.yaml")
     assert saved.stereo_baseline == 0.08
+    assert all(str(p) for p in load_map(tmp_path / "run").kf_image_paths)  # rectified on disk: the map names them
     # the scale is metric: the estimated path length is the true one (SE3 alignment fits none)
     est = np.linalg.norm(np.diff(result.trajectory.positions, axis=0), axis=1).sum()
     gt = result.groundtruth
@@ -270,3 +272,5 @@ def test_euroc_static_camera_stays_put(tmp_path: Path) -> None:
     rig = open_sequence(EUROC, stereo=True, max_frames=1).info.stereo
     assert rig is not None
     np.testing.assert_allclose(result.trajectory.poses[0][:3, :3], rig.rect_from_cam0[:3, :3], atol=1e-9)
+    # the map describes the rectified images, made in memory: it names no image file (not the raw cam0 ones)
+    assert not any(str(p) for p in load_map(tmp_path / "run").kf_image_paths)
