@@ -140,6 +140,10 @@ class Backend:
         ``inline``: always)."""
         return self._ready is None or self._ready.is_set()
 
+    def wait_ready(self, timeout_s: float) -> bool:
+        """Wait until :attr:`ready`, at most ``timeout_s`` seconds; returns whether it is."""
+        return self._ready is None or bool(self._ready.wait(timeout_s))
+
     @property
     def pending(self) -> tuple[Job, ...]:
         """Jobs submitted whose results have not been collected yet, oldest first."""

@@ -271,10 +271,11 @@ class Slam:
 
     def _initialize(self, frame: _Frame) -> _Step | None:
         """Initialization attempts in the back end while it has no map to work on (in line until the worker is
-        ready): the attempt of a frame runs while the next frame's features are extracted; that frame then waits
-        for it (so every frame is tried, in order, as in line) and, when it succeeded, is tracked against the new
-        map. Returns what became of this frame once there is a map (None while there is none). RGB-D: the map
-        starts from the frame itself when it has enough keypoints with depth (:meth:`_initialize_from_depth`)."""
+        ready, see :meth:`wait_ready`): the attempt of a frame runs while the next frame's features are extracted;
+        that frame then waits for it (so every frame is tried, in order, as in line) and, when it succeeded, is
+        tracked against the new map. Returns what became of this frame once there is a map (None while there is
+        none). RGB-D: the map starts from the frame itself when it has enough keypoints with depth
+        (:meth:`_initialize_from_depth`)."""
         if self.config.has_depth:
             return self._initialize_from_depth(frame)
         for job, outcome in self.backend.drain():  # the attempt of the previous frame
@@ -292,6 +293,11 @@ class Slam:
             done = self.backend.poll()  # in line: done already
             made = self._take_init_outcome(*done[0]) if done else None
         return None if made is None else _Step(made[0], made[1], True, 0.0)
+
+    def wait_ready(self, timeout_s: float = 60.0) -> bool:
+        """Wait until the back-end worker has started (at most ``timeout_s``); returns whether it has. Until then
+        the initialization attempts run on the tracking thread: a caller that feeds frames flat out waits first."""
+        return self.backend.wait_ready(timeout_s)
 
     def _initialize_from_depth(self, frame: _Frame) -> _Step | None:
         """RGB-D: the first keyframe at the origin with a landmark at every keypoint with depth (no two-view
