@@ -1,0 +1,173 @@
+"""The run loop's plumbing for :func:`vslam.pipeline.run_config`: the frames to feed (in order, or paced as a live
+camera), Ctrl-C handling while frames are fed, the progress bar, peak memory."""
+
+from __future__ import annotations
+
+import logging
+import resource
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+from contextlib import ExitStack, contextmanager
+from types import FrameType
+from typing import TYPE_CHECKING, Any
+
+from vslam.pacing import Pacer
+
+if TYPE_CHECKING:
+    from vslam.sources import Frame, Sequence
+    from vslam.sources.base import FrameRef
+
+log = logging.getLogger(__name__)
+
+
+class StopRequest:
+    """Set by the first SIGINT while frames are fed; a second SIGINT raises KeyboardInterrupt."""
+
+    def __init__(self) -> None:
+        self.requested = False
+
+    def handle(self, signum: int, frame: FrameType | None) -> None:
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+        log.warning("interrupted: stopping after this frame and writing the outputs (Ctrl-C again: at once)")
+
+
+@contextmanager
+def sigint_stops(stop: StopRequest) -> Iterator[None]:
+    """Route SIGINT to ``stop`` for the duration (main thread with the default handler only)."""
+    installed = False
+    if threading.current_thread() is threading.main_thread():
+        installed = signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    if installed:
+        signal.signal(signal.SIGINT, stop.handle)
+    try:
+        yield
+    finally:
+        if installed:
+            signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
+@contextmanager
+def sigint_deferred() -> Iterator[None]:
+    """Block SIGINT in this thread for the duration; a Ctrl-C meanwhile is delivered at the end.
+
+    Frames are tracked inside this, so a Ctrl-C never lands in the middle of a map update, and the bundle
+    adjustment worker process that :class:`~vslam.slam.system.Slam` spawns during a frame inherits the
+    blocked signal: a terminal's Ctrl-C (sent to the whole process group) then does not kill it.
+    """
+    if not hasattr(signal, "pthread_sigmask"):
+        yield
+        return
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
+def peak_rss_mb() -> float:
+    """Peak resident memory of this process plus the largest finished child (the BA worker), MB."""
+    unit = 1.0 if sys.platform == "darwin" else 1024.0  # ru_maxrss: bytes on macOS, KiB on Linux
+    own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    children = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    return (own + children) * unit / (1024.0 * 1024.0)
+
+
+#: longest single sleep while waiting for a frame to arrive, seconds (a Ctrl-C is noticed within it)
+_NAP_S = 0.05
+
+
+class Feed:
+    """The frames to feed: all of them in order, or, in live-camera mode, paced by a :class:`Pacer`.
+
+    Iterating yields the frames to give to the tracker. ``skipped`` counts unreadable images, ``dropped`` the
+    frames the pacer dropped (0 without pacing)."""
+
+    def __init__(self, sequence: Sequence, realtime: bool, should_stop: Callable[[], bool]) -> None:
+        self._sequence = sequence
+        self._realtime = realtime
+        self._should_stop = should_stop
+        self._pacer: Pacer[Any, Any] | None = None
+        self._skipped = 0
+
+    @property
+    def dropped(self) -> int:
+        return 0 if self._pacer is None else self._pacer.dropped
+
+    @property
+    def skipped(self) -> int:
+        from vslam.sources import FileSequence
+
+        own = self._realtime and isinstance(self._sequence, FileSequence)
+        return self._skipped if own else self._sequence.skipped
+
+    def _decode(self, ref: FrameRef) -> Frame | None:
+        """One listed image file as a frame (as :meth:`FileSequence.frames` reads it); ``None`` if unreadable."""
+        from vslam.sources import Frame
+        from vslam.sources.base import check_size, decode_gray, read_depth
+
+        image, reason = decode_gray(ref.path)
+        if image is None:
+            self._skipped += 1
+            log.warning("skipping frame %d: %s: %s", ref.index, ref.path, reason)
+            return None
+        camera = self._sequence.camera
+        check_size(camera, image.shape[1], image.shape[0], ref.path)
+        depth = read_depth(ref, camera.depth_scale or 5000.0, image.shape) if self._sequence.with_depth else None
+        right = None
+        if self._sequence.info.stereo is not None:
+            image, right = self._sequence.info.stereo.pair(ref, image)
+        return Frame(ref.index, ref.timestamp, image, str(ref.path), depth, right)
+
+    def __iter__(self) -> Iterator[Frame]:
+        from vslam.sources import FileSequence
+
+        if not self._realtime:
+            yield from self._sequence
+            return
+        sequence = self._sequence
+        if isinstance(sequence, FileSequence):  # timestamps known up front: superseded images are never read
+            self._pacer = Pacer(sequence.refs, lambda r: r.timestamp, self._decode, sleep=_nap,
+                                should_stop=self._should_stop)
+        else:  # a video: decoded in order, the superseded frames dropped after decoding
+            self._pacer = Pacer(iter(sequence), lambda f: f.timestamp, lambda f: f, sleep=_nap,
+                                should_stop=self._should_stop)
+        for _, frame in self._pacer:
+            if frame is not None:
+                yield frame
+
+
+def _nap(seconds: float) -> None:
+    time.sleep(min(seconds, _NAP_S))
+
+
+class Progress:
+    """A tqdm bar on stderr with the state, keyframes and landmarks; a no-op when disabled."""
+
+    def __init__(self, enabled: bool, total: int, name: str) -> None:
+        self._bar = None
+        self._stack = ExitStack()
+        if enabled:
+            from tqdm import tqdm
+            from tqdm.contrib.logging import logging_redirect_tqdm
+
+            self._bar = tqdm(total=total, desc=name, unit="frame", file=sys.stderr, disable=None,
+                             dynamic_ncols=True, leave=True)
+            if not self._bar.disable:  # log lines above the bar instead of through it
+                self._stack.enter_context(logging_redirect_tqdm())
+
+    def update(self, position: int, state: str, keyframes: int, landmarks: int) -> None:
+        """Frames up to list position ``position`` done (skipped frames count as done)."""
+        if self._bar is not None:
+            postfix = {"state": state, "KFs": keyframes, "landmarks": landmarks}
+            self._bar.set_postfix(ordered_dict=postfix, refresh=False)
+            self._bar.update(max(0, position + 1 - self._bar.n))
+
+    def close(self) -> None:
+        self._stack.close()
+        if self._bar is not None:
+            self._bar.close()
