@@ -21,7 +21,7 @@ ROOT = Path(__file__).resolve().parents[1]
 CHROMIUM = "/usr/bin/chromium"
 
 
-def _run(sequence: Path, out: Path, viewer: bool, sync: bool, port: int) -> float:
+def _run(sequence: Path, out: Path, viewer: bool, sync: bool, port: int, browser: str = CHROMIUM) -> float:
     cmd = [sys.executable, "-m", "vslam", "run", str(sequence), "--out", str(out), "--quiet"]
     cmd += ["--sync"] if sync else []
     if not viewer:
@@ -37,7 +37,7 @@ def _run(sequence: Path, out: Path, viewer: bool, sync: bool, port: int) -> floa
             line = proc.stdout.readline()
         url = line.split()[1]
         with sync_playwright() as p:
-            browser = p.chromium.launch(executable_path=CHROMIUM, args=[
+            browser = p.chromium.launch(executable_path=browser, args=[
                 "--no-sandbox", "--use-gl=angle", "--use-angle=swiftshader", "--enable-unsafe-swiftshader"])
             page = browser.new_page(viewport={"width": 1280, "height": 800})
             page.goto(url)
@@ -57,12 +57,20 @@ def main() -> int:
     parser.add_argument("--sequence", type=Path, default=ROOT / "datasets" / "tum_fr3_teddy_sample")
     parser.add_argument("--sync", action="store_true", help="vslam run --sync")
     parser.add_argument("--port", type=int, default=8780)
+    parser.add_argument("--browser-nice", type=int, default=0, metavar="N",
+                        help="run Chromium at this niceness (0: as the run): its software rendering then takes "
+                        "only the CPU that tracking leaves, as a browser on another machine or a GPU would")
     args = parser.parse_args()
     results: dict[str, list[float]] = {"without": [], "with": []}
     with tempfile.TemporaryDirectory() as tmp:
+        browser = CHROMIUM
+        if args.browser_nice:
+            browser = str(Path(tmp) / "chromium-niced")
+            Path(browser).write_text(f'#!/bin/sh\nexec nice -n {args.browser_nice} {CHROMIUM} "$@"\n')
+            Path(browser).chmod(0o755)
         for i in range(args.runs):
             for name in ("without", "with"):  # interleaved, so that drifts of the machine hit both
-                ms = _run(args.sequence, Path(tmp) / f"{name}{i}", name == "with", args.sync, args.port)
+                ms = _run(args.sequence, Path(tmp) / f"{name}{i}", name == "with", args.sync, args.port, browser)
                 results[name].append(ms)
                 print(f"run {i + 1} {name:7s} viewer: track ms median {ms:.2f}", flush=True)
     a, b = statistics.median(results["without"]), statistics.median(results["with"])
