@@ -14,16 +14,12 @@ import dataclasses
 import numpy as np
 import pytest
 from ba_scene import N_FIXED, N_KF, N_POINTS, arc_scene
-from test_slam_bundle_schur import _problem
+from test_slam_bundle_schur import TOL, _problem, assert_back_at_the_truth
 
 from vslam.slam import bundle, bundle_colmap, bundle_schur
 from vslam.transforms import invert_pose, rotation_angle
 
 pytest.importorskip("pycolmap")
-
-TOL = 1e-6
-"""Pose (metres, rotation entries) and point (metres) tolerance on exact data, as in ``test_slam_bundle_schur``;
-an unoptimized pose or point is 1e-2 off."""
 
 
 def test_exact_observations_return_to_the_truth() -> None:
@@ -33,13 +29,7 @@ def test_exact_observations_return_to_the_truth() -> None:
 
     result = bundle_colmap.solve(problem)
 
-    np.testing.assert_array_equal(result.kf_ids, problem.kf_ids)
-    np.testing.assert_array_equal(result.point_ids, problem.point_ids)
-    assert result.obs_inlier.all()
-    assert result.final_error < 1e-6 < result.initial_error
-    np.testing.assert_allclose(result.cam_from_world, poses, rtol=0, atol=TOL)
-    np.testing.assert_array_equal(result.cam_from_world[:N_FIXED], problem.cam_from_world[:N_FIXED])
-    np.testing.assert_allclose(result.points, pts, rtol=0, atol=TOL)
+    assert_back_at_the_truth(result, problem, poses, pts)
     # the errors are the graph error of the other solvers
     assert result.initial_error == pytest.approx(bundle_schur.solve(problem).initial_error, rel=1e-12)
 

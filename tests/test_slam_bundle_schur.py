@@ -14,7 +14,7 @@ import pytest
 from ba_scene import CAMERA, N_FIXED, N_KF, N_POINTS, arc_scene
 
 from vslam.slam import bundle, bundle_schur
-from vslam.slam.bundle import BundleProblem
+from vslam.slam.bundle import BundleProblem, BundleResult
 from vslam.slam.geometry import project
 from vslam.transforms import invert_pose, make_pose, rotation_angle, so3_exp
 
@@ -52,13 +52,11 @@ def _problem(poses: np.ndarray, pts: np.ndarray, rng: np.random.Generator, noise
                          start_pts, kf, pt, uv, sigma, **kwargs)
 
 
-def test_exact_observations_return_to_the_truth() -> None:
-    poses, pts, rng = arc_scene(0)
-    problem = _problem(poses, pts, rng)
-    assert np.abs(problem.cam_from_world - poses).max() > 100 * TOL  # premise: there is something to undo
-
-    result = bundle_schur.solve(problem)
-
+def assert_back_at_the_truth(result: BundleResult, problem: BundleProblem, poses: np.ndarray, pts: np.ndarray
+                             ) -> None:
+    """A solve of exact observations (``poses`` ``(K, 4, 4)``, ``pts`` ``(P, 3)`` the truth): the same ids, every
+    observation an inlier, no error left, the free poses and the points back at the truth, the fixed poses
+    untouched."""
     np.testing.assert_array_equal(result.kf_ids, problem.kf_ids)
     np.testing.assert_array_equal(result.point_ids, problem.point_ids)
     assert result.obs_inlier.all()
@@ -66,6 +64,16 @@ def test_exact_observations_return_to_the_truth() -> None:
     np.testing.assert_allclose(result.cam_from_world, poses, rtol=0, atol=TOL)
     np.testing.assert_array_equal(result.cam_from_world[:N_FIXED], problem.cam_from_world[:N_FIXED])
     np.testing.assert_allclose(result.points, pts, rtol=0, atol=TOL)
+
+
+def test_exact_observations_return_to_the_truth() -> None:
+    poses, pts, rng = arc_scene(0)
+    problem = _problem(poses, pts, rng)
+    assert np.abs(problem.cam_from_world - poses).max() > 100 * TOL  # premise: there is something to undo
+
+    result = bundle_schur.solve(problem)
+
+    assert_back_at_the_truth(result, problem, poses, pts)
     # the initial error is gtsam's graph error of the same problem
     assert result.initial_error == pytest.approx(bundle.solve(problem).initial_error, rel=1e-12)
 
