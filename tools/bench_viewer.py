@@ -1,7 +1,12 @@
 """Viewer overhead: ``vslam run`` on the teddy sample with and without ``--viewer`` (a headless Chromium connected
 to the viewer), N runs each; prints the median tracking ms of each run, the medians and their ratio.
 
-    python tools/bench_viewer.py [--runs 3] [--sequence datasets/tum_fr3_teddy_sample] [--sync]
+    python tools/bench_viewer.py [--runs 3] [--sequence datasets/tum_fr3_teddy_sample] [--sync] [--control]
+
+``--control`` adds a third arm that tells the viewer's own cost from the browser's: a run without the viewer while
+a *separate process* serves the map of the previous "with" run to the same kind of browser, replaying its growth
+at the live viewer's update rate. When this arm is as slow as "with", the slowdown is the browser's rendering
+competing for the machine, not anything in the run's process.
 
 Needs /usr/bin/chromium (Debian package ``chromium``) and Playwright (the dev extra).
 """
@@ -10,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import signal
 import statistics
 import subprocess
@@ -51,6 +57,49 @@ def _run(sequence: Path, out: Path, viewer: bool, sync: bool, port: int, browser
     return float(json.loads((out / "summary.json").read_text())["track_ms_median"])
 
 
+def _control(sequence: Path, out: Path, map_from: Path, sync: bool, port: int, browser: str) -> float:
+    """A run without the viewer while another process replays ``map_from`` at 5 Hz to a connected browser."""
+    from playwright.sync_api import sync_playwright
+
+    server = subprocess.Popen([sys.executable, __file__, "--replay", str(map_from), "--port", str(port + 1)],
+                              stdout=subprocess.PIPE, text=True, cwd=ROOT)
+    assert server.stdout is not None
+    try:
+        url = server.stdout.readline().split()[-1]
+        with sync_playwright() as p:
+            b = p.chromium.launch(executable_path=browser, args=[
+                "--no-sandbox", "--use-gl=angle", "--use-angle=swiftshader", "--enable-unsafe-swiftshader"])
+            b.new_page(viewport={"width": 1280, "height": 800}).goto(url)
+            ms = _run(sequence, out, False, sync, port, browser)
+            b.close()
+    finally:
+        server.send_signal(signal.SIGINT)
+        server.wait(60)
+    return ms
+
+
+def _replay(map_dir: Path, port: int, interval_s: float = 0.2) -> int:
+    """Serve ``map_dir`` and redraw it every ``interval_s``, one keyframe more each time, until Ctrl-C."""
+    import time
+
+    from vslam.mapio import load_map
+    from vslam.viewer.saved import SavedMapViewer
+
+    viewer = SavedMapViewer(load_map(map_dir), port=port)
+    print(f"replaying {viewer.url}", flush=True)
+    k = 1
+    try:
+        while True:
+            viewer.show_upto(k)
+            k = k % viewer.saved.n_keyframes + 1
+            time.sleep(interval_s)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        viewer.stop()
+    return 0
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--runs", type=int, default=3)
@@ -60,22 +109,38 @@ def main() -> int:
     parser.add_argument("--browser-nice", type=int, default=0, metavar="N",
                         help="run Chromium at this niceness (0: as the run): its software rendering then takes "
                         "only the CPU that tracking leaves, as a browser on another machine or a GPU would")
+    parser.add_argument("--control", action="store_true",
+                        help="add the arm where a separate process serves the map to the browser (see above)")
+    parser.add_argument("--replay", type=Path, help=argparse.SUPPRESS)  # the control arm's server
     args = parser.parse_args()
-    results: dict[str, list[float]] = {"without": [], "with": []}
+    if args.replay is not None:
+        return _replay(args.replay, args.port)
+    arms = ("without", "with", "control") if args.control else ("without", "with")
+    results: dict[str, list[float]] = {name: [] for name in arms}
     with tempfile.TemporaryDirectory() as tmp:
         browser = CHROMIUM
         if args.browser_nice:
             browser = str(Path(tmp) / "chromium-niced")
-            Path(browser).write_text(f'#!/bin/sh\nexec nice -n {args.browser_nice} {CHROMIUM} "$@"\n')
+            # without CAP_SYS_NICE: Chromium run as root raises its GPU process to nice -8 by itself
+            drop = "setpriv --inh-caps=-sys_nice --bounding-set=-sys_nice " if shutil.which("setpriv") else ""
+            Path(browser).write_text(f'#!/bin/sh\nexec {drop}nice -n {args.browser_nice} {CHROMIUM} "$@"\n')
             Path(browser).chmod(0o755)
         for i in range(args.runs):
-            for name in ("without", "with"):  # interleaved, so that drifts of the machine hit both
-                ms = _run(args.sequence, Path(tmp) / f"{name}{i}", name == "with", args.sync, args.port, browser)
+            for name in arms:  # interleaved, so that drifts of the machine hit each arm alike
+                out = Path(tmp) / f"{name}{i}"
+                if name == "control":
+                    ms = _control(args.sequence, out, Path(tmp) / f"with{i}", args.sync, args.port, browser)
+                else:
+                    ms = _run(args.sequence, out, name == "with", args.sync, args.port, browser)
                 results[name].append(ms)
                 print(f"run {i + 1} {name:7s} viewer: track ms median {ms:.2f}", flush=True)
     a, b = statistics.median(results["without"]), statistics.median(results["with"])
     print(f"tracking ms median without viewer {a:.2f}, with viewer {b:.2f}: ratio {b / a:.3f} "
           f"({100 * (b / a - 1):+.1f} %)")
+    if args.control:
+        c = statistics.median(results["control"])
+        print(f"control (no viewer in the run, the browser served by another process) {c:.2f}: ratio {c / a:.3f} "
+              f"({100 * (c / a - 1):+.1f} %)")
     return 0
 
 

@@ -1,9 +1,10 @@
-"""The run loop's plumbing for :func:`vslam.pipeline.run_config`: the frames to feed (in order, or paced as a live
-camera), Ctrl-C handling while frames are fed, the progress bar, peak memory."""
+"""The run loop's plumbing for :func:`vslam.pipeline.run_config`: the frames to feed (in order, read ahead on a
+reader thread, or paced as a live camera), Ctrl-C handling while frames are fed, the progress bar, peak memory."""
 
 from __future__ import annotations
 
 import logging
+import queue
 import resource
 import signal
 import sys
@@ -80,9 +81,61 @@ def peak_rss_mb() -> float:
 #: longest single sleep while waiting for a frame to arrive, seconds (a Ctrl-C is noticed within it)
 _NAP_S = 0.05
 
+READ_AHEAD_FRAMES = 4
+"""Frames the reader thread decodes ahead of the tracker when frames are fed flat out. Decoding a 640 x 480 PNG
+takes about 7 ms here, a quarter of a tracked frame; on the reader thread it overlaps tracking (the decoder
+releases the interpreter lock). Four frames of 640 x 480 are about 1.5 MB."""
+
+
+def read_ahead(frames: Iterator[Frame], depth: int, should_stop: Callable[[], bool]) -> Iterator[Frame]:
+    """``frames`` in the same order, produced by a reader thread up to ``depth`` frames ahead of the consumer.
+
+    An exception of the source (an unreadable sequence file, an image of another size) is raised here, at the
+    frame where the source raised it. Closing the generator (the consumer stops early) stops the reader."""
+    slots: queue.Queue[tuple[str, Any]] = queue.Queue(maxsize=depth)
+    closed = threading.Event()
+
+    def put(item: tuple[str, Any]) -> bool:
+        while not closed.is_set():
+            try:
+                slots.put(item, timeout=_NAP_S)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def produce() -> None:
+        try:
+            for frame in frames:
+                if not put(("frame", frame)):
+                    return
+            put(("end", None))
+        except BaseException as exc:  # handed to the consumer, raised there
+            put(("error", exc))
+
+    reader = threading.Thread(target=produce, name="vslam-reader", daemon=True)
+    reader.start()
+    try:
+        while True:
+            try:
+                kind, item = slots.get(timeout=_NAP_S)
+            except queue.Empty:
+                if should_stop():
+                    return
+                continue
+            if kind == "end":
+                return
+            if kind == "error":
+                raise item
+            yield item
+    finally:
+        closed.set()
+        reader.join(timeout=10.0)  # at most one frame's decoding to finish
+
 
 class Feed:
-    """The frames to feed: all of them in order, or, in live-camera mode, paced by a :class:`Pacer`.
+    """The frames to feed: all of them in order (read ahead: :func:`read_ahead`), or, in live-camera mode, paced by
+    a :class:`Pacer`.
 
     Iterating yields the frames to give to the tracker. ``skipped`` counts unreadable images, ``dropped`` the
     frames the pacer dropped (0 without pacing)."""
@@ -127,7 +180,7 @@ class Feed:
         from vslam.sources import FileSequence
 
         if not self._realtime:
-            yield from self._sequence
+            yield from read_ahead(iter(self._sequence), READ_AHEAD_FRAMES, self._should_stop)
             return
         sequence = self._sequence
         if isinstance(sequence, FileSequence):  # timestamps known up front: superseded images are never read
