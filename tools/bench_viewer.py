@@ -2,11 +2,13 @@
 to the viewer), N runs each; prints the median tracking ms of each run, the medians and their ratio.
 
     python tools/bench_viewer.py [--runs 3] [--sequence datasets/tum_fr3_teddy_sample] [--sync] [--control]
+                                 [--no-browser-arm]
 
 ``--control`` adds a third arm that tells the viewer's own cost from the browser's: a run without the viewer while
 a *separate process* serves the map of the previous "with" run to the same kind of browser, replaying its growth
 at the live viewer's update rate. When this arm is as slow as "with", the slowdown is the browser's rendering
-competing for the machine, not anything in the run's process.
+competing for the machine, not anything in the run's process. ``--no-browser-arm`` adds the run with its viewer
+on and no browser connected: the viewer thread still builds and draws every snapshot.
 
 Needs /usr/bin/chromium (Debian package ``chromium``) and Playwright (the dev extra).
 """
@@ -27,7 +29,8 @@ ROOT = Path(__file__).resolve().parents[1]
 CHROMIUM = "/usr/bin/chromium"
 
 
-def _run(sequence: Path, out: Path, viewer: bool, sync: bool, port: int, browser: str = CHROMIUM) -> float:
+def _run(sequence: Path, out: Path, viewer: bool, sync: bool, port: int, browser: str | None = CHROMIUM) -> float:
+    """One run; with ``viewer``, a headless Chromium (``browser``) connected to it, or none (``None``)."""
     cmd = [sys.executable, "-m", "vslam", "run", str(sequence), "--out", str(out), "--quiet"]
     cmd += ["--sync"] if sync else []
     if not viewer:
@@ -43,14 +46,17 @@ def _run(sequence: Path, out: Path, viewer: bool, sync: bool, port: int, browser
             line = proc.stdout.readline()
         url = line.split()[1]
         with sync_playwright() as p:
-            browser = p.chromium.launch(executable_path=browser, args=[
-                "--no-sandbox", "--use-gl=angle", "--use-angle=swiftshader", "--enable-unsafe-swiftshader"])
-            page = browser.new_page(viewport={"width": 1280, "height": 800})
-            page.goto(url)
+            page = None
+            if browser is not None:
+                chromium = p.chromium.launch(executable_path=browser, args=[
+                    "--no-sandbox", "--use-gl=angle", "--use-angle=swiftshader", "--enable-unsafe-swiftshader"])
+                page = chromium.new_page(viewport={"width": 1280, "height": 800})
+                page.goto(url)
             line = proc.stdout.readline()
             while line and not line.startswith("viewer:"):  # the run is over when the 2nd viewer line comes
                 line = proc.stdout.readline()
-            browser.close()
+            if page is not None:
+                chromium.close()
     finally:
         proc.send_signal(signal.SIGINT)
         proc.wait(60)
@@ -111,11 +117,14 @@ def main() -> int:
                         "only the CPU that tracking leaves, as a browser on another machine or a GPU would")
     parser.add_argument("--control", action="store_true",
                         help="add the arm where a separate process serves the map to the browser (see above)")
+    parser.add_argument("--no-browser-arm", action="store_true",
+                        help="add the arm with the viewer on and no browser connected (the run's own cost)")
     parser.add_argument("--replay", type=Path, help=argparse.SUPPRESS)  # the control arm's server
     args = parser.parse_args()
     if args.replay is not None:
         return _replay(args.replay, args.port)
-    arms = ("without", "with", "control") if args.control else ("without", "with")
+    arms = ("without", "with") + (("control",) if args.control else ()) + \
+        (("unwatched",) if args.no_browser_arm else ())
     results: dict[str, list[float]] = {name: [] for name in arms}
     with tempfile.TemporaryDirectory() as tmp:
         browser = CHROMIUM
@@ -130,6 +139,8 @@ def main() -> int:
                 out = Path(tmp) / f"{name}{i}"
                 if name == "control":
                     ms = _control(args.sequence, out, Path(tmp) / f"with{i}", args.sync, args.port, browser)
+                elif name == "unwatched":
+                    ms = _run(args.sequence, out, True, args.sync, args.port, None)
                 else:
                     ms = _run(args.sequence, out, name == "with", args.sync, args.port, browser)
                 results[name].append(ms)
@@ -137,6 +148,9 @@ def main() -> int:
     a, b = statistics.median(results["without"]), statistics.median(results["with"])
     print(f"tracking ms median without viewer {a:.2f}, with viewer {b:.2f}: ratio {b / a:.3f} "
           f"({100 * (b / a - 1):+.1f} %)")
+    if args.no_browser_arm:
+        u = statistics.median(results["unwatched"])
+        print(f"viewer on, no browser connected {u:.2f}: ratio {u / a:.3f} ({100 * (u / a - 1):+.1f} %)")
     if args.control:
         c = statistics.median(results["control"])
         print(f"control (no viewer in the run, the browser served by another process) {c:.2f}: ratio {c / a:.3f} "
