@@ -101,11 +101,15 @@ class SlamConfig:
     """A frame tracking fewer than this fraction of the landmarks the last keyframe was made with wants a
     keyframe (even a weak one). Half leaves the mapper a frame or two before the matches are gone when they fall
     by a third per frame (a car turning)."""
-    tracking_margin: float = 3.0
+    tracking_margin: float = 2.0
     """A frame with fewer than this many times ``min_tracked`` matches is close to losing tracking: it waits for
     the keyframes being mapped (tracking must not outrun the map), and may make a keyframe though weak. (Waiting
     already under ``keyframe_urgent_ratio`` slowed teddy to 25-28 frames/s, against 30-34 without, and made
-    neither the stress suite's car turn nor KITTI 07 more accurate, 3 seeds each.)"""
+    neither the stress suite's car turn nor KITTI 07 more accurate, 3 seeds each.) A wait costs the tracking
+    thread the rest of a mapping job, 20-45 ms on KITTI 07 fed flat out. With 3 (90 matches) those waits were
+    most of its frames above the p95: frame p95 62-77 ms over 6 asynchronous runs, against 44-58 ms over 9 with
+    2. The ATE was the same (0.36-0.39 m against 0.35-0.40 m), every frame was tracked, and teddy and the stress
+    suite's car, highway, shake and walk scenarios were unchanged (``docs/profile.md``)."""
     weak_inliers: int = 60
     """A frame tracked with fewer pose inliers is weak: its pose is output, but the next frame is still
     predicted from the last strong frame (at most ``max_weak_frames`` in a row)."""
