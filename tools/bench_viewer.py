@@ -24,9 +24,18 @@ import subprocess
 import sys
 import tempfile
 from pathlib import Path
+from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 CHROMIUM = "/usr/bin/chromium"
+
+
+def _connect(playwright: Any, browser: str, url: str) -> Any:
+    """A headless Chromium (executable ``browser``, software WebGL) with ``url`` open; returns the browser."""
+    chromium = playwright.chromium.launch(executable_path=browser, args=[
+        "--no-sandbox", "--use-gl=angle", "--use-angle=swiftshader", "--enable-unsafe-swiftshader"])
+    chromium.new_page(viewport={"width": 1280, "height": 800}).goto(url)
+    return chromium
 
 
 def _run(sequence: Path, out: Path, viewer: bool, sync: bool, port: int, browser: str | None = CHROMIUM) -> float:
@@ -46,16 +55,11 @@ def _run(sequence: Path, out: Path, viewer: bool, sync: bool, port: int, browser
             line = proc.stdout.readline()
         url = line.split()[1]
         with sync_playwright() as p:
-            page = None
-            if browser is not None:
-                chromium = p.chromium.launch(executable_path=browser, args=[
-                    "--no-sandbox", "--use-gl=angle", "--use-angle=swiftshader", "--enable-unsafe-swiftshader"])
-                page = chromium.new_page(viewport={"width": 1280, "height": 800})
-                page.goto(url)
+            chromium = None if browser is None else _connect(p, browser, url)
             line = proc.stdout.readline()
             while line and not line.startswith("viewer:"):  # the run is over when the 2nd viewer line comes
                 line = proc.stdout.readline()
-            if page is not None:
+            if chromium is not None:
                 chromium.close()
     finally:
         proc.send_signal(signal.SIGINT)
@@ -73,22 +77,21 @@ def _control(sequence: Path, out: Path, map_from: Path, sync: bool, port: int, b
     try:
         url = server.stdout.readline().split()[-1]
         with sync_playwright() as p:
-            b = p.chromium.launch(executable_path=browser, args=[
-                "--no-sandbox", "--use-gl=angle", "--use-angle=swiftshader", "--enable-unsafe-swiftshader"])
-            b.new_page(viewport={"width": 1280, "height": 800}).goto(url)
+            chromium = _connect(p, browser, url)
             ms = _run(sequence, out, False, sync, port, browser)
-            b.close()
+            chromium.close()
     finally:
         server.send_signal(signal.SIGINT)
         server.wait(60)
     return ms
 
 
-def _replay(map_dir: Path, port: int, interval_s: float = 0.2) -> int:
-    """Serve ``map_dir`` and redraw it every ``interval_s``, one keyframe more each time, until Ctrl-C."""
+def _replay(map_dir: Path, port: int) -> int:
+    """Serve ``map_dir`` and redraw it at the live viewer's rate, one keyframe more each time, until Ctrl-C."""
     import time
 
     from vslam.mapio import load_map
+    from vslam.viewer.live import UPDATE_INTERVAL_S
     from vslam.viewer.saved import SavedMapViewer
 
     viewer = SavedMapViewer(load_map(map_dir), port=port)
@@ -98,7 +101,7 @@ def _replay(map_dir: Path, port: int, interval_s: float = 0.2) -> int:
         while True:
             viewer.show_upto(k)
             k = k % viewer.saved.n_keyframes + 1
-            time.sleep(interval_s)
+            time.sleep(UPDATE_INTERVAL_S)
     except KeyboardInterrupt:
         pass
     finally:

@@ -57,7 +57,7 @@ class LocalMapper:
         self._recent = np.zeros(0, dtype=np.int64)
         self.applied_stale = 0
         """Bundle results dropped because a similarity correction came after their problem."""
-        self.loops = LoopCloser(camera, config, the_map, backend, self._apply_ops, _view, self._table,
+        self.loops = LoopCloser(camera, config, the_map, backend, self._apply_ops, keyframe_view, self._table,
                                 self.global_problem)
         """Loop detection and correction in this map."""
         self.merger: MapMerger | None = None
@@ -124,15 +124,13 @@ class LocalMapper:
             second += m.neighbours(n, 5)
         targets = list(dict.fromkeys(partners + [k for k in second if k != kf.id]))
         view_ids = list(dict.fromkeys(partners + targets))
-        views = tuple(_view(m.keyframes[k]) for k in view_ids)
+        views = tuple(keyframe_view(m.keyframes[k]) for k in view_ids)
         table = self._table(m.landmarks_of([kf.id, *view_ids]))
-        return MappingJob(_view(kf), views, tuple(partners), tuple(targets), table, self.camera, cfg, m.version,
+        return MappingJob(keyframe_view(kf), views, tuple(partners), tuple(targets), table, self.camera, cfg, m.version,
                           kf.scale)
 
     def _table(self, ids: np.ndarray) -> LandmarkTable:
-        p = self.map.points
-        return LandmarkTable(ids, p.positions[ids], p.descriptors[ids], p.normals[ids], p.min_distance[ids],
-                             p.max_distance[ids], self.map.n_observations(ids))
+        return landmark_table(self.map, ids)
 
     def _after_mapping(self, job: MappingJob, result: MappingResult) -> None:
         m = self.map
@@ -400,5 +398,15 @@ def build_problem(the_map: Map, camera: Camera, config: SlamConfig, free: list[i
     )
 
 
-def _view(kf: KeyFrame) -> KeyframeView:
-    return KeyframeView(kf.id, kf.cam_from_world.copy(), kf.point_ids.copy(), kf.features, kf.nodes)
+def keyframe_view(kf: KeyFrame, id_offset: int = 0) -> KeyframeView:
+    """A keyframe as a back-end job sees it, its landmark ids offset by ``id_offset`` (a merge check's older map)."""
+    ids = kf.point_ids
+    return KeyframeView(kf.id, kf.cam_from_world.copy(), np.where(ids >= 0, ids + id_offset, -1), kf.features,
+                        kf.nodes)
+
+
+def landmark_table(the_map: Map, ids: np.ndarray, id_offset: int = 0) -> LandmarkTable:
+    """Landmarks ``ids`` ``(P,)`` of ``the_map`` as a back-end job sees them, their ids offset by ``id_offset``."""
+    p = the_map.points
+    return LandmarkTable(ids + id_offset, p.positions[ids], p.descriptors[ids], p.normals[ids],
+                         p.min_distance[ids], p.max_distance[ids], the_map.n_observations(ids))

@@ -37,8 +37,8 @@ import numpy as np
 from vslam.camera import Camera
 from vslam.slam.backend import Backend, Job, Result
 from vslam.slam.config import SlamConfig
-from vslam.slam.keyframe_mapping import MERGE, OBSERVE, KeyframeView, LandmarkTable
-from vslam.slam.local_mapper import LocalMapper
+from vslam.slam.keyframe_mapping import MERGE, OBSERVE, LandmarkTable
+from vslam.slam.local_mapper import LocalMapper, keyframe_view, landmark_table
 from vslam.slam.loop_closer import MAX_CANDIDATES, MIN_KEYFRAMES
 from vslam.slam.loop_closing import MIN_BOW_MATCHES, LoopJob, LoopOutcome, bow_matches
 from vslam.slam.loop_detector import LoopDetector
@@ -104,13 +104,14 @@ class MapMerger:
         m = mapper.map
         if len(m.keyframes) < MIN_KEYFRAMES or kf.id not in m.database:
             return False
-        this = _view(kf, 0)
+        this = keyframe_view(kf)
         for old_map, records in reversed(self.older):
             detector = self._detectors.setdefault(records.map_number, LoopDetector(self.config.loop_consistency))
             consistent = detector.candidates(m, kf, target=old_map)
             if not consistent:
                 continue
-            counts = {c: len(bow_matches(this, _view(old_map.keyframes[c], 0), self.config)[0]) for c in consistent}
+            counts = {c: len(bow_matches(this, keyframe_view(old_map.keyframes[c]), self.config)[0])
+                      for c in consistent}
             candidates = [c for c in consistent if counts[c] >= MIN_BOW_MATCHES][:MAX_CANDIDATES]
             if not candidates:
                 log.info("keyframe %d: merge candidates %s in map %d share too few features (%s < %d)", kf.id,
@@ -134,10 +135,10 @@ class MapMerger:
         current_ids = m.landmarks_of([kf.id, *connected])
         groups = [old_map.landmarks_of([c, *old_map.neighbours(c, every)]) for c in candidates]
         old_ids = np.unique(np.concatenate(groups))
-        table = _concat(_table(m, current_ids, 0), _table(old_map, old_ids, MERGE_ID_BASE))
-        views = (*(_view(old_map.keyframes[c], MERGE_ID_BASE) for c in candidates),
-                 *(_view(m.keyframes[k], 0) for k in connected))
-        return LoopJob(_view(kf, 0), views, tuple(candidates), tuple(g + MERGE_ID_BASE for g in groups),
+        table = _concat(landmark_table(m, current_ids), landmark_table(old_map, old_ids, MERGE_ID_BASE))
+        views = (*(keyframe_view(old_map.keyframes[c], MERGE_ID_BASE) for c in candidates),
+                 *(keyframe_view(m.keyframes[k]) for k in connected))
+        return LoopJob(keyframe_view(kf), views, tuple(candidates), tuple(g + MERGE_ID_BASE for g in groups),
                        tuple(connected), table, self.camera, self.config, number)
 
     # ---------------------------------------------------------------- merge
@@ -189,19 +190,6 @@ class MapMerger:
                  old_records.map_number,
                  outcome.inliers, outcome.group_matches, scale, n_old, n_old_frames, len(touched), len(links),
                  self.owner_ms[-1])
-
-
-def _view(kf: KeyFrame, id_offset: int) -> KeyframeView:
-    """A keyframe as a job sees it, its landmark ids offset by ``id_offset``."""
-    ids = kf.point_ids
-    return KeyframeView(kf.id, kf.cam_from_world.copy(), np.where(ids >= 0, ids + id_offset, -1), kf.features,
-                        kf.nodes)
-
-
-def _table(the_map: Map, ids: np.ndarray, id_offset: int) -> LandmarkTable:
-    p = the_map.points
-    return LandmarkTable(ids + id_offset, p.positions[ids], p.descriptors[ids], p.normals[ids],
-                         p.min_distance[ids], p.max_distance[ids], the_map.n_observations(ids))
 
 
 def _concat(a: LandmarkTable, b: LandmarkTable) -> LandmarkTable:

@@ -37,6 +37,7 @@ from vslam.camera import Camera
 from vslam.slam import depth as rgbd
 from vslam.slam.config import SlamConfig
 from vslam.slam.features import Features
+from vslam.slam.matching import hamming_pairs
 
 log = logging.getLogger(__name__)
 
@@ -105,9 +106,7 @@ def best_matches(left: Features, right: Features, li: np.ndarray, rj: np.ndarray
     (inclusive), then each right keypoint's best left one; ``(left (M,), right (M,), hamming (M,))`` by left."""
     if len(li) == 0:
         return li, rj, np.zeros(0, np.int64)
-    words_l = np.ascontiguousarray(left.descriptors).view(np.uint64)  # (N, 4): 256 bits in four words
-    words_r = np.ascontiguousarray(right.descriptors).view(np.uint64)
-    ham = np.bitwise_count(words_l[li] ^ words_r[rj]).sum(axis=1, dtype=np.int64)
+    ham = hamming_pairs(left.descriptors, right.descriptors, li, rj).astype(np.int64)
     keep = ham <= threshold
     li, rj, ham = li[keep], rj[keep], ham[keep]
     for by_right in (False, True):  # best per left keypoint, then per right keypoint (ties: first candidate)

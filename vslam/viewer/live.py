@@ -27,10 +27,15 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 
+UPDATE_INTERVAL_S = 0.2
+"""Default shortest time between two snapshots the run loop hands to the viewer, seconds (5 updates a second)."""
+
+
 class LiveViewer:
     """A viser server drawing the latest published snapshot on its own thread (see the module docstring)."""
 
-    def __init__(self, camera: Camera, host: str = "127.0.0.1", port: int = 8080, interval_s: float = 0.2) -> None:
+    def __init__(self, camera: Camera, host: str = "127.0.0.1", port: int = 8080,
+                 interval_s: float = UPDATE_INTERVAL_S) -> None:
         self.interval_s = interval_s
         """Shortest time between two snapshots taken by the run loop, seconds."""
         self.published = 0
