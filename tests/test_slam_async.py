@@ -17,6 +17,9 @@ import pytest
 
 import vslam
 import vslam.sources
+from vslam.trajectory import Trajectory
+from vslam.trajectory.evaluate import EvalOptions, evaluate
+from vslam.transforms import invert_pose
 
 SAMPLE = Path(__file__).resolve().parents[1] / "datasets" / "tum_fr3_teddy_sample"
 MAX_ATE_M = 0.015
@@ -59,3 +62,32 @@ def test_initialization_in_the_worker_tries_the_same_frames_as_in_line() -> None
             slam.close()
     assert first["inline"][0] is not None
     assert first["process"] == first["inline"]
+
+
+@pytest.mark.slow
+def test_live_initialization_tracks_the_frames_that_came_during_its_attempt() -> None:
+    """Live camera: frames that come while an initialization attempt runs in the worker are kept, not tried, and
+    tracked once an attempt succeeds; the frames fed here flat out come much faster than attempts end, so some are
+    kept. Every frame from the first initial keyframe on gets a pose, and the map is as good as in line."""
+    sequence = vslam.sources.open_sequence(SAMPLE)
+    frames = list(sequence)[:60]
+    camera = sequence.camera
+    slam = vslam.Slam(camera, vslam.SlamConfig.for_image(camera.width, camera.height, seed=0), backend="process",
+                      live=True)
+    try:
+        assert slam.wait_ready()
+        kept = 0
+        for f in frames:
+            result = slam.track(f.image, f.timestamp)
+            kept += result.state == vslam.TrackingState.NOT_INITIALIZED and len(slam._kept) > 0
+        slam.finish()
+    finally:
+        slam.close()
+    assert kept > 0
+    assert slam.initialized_at_frame is not None and slam.initialized_at_frame <= 30
+    indices, stamps, cam_from_world = slam.trajectory()
+    first = int(indices[0])
+    assert indices.tolist() == list(range(first, len(frames))), indices
+    assert sequence.groundtruth is not None
+    ev = evaluate(sequence.groundtruth, Trajectory(stamps, invert_pose(cam_from_world)), EvalOptions(align="sim3"))
+    assert ev.ate.stats.rmse <= MAX_ATE_M, ev.ate.stats.rmse

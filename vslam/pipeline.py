@@ -352,7 +352,7 @@ def run_config(config: RunConfig, viewer: LiveViewer | None = None) -> RunResult
     feed_end: float | None = None
     finish_s: float | None = None
     slam = Slam(camera, slam_config, asynchronous=config.asynchronous, backend=config.backend,
-                initial_map=_initial_map(config, camera), localize=config.localize)
+                initial_map=_initial_map(config, camera), localize=config.localize, live=config.realtime)
     if not slam.wait_ready():  # the worker's start (about 0.5 s), before the first frame rather than during them
         log.warning("the back-end worker has not started after 60 s: initialization attempts run in line")
     image_paths: dict[int, str] = {}  # feed index -> image file (KeyFrame.frame_index is a feed index)

@@ -101,11 +101,14 @@ class Slam:
     :meth:`finish` at the end."""
 
     def __init__(self, camera: Camera, config: SlamConfig | None = None, asynchronous: bool = False,
-                 backend: str | None = None, initial_map: Map | None = None, localize: bool = False) -> None:
+                 backend: str | None = None, initial_map: Map | None = None, localize: bool = False,
+                 live: bool = False) -> None:
         """``backend``: ``inline``, ``thread`` or ``process`` (default: ``process`` when ``asynchronous``).
         ``initial_map``: a map made before (e.g. :meth:`vslam.mapio.SavedMap.to_map`): the first frame
         relocalizes in it, and mapping continues into it; with ``localize`` the map is only tracked against
-        (localization mode: no keyframe is added, nothing of the map changes, a lost frame relocalizes)."""
+        (localization mode: no keyframe is added, nothing of the map changes, a lost frame relocalizes).
+        ``live``: the frames come from a live camera (or are paced as one, ``vslam run --realtime``): a monocular
+        initialization attempt running in the back end never holds up a frame (see :meth:`_initialize_live`)."""
         self.camera = camera
         self.config = config or SlamConfig.for_image(camera.width, camera.height)
         cfg = self.config
@@ -143,6 +146,11 @@ class Slam:
         self._init_colors = np.zeros((0, 3), np.uint8)
         self._init_frames: deque[tuple[int, float, Features]] = deque(maxlen=cfg.init_max_frames_apart + 2)
         """The latest frames of a monocular initialization, tracked once the initial map exists."""
+        self.live = live
+        """Frames come from a live camera: initialization attempts do not hold them up."""
+        self._kept: list[_Frame] = []
+        """Live camera: the frames that came while the running initialization attempt was made (none is tried);
+        tracked in order when it succeeds."""
         self._lost_since: float | None = None
         """Timestamp of the first frame of the current run of lost frames."""
         self.localize = localize
@@ -254,8 +262,8 @@ class Slam:
         with clock.stage("stereo matching"):
             return stereo.with_stereo(features, left_levels, right_features, right_levels, self.camera, self.config)
 
-    def _track_frame(self, frame: _Frame, clock: StageClock) -> _Step:
-        """Track a frame against the map (and make it a keyframe when it should be one)."""
+    def _track_frame(self, frame: _Frame, clock: StageClock, keyframe_ok: bool = True) -> _Step:
+        """Track a frame against the map (and, with ``keyframe_ok``, make it a keyframe when it should be one)."""
         self._waited_s = 0.0
         tracked = self.tracker.track(self.map, frame.index, frame.features, self._wait_for_map, clock)
         map_s = self._waited_s
@@ -265,7 +273,8 @@ class Slam:
         self._lost_since = None
         t0 = time.perf_counter()
         with clock.stage("keyframe" if tracked.wants_keyframe else "bookkeeping"):
-            keyframe = self._after_tracking(frame.index, frame.timestamp, frame.features, frame.colors, tracked)
+            keyframe = self._after_tracking(frame.index, frame.timestamp, frame.features, frame.colors, tracked,
+                                            keyframe_ok)
         return _Step(tracked.result.cam_from_world, tracked.result.n_inliers, keyframe,
                      map_s + time.perf_counter() - t0)
 
@@ -278,6 +287,8 @@ class Slam:
         (:meth:`_initialize_from_depth`)."""
         if self.config.has_depth:
             return self._initialize_from_depth(frame)
+        if self.live and self.backend.ready and self.backend.kind != "inline":
+            return self._initialize_live(frame)
         for job, outcome in self.backend.drain():  # the attempt of the previous frame
             if self._take_init_outcome(job, outcome):
                 return self._track_frame(frame, StageClock())
@@ -293,6 +304,37 @@ class Slam:
             done = self.backend.poll()  # in line: done already
             made = self._take_init_outcome(*done[0]) if done else None
         return None if made is None else _Step(made[0], made[1], True, 0.0)
+
+    def _initialize_live(self, frame: _Frame) -> _Step | None:
+        """Initialization from a live camera, whose frames do not wait for an attempt (one costs several frame
+        periods; waiting would drop the frames that come meanwhile): while an attempt runs in the back end, the
+        frames that come are kept, not tried, and when it has failed the next attempt takes the newest frame. When
+        it succeeds, the frames kept since its frame are tracked against the new map, in order, then this one
+        (the frames before it are tracked as in line, :meth:`_track_between`)."""
+        self._init_frames.append((frame.index, frame.timestamp, frame.features))
+        for job, outcome in self.backend.poll():
+            if self._take_init_outcome(job, outcome):
+                self._track_kept()
+                return self._track_frame(frame, StageClock())
+        if any(isinstance(job, InitJob) for job in self.backend.pending):
+            self._kept.append(frame)
+            return None
+        self._kept = []
+        job = self.tracker.init_job(frame.index, frame.timestamp, frame.features)
+        if job is not None:
+            self._init_colors = frame.colors
+            self.backend.submit(job)
+        return None
+
+    def _track_kept(self) -> None:
+        """Track the frames kept while the successful initialization attempt was made (live camera). They are
+        past frames, tracked in a burst: they get poses, and the map grows from the newest frame, as it would
+        have without them (no keyframe is made from a kept frame)."""
+        kept, self._kept = self._kept, []
+        for f in kept:
+            if self.tracker.state == TrackingState.NOT_INITIALIZED:
+                return
+            self._track_frame(f, StageClock(), keyframe_ok=False)
 
     def wait_ready(self, timeout_s: float = 60.0) -> bool:
         """Wait until the back-end worker has started (at most ``timeout_s``); returns whether it has. Until then
@@ -332,7 +374,8 @@ class Slam:
     def _finish(self, final_ba: bool) -> None:
         if self.tracker.state == TrackingState.NOT_INITIALIZED:
             for job, outcome in self.backend.drain():  # the last attempt (it may still initialize)
-                self._take_init_outcome(job, outcome)
+                if self._take_init_outcome(job, outcome):
+                    self._track_kept()
         self._apply_backend(wait=True)
         self.backend.close()
         if self.localize:  # the map stays as it was: only the frames are refined on it
@@ -497,12 +540,12 @@ class Slam:
                              (done.features, done.result.point_ids))
 
     def _after_tracking(self, index: int, timestamp: float, features: Features, colors: np.ndarray,
-                        tracked: Tracked) -> bool:
+                        tracked: Tracked, keyframe_ok: bool = True) -> bool:
         m = self.map
         r = tracked.result
         if not self.localize:
             m.count_tracking(tracked.visible, r.point_ids[r.point_ids >= 0])
-        if tracked.wants_keyframe and not self.localize and self.mapper.mapping_pending == 0:
+        if keyframe_ok and tracked.wants_keyframe and not self.localize and self.mapper.mapping_pending == 0:
             kf = m.insert_keyframe(index, timestamp, features, r.cam_from_world, r.point_ids, colors)
             if self.config.has_depth:  # close keypoints make landmarks at once (tracked from the next frame)
                 self.mapper.add_recent(rgbd.add_depth_landmarks(m, kf.id, self.camera, self.config))
