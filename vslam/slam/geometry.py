@@ -54,8 +54,11 @@ def triangulate(
         ],
         axis=1,
     )
-    _, _, vt = np.linalg.svd(a)
-    h = vt[:, -1]
+    # the homogeneous point is the right singular vector of the smallest singular value of each (4, 4) system,
+    # i.e. the eigenvector of the smallest eigenvalue of its normal matrix (a symmetric eigensolver is twice
+    # as fast as the SVD on a batch of 4 x 4 systems)
+    _, vectors = np.linalg.eigh(a.transpose(0, 2, 1) @ a)
+    h = vectors[:, :, 0]
     with np.errstate(divide="ignore", invalid="ignore"):
         return h[:, :3] / h[:, 3:4]
 

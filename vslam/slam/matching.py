@@ -98,8 +98,9 @@ class PixelGrid:
         self._order = np.argsort(ids, kind="stable")  # by level, cell (x-major), then point index
         self._sorted = ids[self._order]
         self._start: np.ndarray | None = None
-        if self._n_cells * self._n_levels <= self.DENSE_CELLS:
-            self._start = np.searchsorted(self._sorted, np.arange(self._n_cells * self._n_levels + 1))
+        if self._n_cells * self._n_levels <= self.DENSE_CELLS:  # start of cell c: how many points lie before it
+            self._start = np.zeros(self._n_cells * self._n_levels + 1, np.int64)
+            np.cumsum(np.bincount(ids, minlength=self._n_cells * self._n_levels), out=self._start[1:])
 
     def _cells(self, i: np.ndarray, j: np.ndarray, level: np.ndarray | int = 0) -> tuple[np.ndarray, np.ndarray]:
         """``(first position in the sorted points, count)`` of the cells ``(i, j)`` of ``level`` (any ints,
