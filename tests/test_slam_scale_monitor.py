@@ -66,7 +66,7 @@ def test_depth_ratio_needs_enough_neighbouring_landmarks_in_front() -> None:
 
 
 def test_a_collapse_is_reported_once_after_a_run_of_shrinking_keyframes(caplog: pytest.LogCaptureFixture) -> None:
-    monitor = ScaleMonitor(collapse_ratio=0.5, window=3)
+    monitor = ScaleMonitor(collapse_ratio=0.5, window=3, drift_ratio=0.0)  # the sudden criterion alone
     normal = [1.1, 0.9, 0.35, 1.0, 0.8]  # one keyframe's new landmarks on a close object: no collapse
     collapsing = [0.45, 0.3, 0.25, 0.2, 0.2]
     with caplog.at_level(logging.WARNING, logger="vslam.slam.scale_monitor"):
@@ -77,3 +77,26 @@ def test_a_collapse_is_reported_once_after_a_run_of_shrinking_keyframes(caplog: 
     for r in (0.3, 0.3, 0.3):  # a second episode after recovering counts again
         monitor.observe(0, 0, r)
     assert monitor.collapses == 2
+
+
+def test_a_steady_collapse_of_a_few_per_cent_per_keyframe_is_reported(caplog: pytest.LogCaptureFixture) -> None:
+    """Each keyframe's new landmarks 8-12 % closer than those it tracks: no three keyframes in a row under the
+    sudden-collapse ratio, but the map shrinks 3x over ten keyframes."""
+    rng = np.random.default_rng(0)
+    monitor = ScaleMonitor()
+    normal = list(rng.uniform(0.98, 1.02, 30)) + [0.92, 0.35, 1.0]  # a run without a collapse, one close object
+    steady = list(rng.uniform(0.88, 0.92, 12))
+    with caplog.at_level(logging.WARNING, logger="vslam.slam.scale_monitor"):
+        started = [monitor.observe(k, k, r) for k, r in enumerate(normal + steady)]
+    assert not any(started[: len(normal)])
+    assert monitor.collapses == 1
+    first = started.index(True)
+    assert len(normal) < first < len(normal) + monitor.drift_window  # before the window is all shrinking ones
+    assert sum("shrinking steadily" in r.message for r in caplog.records) == 1
+
+
+def test_the_real_depth_ratio_of_a_steadily_shrinking_motion_is_seen() -> None:
+    """The exact scene: a motion estimate 10 % short gives a ratio the steady criterion counts as shrinking."""
+    kf, tracked, uv_t, shrunk, uv_n = _new_landmarks(0.9)
+    ratio = depth_ratio(CAMERA.K, kf, tracked, uv_t, shrunk, uv_n)
+    assert ratio is not None and ratio < ScaleMonitor().drift_ratio

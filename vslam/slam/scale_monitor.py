@@ -9,7 +9,10 @@ median ratio of their depths stays near 1 whichever way the camera moves and wha
 depths of the two sets as a whole differ: new landmarks appear on the near ground of a walk, tracked ones stay on
 the far buildings); when the estimated motion shrinks, the new landmarks come out closer by the same factor. A
 collapse is reported when that ratio stays under :attr:`ScaleMonitor.collapse_ratio` for
-:attr:`ScaleMonitor.window` keyframes in a row.
+:attr:`ScaleMonitor.window` keyframes in a row (a sudden one), or when its median over the last
+:attr:`ScaleMonitor.drift_window` keyframes is under :attr:`ScaleMonitor.drift_ratio` (a steady one: a few per
+cent per keyframe, which over a few dozen keyframes shrinks the map a hundredfold; seen on the stress suite's room
+circled twice when the mapper lagged far behind tracking on a busy machine).
 """
 
 from __future__ import annotations
@@ -56,7 +59,8 @@ def depth_ratio(K: np.ndarray, cam_from_world: np.ndarray, tracked_w: np.ndarray
 class ScaleMonitor:
     """The depth ratios of a run's new keyframes, and the scale collapses they show."""
 
-    def __init__(self, collapse_ratio: float = 0.8, window: int = 3) -> None:
+    def __init__(self, collapse_ratio: float = 0.8, window: int = 3, drift_ratio: float = 0.95,
+                 drift_window: int = 10) -> None:
         self.collapse_ratio = collapse_ratio
         """A keyframe whose new landmarks lie at less than this share of their tracked neighbours' depth is
         shrinking. On runs without a collapse (teddy, KITTI 07, the stress suite) no keyframe's ratio fell under
@@ -64,9 +68,16 @@ class ScaleMonitor:
         later bundle adjustments remove; a gradual drift of under 20 % per keyframe is not reported."""
         self.window = window
         """Shrinking keyframes in a row that make a collapse."""
+        self.drift_ratio = drift_ratio
+        """A median ratio under this over :attr:`drift_window` keyframes is a steady collapse: at least 5 % per
+        keyframe, 40 % over the window. Runs without a collapse keep the median at 0.98-1.02 (the room circled
+        twice, 74 keyframes: every ratio 0.98-1.02 but one 0.92)."""
+        self.drift_window = drift_window
+        """Keyframes whose median ratio tells a steady collapse."""
         self.collapses = 0
         """Collapses seen (a run of shrinking keyframes counts once)."""
         self._recent: deque[float] = deque(maxlen=window)
+        self._drift: deque[float] = deque(maxlen=drift_window)
         self._in_collapse = False
 
     def observe(self, kf_id: int, frame_index: int, ratio: float | None) -> bool:
@@ -74,17 +85,27 @@ class ScaleMonitor:
         if ratio is None:
             return False
         self._recent.append(ratio)
-        shrinking = len(self._recent) == self.window and max(self._recent) < self.collapse_ratio
+        self._drift.append(ratio)
+        sudden = len(self._recent) == self.window and max(self._recent) < self.collapse_ratio
+        steady = len(self._drift) == self.drift_window and float(np.median(self._drift)) < self.drift_ratio
+        shrinking = sudden or steady
         started = shrinking and not self._in_collapse
         if started:
             self.collapses += 1
-            log.warning("scale collapse at frame %d (keyframe %d): the last %d keyframes triangulated landmarks "
-                        "at %s of the depth of those they track; the monocular map is shrinking", frame_index,
-                        kf_id, self.window, "/".join(f"{r:.2f}" for r in self._recent))
+            if sudden:
+                log.warning("scale collapse at frame %d (keyframe %d): the last %d keyframes triangulated "
+                            "landmarks at %s of the depth of those they track; the monocular map is shrinking",
+                            frame_index, kf_id, self.window, "/".join(f"{r:.2f}" for r in self._recent))
+            else:
+                log.warning("scale collapse at frame %d (keyframe %d): the last %d keyframes triangulated "
+                            "landmarks at a median %.2f of the depth of those they track; the monocular map is "
+                            "shrinking steadily", frame_index, kf_id, self.drift_window,
+                            float(np.median(self._drift)))
         self._in_collapse = shrinking
         return started
 
     def forget(self) -> None:
         """A new map starts: the ratios of the old one do not carry over."""
         self._recent.clear()
+        self._drift.clear()
         self._in_collapse = False
