@@ -72,7 +72,8 @@ def main(argv: list[str] | None = None) -> None:
     print(f"{args.sequence}: {args.frames} frames, fastest of {args.repeats} runs per job")
     for kind, ms in times.items():
         if len(ms):
-            print(f"  {kind:9s} {len(ms):4d} jobs  median {np.median(ms):6.1f} ms  p95 {np.percentile(ms, 95):6.1f} ms  "
+            p95 = np.percentile(ms, 95)
+            print(f"  {kind:9s} {len(ms):4d} jobs  median {np.median(ms):6.1f} ms  p95 {p95:6.1f} ms  "
                   f"total {ms.sum() / 1000:.2f} s")
 
 
