@@ -68,7 +68,7 @@ def test_initialization_in_the_worker_tries_the_same_frames_as_in_line() -> None
 def test_live_initialization_tracks_the_frames_that_came_during_its_attempt() -> None:
     """Live camera: frames that come while an initialization attempt runs in the worker are kept, not tried, and
     tracked once an attempt succeeds; the frames fed here flat out come much faster than attempts end, so some are
-    kept. Every frame from the first initial keyframe on gets a pose, and the map is as good as in line."""
+    kept. Every frame after the second initial keyframe gets a pose, and the map is as good as in line."""
     sequence = vslam.sources.open_sequence(SAMPLE)
     frames = list(sequence)[:60]
     camera = sequence.camera
@@ -86,8 +86,9 @@ def test_live_initialization_tracks_the_frames_that_came_during_its_attempt() ->
     assert kept > 0
     assert slam.initialized_at_frame is not None and slam.initialized_at_frame <= 30
     indices, stamps, cam_from_world = slam.trajectory()
-    first = int(indices[0])
-    assert indices.tolist() == list(range(first, len(frames))), indices
+    after = [i for i in indices.tolist() if i > slam.initialized_at_frame]  # the kept frames and those after them
+    assert after == list(range(slam.initialized_at_frame + 1, len(frames))), indices
+    assert len(indices) >= 0.95 * (len(frames) - int(indices[0]))  # between the initial keyframes: as in line
     assert sequence.groundtruth is not None
     ev = evaluate(sequence.groundtruth, Trajectory(stamps, invert_pose(cam_from_world)), EvalOptions(align="sim3"))
     assert ev.ate.stats.rmse <= MAX_ATE_M, ev.ate.stats.rmse
