@@ -79,7 +79,7 @@ def test_live_initialization_tracks_the_frames_that_came_during_its_attempt() ->
         kept = 0
         for f in frames:
             result = slam.track(f.image, f.timestamp)
-            kept += result.state == vslam.TrackingState.NOT_INITIALIZED and len(slam._kept) > 0
+            kept += result.state == vslam.TrackingState.NOT_INITIALIZED and len(slam.start.kept) > 0
         slam.finish()
     finally:
         slam.close()

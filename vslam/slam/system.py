@@ -13,7 +13,6 @@ from __future__ import annotations
 import contextlib
 import logging
 import time
-from collections import deque
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
@@ -23,14 +22,15 @@ from threadpoolctl import ThreadpoolController
 from vslam.camera import Camera
 from vslam.slam import backfill, bundle, stereo
 from vslam.slam import depth as rgbd
-from vslam.slam.backend import Backend, Job, Result, Vocabularies
+from vslam.slam.backend import Backend, Vocabularies
 from vslam.slam.clock import StageClock
 from vslam.slam.config import SlamConfig
 from vslam.slam.features import Features, OrbExtractor
-from vslam.slam.initializer import InitialMap, InitJob, InitOutcome, attempt_initialization
+from vslam.slam.initializer import InitFrame, InitialMap
 from vslam.slam.local_mapper import LocalMapper, build_problem
 from vslam.slam.map import KeyFrame, Map
 from vslam.slam.map_merger import MapMerger
+from vslam.slam.monocular_start import FrameInput, MonocularStart, Started
 from vslam.slam.records import FrameRecords
 from vslam.slam.scale_monitor import ScaleMonitor
 from vslam.slam.snapshot import MapSnapshot
@@ -68,20 +68,6 @@ class FrameResult:
     a keyframe and queueing its jobs (with ``inline``, the jobs themselves)."""
 
 
-@dataclass(frozen=True, eq=False)
-class _Frame:
-    """A frame's features on their way through the facade."""
-
-    index: int
-    """Index of the frame in the order it was given."""
-    timestamp: float
-    """Time of the frame, seconds."""
-    features: Features
-    """Its ORB features."""
-    colors: np.ndarray
-    """``(N, 3)`` uint8 image colour at each keypoint."""
-
-
 @dataclass(frozen=True)
 class _Step:
     """What tracking one frame against the map did."""
@@ -108,7 +94,7 @@ class Slam:
         relocalizes in it, and mapping continues into it; with ``localize`` the map is only tracked against
         (localization mode: no keyframe is added, nothing of the map changes, a lost frame relocalizes).
         ``live``: the frames come from a live camera (or are paced as one, ``vslam run --realtime``): a monocular
-        initialization attempt running in the back end never holds up a frame (see :meth:`_initialize_live`)."""
+        initialization attempt running in the back end never holds up a frame (:mod:`vslam.slam.monocular_start`)."""
         self.camera = camera
         self.config = config or SlamConfig.for_image(camera.width, camera.height)
         cfg = self.config
@@ -143,14 +129,8 @@ class Slam:
         self._finished = False
         self._blas = ThreadpoolController()
         self._waited_s = 0.0
-        self._init_colors = np.zeros((0, 3), np.uint8)
-        self._init_frames: deque[tuple[int, float, Features]] = deque(maxlen=cfg.init_max_frames_apart + 2)
-        """The latest frames of a monocular initialization, tracked once the initial map exists."""
-        self.live = live
-        """Frames come from a live camera: initialization attempts do not hold them up."""
-        self._kept: list[_Frame] = []
-        """Live camera: the frames that came while the running initialization attempt was made (none is tried);
-        tracked in order when it succeeds."""
+        self.start = MonocularStart(self.tracker, self.backend, cfg, live)
+        """The frames and attempts of a monocular initialization."""
         self._lost_since: float | None = None
         """Timestamp of the first frame of the current run of lost frames."""
         self.localize = localize
@@ -239,9 +219,9 @@ class Slam:
         map_s = t1 - t0
         if self.tracker.state == TrackingState.NOT_INITIALIZED:
             with clock.stage("initialization"):
-                step = self._initialize(_Frame(index, timestamp, features, colors))
+                step = self._initialize(FrameInput(index, timestamp, features, colors))
         else:
-            step = self._track_frame(_Frame(index, timestamp, features, colors), clock)
+            step = self._track_frame(FrameInput(index, timestamp, features, colors), clock)
         if step is None:
             step = _Step(None, 0, False, 0.0)
         pose, inliers, keyframe = step.pose, step.inliers, step.keyframe
@@ -262,7 +242,7 @@ class Slam:
         with clock.stage("stereo matching"):
             return stereo.with_stereo(features, left_levels, right_features, right_levels, self.camera, self.config)
 
-    def _track_frame(self, frame: _Frame, clock: StageClock, keyframe_ok: bool = True) -> _Step:
+    def _track_frame(self, frame: FrameInput, clock: StageClock, keyframe_ok: bool = True) -> _Step:
         """Track a frame against the map (and, with ``keyframe_ok``, make it a keyframe when it should be one)."""
         self._waited_s = 0.0
         tracked = self.tracker.track(self.map, frame.index, frame.features, self._wait_for_map, clock)
@@ -278,70 +258,37 @@ class Slam:
         return _Step(tracked.result.cam_from_world, tracked.result.n_inliers, keyframe,
                      map_s + time.perf_counter() - t0)
 
-    def _initialize(self, frame: _Frame) -> _Step | None:
-        """Initialization attempts in the back end while it has no map to work on (in line until the worker is
-        ready, see :meth:`wait_ready`): the attempt of a frame runs while the next frame's features are extracted;
-        that frame then waits for it (so every frame is tried, in order, as in line) and, when it succeeded, is
-        tracked against the new map. Returns what became of this frame once there is a map (None while there is
-        none). RGB-D: the map starts from the frame itself when it has enough keypoints with depth
-        (:meth:`_initialize_from_depth`)."""
+    def _initialize(self, frame: FrameInput) -> _Step | None:
+        """The next frame of a monocular initialization (:mod:`vslam.slam.monocular_start`); returns what became
+        of it once there is a map (None while there is none). RGB-D: the map starts from the frame itself when it
+        has enough keypoints with depth (:meth:`_initialize_from_depth`)."""
         if self.config.has_depth:
             return self._initialize_from_depth(frame)
-        if self.live and self.backend.ready and self.backend.kind != "inline":
-            return self._initialize_live(frame)
-        for job, outcome in self.backend.drain():  # the attempt of the previous frame
-            if self._take_init_outcome(job, outcome):
-                return self._track_frame(frame, StageClock())
-        self._init_frames.append((frame.index, frame.timestamp, frame.features))
-        job = self.tracker.init_job(frame.index, frame.timestamp, frame.features)
-        if job is None:
+        started = self.start.offer(frame)
+        if started is None:
             return None
-        self._init_colors = frame.colors
-        if not self.backend.ready:  # the worker is still starting: the attempt runs here (as it would in line)
-            made = self._take_init_outcome(job, attempt_initialization(job))
-        else:
-            self.backend.submit(job)
-            done = self.backend.poll()  # in line: done already
-            made = self._take_init_outcome(*done[0]) if done else None
-        return None if made is None else _Step(made[0], made[1], True, 0.0)
+        pose, inliers = self._begin_map(started)
+        if started.current_is_second:
+            return _Step(pose, inliers, True, 0.0)
+        return self._track_frame(frame, StageClock())
 
-    def _initialize_live(self, frame: _Frame) -> _Step | None:
-        """Initialization from a live camera, whose frames do not wait for an attempt (one costs several frame
-        periods; waiting would drop the frames that come meanwhile): while an attempt runs in the back end, the
-        frames that come are kept, not tried, and when it has failed the next attempt takes the newest frame. When
-        it succeeds, the frames kept since its frame are tracked against the new map, in order, then this one
-        (the frames before it are tracked as in line, :meth:`_track_between`)."""
-        self._init_frames.append((frame.index, frame.timestamp, frame.features))
-        for job, outcome in self.backend.poll():
-            if self._take_init_outcome(job, outcome):
-                self._track_kept()
-                return self._track_frame(frame, StageClock())
-        if any(isinstance(job, InitJob) for job in self.backend.pending):
-            self._kept.append(frame)
-            return None
-        self._kept = []
-        job = self.tracker.init_job(frame.index, frame.timestamp, frame.features)
-        if job is not None:
-            self._init_colors = frame.colors
-            self.backend.submit(job)
-        return None
-
-    def _track_kept(self) -> None:
-        """Track the frames kept while the successful initialization attempt was made (live camera). They are
-        past frames, tracked in a burst: they get poses, and the map grows from the newest frame, as it would
-        have without them (no keyframe is made from a kept frame)."""
-        kept, self._kept = self._kept, []
-        for f in kept:
+    def _begin_map(self, started: Started) -> tuple[np.ndarray, int]:
+        """Write a successful attempt's initial map, then track the frames kept meanwhile (live camera: past
+        frames, tracked in a burst, get poses; no keyframe is made from them). Returns ``(pose, landmarks)`` of
+        the second initial keyframe."""
+        made = self._write_initial_map(started.initial, started.colors, started.between)
+        for f in started.kept:
             if self.tracker.state == TrackingState.NOT_INITIALIZED:
-                return
+                break
             self._track_frame(f, StageClock(), keyframe_ok=False)
+        return made
 
     def wait_ready(self, timeout_s: float = 60.0) -> bool:
         """Wait until the back-end worker has started (at most ``timeout_s``); returns whether it has. Until then
         the initialization attempts run on the tracking thread: a caller that feeds frames flat out waits first."""
         return self.backend.wait_ready(timeout_s)
 
-    def _initialize_from_depth(self, frame: _Frame) -> _Step | None:
+    def _initialize_from_depth(self, frame: FrameInput) -> _Step | None:
         """RGB-D: the first keyframe at the origin with a landmark at every keypoint with depth (no two-view
         initialization); None when the frame has too few."""
         kps = rgbd.initial_keypoints(frame.features, self.config)
@@ -357,13 +304,6 @@ class Slam:
         log.info("map started from frame %d: %d landmarks from depth", frame.index, len(ids))
         return _Step(kf.cam_from_world, len(ids), True, 0.0)
 
-    def _take_init_outcome(self, job: Job, outcome: Result) -> tuple[np.ndarray, int] | None:
-        """Apply an attempt's outcome; on success write the initial map: ``(pose, inliers)`` of its second
-        keyframe."""
-        assert isinstance(job, InitJob) and isinstance(outcome, InitOutcome)
-        initial = self.tracker.init_outcome(job, outcome)
-        return None if initial is None else self._write_initial_map(initial, self._init_colors)
-
     def finish(self, final_ba: bool = True) -> None:
         """Wait for background work, then refine all keyframes and landmarks with a global bundle adjustment."""
         if self._finished:
@@ -373,9 +313,9 @@ class Slam:
 
     def _finish(self, final_ba: bool) -> None:
         if self.tracker.state == TrackingState.NOT_INITIALIZED:
-            for job, outcome in self.backend.drain():  # the last attempt (it may still initialize)
-                if self._take_init_outcome(job, outcome):
-                    self._track_kept()
+            started = self.start.finish()  # the last attempt (it may still initialize)
+            if started is not None:
+                self._begin_map(started)
         self._apply_backend(wait=True)
         self.backend.close()
         if self.localize:  # the map stays as it was: only the frames are refined on it
@@ -488,7 +428,7 @@ class Slam:
         maps = self._maps()
         return max(reversed(maps), key=lambda mr: len(mr[1].records))
 
-    def _after_lost(self, frame: _Frame) -> _Step | None:
+    def _after_lost(self, frame: FrameInput) -> _Step | None:
         """Tracking failed on ``frame``: after ``new_map_after_s`` of failed relocalization, start a new map
         (the old one is kept, its pending jobs applied first) and try ``frame`` as its first frame."""
         if self._lost_since is None:
@@ -510,7 +450,8 @@ class Slam:
         self._lost_since = None
         return self._initialize(frame)
 
-    def _write_initial_map(self, initial: InitialMap, colors: np.ndarray) -> tuple[np.ndarray, int]:
+    def _write_initial_map(self, initial: InitialMap, colors: np.ndarray, between: tuple[InitFrame, ...]
+                           ) -> tuple[np.ndarray, int]:
         m = self.map
         (i0, t0, f0), (i1, t1, f1) = initial.frames
         kp0, kp1 = initial.keypoints
@@ -524,16 +465,15 @@ class Slam:
         self.records.add(i0, t0, kf0.id, np.eye(4))
         self._last_record = self.records.add(i1, t1, kf1.id, np.eye(4))
         self._index_words(m, [kf0, kf1])
-        self._track_between(kf0, kf1)
+        self._track_between(kf0, kf1, between)
         self.tracker.initialized(i1, i0, f1, kf1.id, kf1.cam_from_world, kf1.point_ids)
         return kf1.cam_from_world, len(ids)
 
-    def _track_between(self, kf0: KeyFrame, kf1: KeyFrame) -> None:
-        """Record the poses of the frames between the two initial keyframes (:mod:`vslam.slam.backfill`), each
-        relative to the nearer keyframe in time."""
-        between = [f for f in self._init_frames if kf0.frame_index < f[0] < kf1.frame_index]
-        self._init_frames.clear()
-        for done in backfill.track_between(self.tracker.stages, self.map, kf0, kf1, between, self.config.min_tracked):
+    def _track_between(self, kf0: KeyFrame, kf1: KeyFrame, between: tuple[InitFrame, ...]) -> None:
+        """Record the poses of the frames ``between`` the two initial keyframes (:mod:`vslam.slam.backfill`),
+        each relative to the nearer keyframe in time."""
+        for done in backfill.track_between(self.tracker.stages, self.map, kf0, kf1, list(between),
+                                           self.config.min_tracked):
             ref = kf0 if done.timestamp - kf0.timestamp <= kf1.timestamp - done.timestamp else kf1
             self.records.add(done.index, done.timestamp, ref.id,
                              done.result.cam_from_world @ invert_pose(ref.cam_from_world),
