@@ -144,13 +144,23 @@ class PixelGrid:
         # every (query, level, neighbouring cell) triple at once, the cells of a query in row-major order
         side = 2 * reach + 1
         n_cells = side * side
-        n_combos = n_cells * n_slots
-        owner = np.repeat(np.arange(len(q)), n_combos)
-        local = np.arange(int(n_combos.sum())) - np.repeat(np.cumsum(n_combos) - n_combos, n_combos)
-        c_q = n_cells[owner]
-        slot, local = local // c_q, local % c_q
-        s, k = side[owner], reach[owner]
-        lo, n = self._cells(qij[owner, 0] + local // s - k, qij[owner, 1] + local % s - k, first_level[owner] + slot)
+        if reach.min() == reach.max():  # one reach for all (the usual case): a (query, combo) broadcast
+            k = int(reach[0])
+            local = np.arange((2 * k + 1) ** 2 * n_slots)
+            slot, cell = divmod(local, (2 * k + 1) ** 2)
+            di, dj = cell // (2 * k + 1) - k, cell % (2 * k + 1) - k
+            owner = np.repeat(np.arange(len(q)), len(local))
+            lo, n = self._cells((qij[:, 0, None] + di).ravel(), (qij[:, 1, None] + dj).ravel(),
+                                (first_level[:, None] + slot).ravel())
+        else:
+            n_combos = n_cells * n_slots
+            owner = np.repeat(np.arange(len(q)), n_combos)
+            local = np.arange(int(n_combos.sum())) - np.repeat(np.cumsum(n_combos) - n_combos, n_combos)
+            c_q = n_cells[owner]
+            slot, local = local // c_q, local % c_q
+            s, k_q = side[owner], reach[owner]
+            lo, n = self._cells(qij[owner, 0] + local // s - k_q, qij[owner, 1] + local % s - k_q,
+                                first_level[owner] + slot)
         total = int(n.sum())
         if total == 0:
             return np.zeros(0, np.int64), np.zeros(0, np.int64)
