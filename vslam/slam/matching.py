@@ -145,10 +145,10 @@ class PixelGrid:
         side = 2 * reach + 1
         n_cells = side * side
         if reach.min() == reach.max():  # one reach for all (the usual case): a (query, combo) broadcast
-            k = int(reach[0])
-            local = np.arange((2 * k + 1) ** 2 * n_slots)
-            slot, cell = divmod(local, (2 * k + 1) ** 2)
-            di, dj = cell // (2 * k + 1) - k, cell % (2 * k + 1) - k
+            k, s = int(reach[0]), int(side[0])
+            local = np.arange(s * s * n_slots)
+            slot, cell = divmod(local, s * s)
+            di, dj = cell // s - k, cell % s - k
             owner = np.repeat(np.arange(len(q)), len(local))
             lo, n = self._cells((qij[:, 0, None] + di).ravel(), (qij[:, 1, None] + dj).ravel(),
                                 (first_level[:, None] + slot).ravel())

@@ -76,10 +76,9 @@ class MonocularStart:
         new map unless :attr:`Started.current_is_second`."""
         if self.live and self.backend.ready and self.backend.kind != "inline":
             return self._offer_live(frame)
-        for job, outcome in self.backend.drain():  # the attempt of the previous frame
-            started = self._outcome(job, outcome, False)
-            if started is not None:
-                return started
+        started = self._first_success(self.backend.drain())  # the attempt of the previous frame
+        if started is not None:
+            return started
         self.frames.append((frame.index, frame.timestamp, frame.features))
         job = self._job(frame)
         if job is None:
@@ -92,10 +91,9 @@ class MonocularStart:
 
     def _offer_live(self, frame: FrameInput) -> Started | None:
         self.frames.append((frame.index, frame.timestamp, frame.features))
-        for job, outcome in self.backend.poll():
-            started = self._outcome(job, outcome, False)
-            if started is not None:
-                return started
+        started = self._first_success(self.backend.poll())
+        if started is not None:
+            return started
         if any(isinstance(job, InitJob) for job in self.backend.pending):
             self.kept.append(frame)
             return None
@@ -107,7 +105,12 @@ class MonocularStart:
 
     def finish(self) -> Started | None:
         """The outcome of the last attempt, when it is still running (the run ends)."""
-        for job, outcome in self.backend.drain():
+        return self._first_success(self.backend.drain())
+
+    def _first_success(self, done: list[tuple[Job, Result]]) -> Started | None:
+        """Take the finished attempts ``done`` in order, up to the first that succeeded (of a frame before the
+        one being offered)."""
+        for job, outcome in done:
             started = self._outcome(job, outcome, False)
             if started is not None:
                 return started

@@ -76,18 +76,19 @@ class ScaleMonitor:
         """Keyframes whose median ratio tells a steady collapse."""
         self.collapses = 0
         """Collapses seen (a run of shrinking keyframes counts once)."""
-        self._recent: deque[float] = deque(maxlen=window)
-        self._drift: deque[float] = deque(maxlen=drift_window)
+        self._ratios: deque[float] = deque(maxlen=max(window, drift_window))
+        """The latest keyframes' ratios, oldest first."""
         self._in_collapse = False
 
     def observe(self, kf_id: int, frame_index: int, ratio: float | None) -> bool:
         """Take a keyframe's :func:`depth_ratio`; returns whether a collapse starts with it (then logged)."""
         if ratio is None:
             return False
-        self._recent.append(ratio)
-        self._drift.append(ratio)
-        sudden = len(self._recent) == self.window and max(self._recent) < self.collapse_ratio
-        steady = len(self._drift) == self.drift_window and float(np.median(self._drift)) < self.drift_ratio
+        self._ratios.append(ratio)
+        ratios = list(self._ratios)
+        recent, drift = ratios[-self.window:], ratios[-self.drift_window:]
+        sudden = len(recent) == self.window and max(recent) < self.collapse_ratio
+        steady = len(drift) == self.drift_window and float(np.median(drift)) < self.drift_ratio
         shrinking = sudden or steady
         started = shrinking and not self._in_collapse
         if started:
@@ -95,17 +96,16 @@ class ScaleMonitor:
             if sudden:
                 log.warning("scale collapse at frame %d (keyframe %d): the last %d keyframes triangulated "
                             "landmarks at %s of the depth of those they track; the monocular map is shrinking",
-                            frame_index, kf_id, self.window, "/".join(f"{r:.2f}" for r in self._recent))
+                            frame_index, kf_id, self.window, "/".join(f"{r:.2f}" for r in recent))
             else:
                 log.warning("scale collapse at frame %d (keyframe %d): the last %d keyframes triangulated "
                             "landmarks at a median %.2f of the depth of those they track; the monocular map is "
                             "shrinking steadily", frame_index, kf_id, self.drift_window,
-                            float(np.median(self._drift)))
+                            float(np.median(drift)))
         self._in_collapse = shrinking
         return started
 
     def forget(self) -> None:
         """A new map starts: the ratios of the old one do not carry over."""
-        self._recent.clear()
-        self._drift.clear()
+        self._ratios.clear()
         self._in_collapse = False

@@ -252,7 +252,7 @@ class Slam:
             return self._after_lost(frame) or _Step(None, 0, False, map_s)
         self._lost_since = None
         t0 = time.perf_counter()
-        with clock.stage("keyframe" if tracked.wants_keyframe else "bookkeeping"):
+        with clock.stage("keyframe" if tracked.wants_keyframe and keyframe_ok else "bookkeeping"):
             keyframe = self._after_tracking(frame.index, frame.timestamp, frame.features, frame.colors, tracked,
                                             keyframe_ok)
         return _Step(tracked.result.cam_from_world, tracked.result.n_inliers, keyframe,
