@@ -296,6 +296,35 @@ def test_pacer_loading_and_short_sleeps() -> None:
     assert all(e[1] <= 0.1 for e in events if e[0] == "sleep")
 
 
+def test_pacer_gives_its_waits_to_the_idle_work() -> None:
+    """The consumer's work between frames (e.g. applying the back end's results) runs in the wait for the next
+    frame, told how long is left; work that runs past an arrival makes that frame late, not dropped."""
+    from vslam.pacing import Pacer
+
+    clock = FakeClock()
+    calls: list[tuple[float, float]] = []
+    work = {3: 1.5}  # after taking frame 3 the consumer has 1.5 s of work; otherwise nothing to wait for
+
+    def idle(seconds: float) -> bool:
+        calls.append((round(clock.now - 100.0, 9), round(seconds, 9)))
+        cost = work.pop(len(taken), 0.0)
+        clock.now += cost
+        return cost > 0
+
+    pacer = Pacer(range(6), stamp=float, load=lambda i: i, clock=clock, sleep=clock.sleep, idle=idle)
+    taken: list[tuple[int, float]] = []
+    for i, _ in pacer:
+        taken.append((i, round(clock.now - 100.0, 9)))
+        clock.now += 0.25
+    # frames arrive every 1 s and take 0.25 s; after frame 2 (done at 2.25) the idle work, told 0.75 s are left,
+    # runs 1.5 s, to 3.75: frame 3 is taken then (late), frame 4 at its arrival (frame 3 done at 4.0), nothing dropped
+    assert taken == [(0, 0.0), (1, 1.0), (2, 2.0), (3, 3.75), (4, 4.0), (5, 5.0)]
+    assert pacer.dropped == 0
+    assert calls == [(0.25, 0.75), (1.25, 0.75), (2.25, 0.75), (4.25, 0.75)]
+    # nothing to wait for: the pacer slept instead (not after frame 2, whose wait went to the work)
+    assert clock.events == [("sleep", 0.75)] * 3 and pacer.waited_s == pytest.approx(3 * 0.75)
+
+
 def test_pacer_stops_during_a_wait() -> None:
     from vslam.pacing import Pacer
 

@@ -92,3 +92,46 @@ def test_live_initialization_tracks_the_frames_that_came_during_its_attempt() ->
     assert sequence.groundtruth is not None
     ev = evaluate(sequence.groundtruth, Trajectory(stamps, invert_pose(cam_from_world)), EvalOptions(align="sim3"))
     assert ev.ate.stats.rmse <= MAX_ATE_M, ev.ate.stats.rmse
+
+
+@pytest.mark.slow
+def test_idle_time_between_frames_applies_the_back_ends_results() -> None:
+    """A live camera's tracking thread waits for its next frame: ``Slam.idle`` gives that wait to the map work
+    (the mapping results of keyframes, their bundle adjustments), so that a frame no longer begins with it. Fed with
+    a wait after every frame, every result is applied in the waits (none is left for the next frame to begin with),
+    and the map is as good."""
+    sequence = vslam.sources.open_sequence(SAMPLE)
+    frames = list(sequence)[:60]
+    camera = sequence.camera
+    slam = vslam.Slam(camera, vslam.SlamConfig.for_image(camera.width, camera.height, seed=0), backend="process",
+                      live=True)
+    try:
+        assert slam.wait_ready()
+        assert not slam.idle(0.01)  # not initialized: nothing of the map's to wait for
+        for f in frames:
+            slam.track(f.image, f.timestamp)
+            if slam.state == vslam.TrackingState.NOT_INITIALIZED:
+                continue  # the attempts are the initialization's: each frame takes what came
+            deadline = time.monotonic() + 1.0
+            while slam.backend.pending and time.monotonic() < deadline:
+                assert slam.idle(deadline - time.monotonic())
+            assert not slam.backend.pending, "a result did not come within 1 s"
+            assert not slam.idle(0.01)  # nothing left to wait for: the caller sleeps
+        slam.finish()
+    finally:
+        slam.close()
+    assert slam.initialized_at_frame is not None and slam.idle_map_s > 0
+    assert len(slam.map.keyframes) >= 5
+    indices, stamps, cam_from_world = slam.trajectory()
+    assert sequence.groundtruth is not None
+    ev = evaluate(sequence.groundtruth, Trajectory(stamps, invert_pose(cam_from_world)), EvalOptions(align="sim3"))
+    assert ev.ate.stats.rmse <= MAX_ATE_M, ev.ate.stats.rmse
+
+
+def test_idle_does_nothing_in_line() -> None:
+    camera = vslam.sources.open_sequence(SAMPLE).camera
+    slam = vslam.Slam(camera, vslam.SlamConfig.for_image(camera.width, camera.height, seed=0), backend="inline")
+    for f in list(vslam.sources.open_sequence(SAMPLE))[:15]:
+        slam.track(f.image, f.timestamp)
+        assert not slam.idle(0.01)  # in line, every result was applied in the frame
+    assert slam.initialized_at_frame is not None and slam.idle_map_s == 0.0

@@ -44,6 +44,10 @@ class Pacer(Generic[T, R]):
         sleep: sleeps about the given seconds (default :func:`time.sleep`); it may return early, the pacer
             sleeps again until the arrival time.
         should_stop: polled while waiting; when it returns true the iteration ends (Ctrl-C during a long gap).
+        idle: work the consumer can do between frames, called while waiting for a frame with the seconds left
+            until it arrives: it waits at most about that long for something to do and does it (it may run past
+            the arrival: the frame is then taken late, and dropped only if a newer one has arrived meanwhile);
+            returns False when there is nothing to wait for, and the pacer sleeps instead.
     """
 
     def __init__(
@@ -54,6 +58,7 @@ class Pacer(Generic[T, R]):
         clock: Callable[[], float] = time.perf_counter,
         sleep: Callable[[float], None] = time.sleep,
         should_stop: Callable[[], bool] | None = None,
+        idle: Callable[[float], bool] | None = None,
     ) -> None:
         self._items = items
         self._stamp = stamp
@@ -61,6 +66,7 @@ class Pacer(Generic[T, R]):
         self._clock = clock
         self._sleep = sleep
         self._should_stop = should_stop
+        self._idle = idle
         self.taken: int = 0
         """Items handed out so far."""
         self.dropped: int = 0
@@ -84,6 +90,8 @@ class Pacer(Generic[T, R]):
             now = self._clock()
             if now >= when:
                 return True
+            if self._idle is not None and self._idle(when - now):
+                continue
             self._sleep(when - now)
             self.waited_s += max(0.0, min(self._clock(), when) - now)
 

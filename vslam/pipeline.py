@@ -24,12 +24,14 @@ when the tracker is free it takes the newest frame that has arrived, sleeping un
 waiting. A frame that arrived while the tracker was busy and was superseded by a newer one before the tracker
 became free is dropped: never decoded (image files; a video's frames are decoded and dropped), never given to
 ``Slam.track``, and counted in ``frames_dropped``. An image that has not arrived yet is decoded while waiting for
-it. Without ``realtime`` every frame is fed as fast as the tracker takes it.
+it. While the tracker waits for a frame it applies the back end's finished results (``Slam.idle``), so that
+the next frame does not begin with them. Without ``realtime`` every frame is fed as fast as the tracker takes it.
 
 ``summary.json`` (:attr:`RunResult.summary`) holds at least ``frames`` (frames fed to the tracker, i.e. given
 to ``Slam.track``), ``frames_listed`` (frames of the sequence's list), ``frames_arrived`` (frames the run went
 through: fed, dropped or unreadable; ``frames_listed`` unless interrupted), ``frames_dropped`` (live-camera
-mode; 0 otherwise), ``realtime``, ``frames_tracked`` (poses in ``trajectory.tum``), ``initialized_at_frame``
+mode; 0 otherwise), ``realtime``, ``idle_map_s`` (live-camera mode: seconds spent applying back-end results
+between frames), ``frames_tracked`` (poses in ``trajectory.tum``), ``initialized_at_frame``
 (0-based, counted in frames fed; ``null`` when never initialized), ``keyframes``, ``landmarks``,
 ``lost_events``, ``relocalizations`` (lost frames that found their place again in the map), ``scale_collapses``
 (monocular: scale collapses seen while mapping, :mod:`vslam.slam.scale_monitor`), ``loops_closed``,
@@ -353,6 +355,7 @@ def run_config(config: RunConfig, viewer: LiveViewer | None = None) -> RunResult
     finish_s: float | None = None
     slam = Slam(camera, slam_config, asynchronous=config.asynchronous, backend=config.backend,
                 initial_map=_initial_map(config, camera), localize=config.localize, live=config.realtime)
+    feed.idle = slam.idle  # a paced feed's waits for the camera apply the back end's results
     if not slam.wait_ready():  # the worker's start (about 0.5 s), before the first frame rather than during them
         log.warning("the back-end worker has not started after 60 s: initialization attempts run in line")
     image_paths: dict[int, str] = {}  # feed index -> image file (KeyFrame.frame_index is a feed index)
@@ -502,6 +505,7 @@ def run_config(config: RunConfig, viewer: LiveViewer | None = None) -> RunResult
         "frames_arrived": n_fed + feed.dropped + feed.skipped + without_depth,
         "frames_dropped": feed.dropped,
         "realtime": config.realtime,
+        "idle_map_s": round(slam.idle_map_s, 3),
         "skipped_frames": feed.skipped + without_depth,
         "frames_tracked": len(trajectory),
         # frames with a pose in any map (an initialization attempt that succeeds in the worker makes its frame a

@@ -146,6 +146,8 @@ class Feed:
         self._should_stop = should_stop
         self._pacer: Pacer[Any, Any] | None = None
         self._skipped = 0
+        self.idle: Callable[[float], bool] | None = None
+        """Paced: the consumer's work between frames (:class:`Pacer`'s ``idle``), e.g. :meth:`Slam.idle`."""
 
     @property
     def dropped(self) -> int:
@@ -185,13 +187,17 @@ class Feed:
         sequence = self._sequence
         if isinstance(sequence, FileSequence):  # timestamps known up front: superseded images are never read
             self._pacer = Pacer(sequence.refs, lambda r: r.timestamp, self._decode, sleep=_nap,
-                                should_stop=self._should_stop)
+                                should_stop=self._should_stop, idle=self._idle)
         else:  # a video: decoded in order, the superseded frames dropped after decoding
             self._pacer = Pacer(iter(sequence), lambda f: f.timestamp, lambda f: f, sleep=_nap,
-                                should_stop=self._should_stop)
+                                should_stop=self._should_stop, idle=self._idle)
         for _, frame in self._pacer:
             if frame is not None:
                 yield frame
+
+
+    def _idle(self, seconds: float) -> bool:
+        return self.idle is not None and self.idle(min(seconds, _NAP_S))
 
 
 def _nap(seconds: float) -> None:

@@ -187,6 +187,20 @@ class Backend:
             out.append((self._pending.popleft(), self._done.popleft()))
         return out
 
+    def wait_any(self, timeout_s: float) -> bool:
+        """Wait at most ``timeout_s`` seconds for a pending job to finish (its result is then taken by the next
+        :meth:`poll`); returns whether a result is ready. ``inline``: every result is ready at once."""
+        if self._done or not self._pending or self.kind == "inline":
+            return bool(self._done)
+        try:
+            item = self._results.get(block=True, timeout=max(timeout_s, 0.0))
+        except queue.Empty:
+            return False
+        if isinstance(item, BaseException):
+            raise RuntimeError("the back-end worker failed") from item
+        self._done.append(item)
+        return True
+
     def drain(self) -> list[tuple[Job, Result]]:
         """Wait for every pending job."""
         out = []

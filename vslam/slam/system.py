@@ -129,6 +129,8 @@ class Slam:
         self._finished = False
         self._blas = ThreadpoolController()
         self._waited_s = 0.0
+        self.idle_map_s = 0.0
+        """Time spent applying back-end results between frames (:meth:`idle`), seconds."""
         self.start = MonocularStart(self.tracker, self.backend, cfg, live)
         """The frames and attempts of a monocular initialization."""
         self._lost_since: float | None = None
@@ -192,6 +194,21 @@ class Slam:
         with self._one_blas_thread():
             return self._track(image, timestamp, depth if self.config.sensor == "rgbd" else None,
                                right if self.config.sensor == "stereo" else None)
+
+    def idle(self, timeout_s: float) -> bool:
+        """Map work between frames, for a caller that waits for its next frame (a live camera's, :class:`Pacer`):
+        waits at most ``timeout_s`` seconds for a back-end result and applies the one that came, so that the next
+        frame does not begin with it. Returns whether there was any to wait for (False: the caller may sleep).
+        The applying may run past ``timeout_s``; its time is summed in :attr:`idle_map_s`."""
+        if (self._finished or self.tracker.state == TrackingState.NOT_INITIALIZED or self.backend.kind == "inline"
+                or not self.backend.pending):
+            return False
+        if self.backend.wait_any(timeout_s):
+            t0 = time.perf_counter()
+            with self._one_blas_thread():
+                self._apply_backend(wait=False)
+            self.idle_map_s += time.perf_counter() - t0
+        return True
 
     def _one_blas_thread(self) -> contextlib.AbstractContextManager[object]:
         """BLAS on one thread while the system works: its products are small and the second core belongs to the
