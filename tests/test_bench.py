@@ -177,7 +177,7 @@ def test_aggregation_of_run_folders(tmp_path: Path) -> None:
             "peak_rss_mb": 920.0,
         },
     ]
-    records, want_ate = [], []
+    records, want_ate, want_early = [], [], []
     for k, summary in enumerate(summaries, start=1):
         poses = base.poses.copy()
         poses[:, :3, 3] = 2.0 * poses[:, :3, 3] + rng.normal(
@@ -185,11 +185,10 @@ def test_aggregation_of_run_folders(tmp_path: Path) -> None:
         )  # mono scale
         run_dir = tmp_path / f"run{k}"
         _make_run(run_dir, Trajectory(base.timestamps, poses), gt, summary)
-        want_ate.append(
-            evaluate_files(
-                run_dir / "groundtruth.tum", run_dir / "trajectory.tum", EvalOptions(align="sim3")
-            ).ate.stats.rmse
-        )
+        want = evaluate_files(run_dir / "groundtruth.tum", run_dir / "trajectory.tum", EvalOptions(align="sim3"))
+        want_ate.append(want.ate.stats.rmse)
+        assert want.early is not None and want.early.early_poses == 200
+        want_early.append(want.early.scale_ratio)
         records.append(collect_run(entry, k, run_dir, wall_s=30.0))
     assert all(r.ok for r in records)
     row = aggregate(entry, records)
@@ -208,8 +207,12 @@ def test_aggregation_of_run_folders(tmp_path: Path) -> None:
     assert (row.feed_fps, row.finish_s) == (30.1, 2.0)
     assert row.dropped_pct == pytest.approx(100 * 8 / 806)
     assert cells[1] == "mono, paced"  # the runs were vslam run --realtime
-    assert cells[7:16] == ["22.0", "39.0", "31.0 / 100.0", "30.1", f"{100 * 8 / 806:.1f}", "2.0", "950", "3 (0)",
+    assert cells[8:17] == ["22.0", "39.0", "31.0 / 100.0", "30.1", f"{100 * 8 / 806:.1f}", "2.0", "950", "3 (0)",
                            "abc1234"]
+    # the early map: each run's first 200 poses against the rest, each aligned on its own, as the evaluator has it
+    assert row.early_scale == pytest.approx([np.median(want_early), min(want_early), max(want_early)], rel=1e-12)
+    med, lo, hi = row.early_scale
+    assert cells[7].startswith(f"{med:.2f} [{lo:.2f}-{hi:.2f}] / ")
 
 
 def test_failed_runs_are_counted(tmp_path: Path) -> None:
@@ -500,7 +503,7 @@ def test_recorded_peer_output_is_evaluated_with_our_evaluator_and_tabled(tmp_pat
     assert cells[1:4] == ["mono, unpaced", "sim3", "798"]
     assert cells[5] == f"{rec.metrics['ate_rmse_m']:.4f}"
     # feed fps: frames / its frame loop's wall time (wall_s_loop); it drops no frame and has no final refinement
-    assert cells[7:14] == ["14.6", "31.2", "14.6 / 31.2", f"{798 / 5.0:.1f}", "-", "-", "290"]
+    assert cells[8:15] == ["14.6", "31.2", "14.6 / 31.2", f"{798 / 5.0:.1f}", "-", "-", "290"]
     assert cells[-2:] == [f"{q['ate']:.2f}, 2.00", "pyorbslam3 0.1.1"]
     assert _row_cells(table, "fr1")[-2:] == ["", "abc1234"]
     doc = benchmarks_markdown(table, "abc1234", TRAJ_SUITE, [ours_row, peer_row])

@@ -47,7 +47,8 @@ wall_s),
 feed_s), ``finish_s`` (the final refinement, ``Slam.finish``), ``track_ms_median``, ``track_ms_p95``,
 ``mapping_ms_median``, ``peak_rss_mb``, ``skipped_frames`` (unreadable images; RGB-D and stereo frames without a
 usable depth or right image), ``states`` (frames per tracking
-state) and, against ground truth, ``ate_rmse_m``, ``ate_matched`` and ``scale`` (``null`` without ground truth).
+state) and, against ground truth, ``ate_rmse_m``, ``ate_matched``, ``scale`` and the early map's ``early_scale_ratio``
+and ``early_error_ratio`` (:mod:`vslam.trajectory.early_map`; ``null`` without ground truth).
 It also has ``lost_runs`` (``[first frame, length]``, in frames fed, of each run of frames not tracked after the
 first tracked one: :mod:`vslam.lost_runs`), ``relocalization_frames_max`` (the longest of those runs after which
 tracking came back in the same map; ``null`` if none did) and ``edit`` (:meth:`SequenceEdit.to_json`, ``null``
@@ -550,6 +551,8 @@ def run_config(config: RunConfig, viewer: LiveViewer | None = None) -> RunResult
         "ate_rmse_m": None if ev is None else float(ev.ate.stats.rmse),
         "ate_matched": None if ev is None else int(ev.association.matched),
         "scale": None if ev is None else float(ev.alignment.scale),
+        "early_scale_ratio": None if ev is None or ev.early is None else ev.early.scale_ratio,
+        "early_error_ratio": None if ev is None or ev.early is None else ev.early.error_ratio,
     }
     summary.update({
         "map_checkpoints": None if writer is None else writer.written,

@@ -64,6 +64,9 @@ class BenchRow:
         rpe_trans_m: median of the RPE translation RMSE, metres.
         rpe_rot_deg: median of the RPE rotation RMSE, degrees.
         scale: median Sim3 scale.
+        early_scale: ``[median, min, max]`` over runs of the early map's scale ratio (the first 200 poses, or
+            half of a shorter run, against the rest, each aligned on its own: :mod:`vslam.trajectory.early_map`).
+        early_error: ``[median, min, max]`` of its ATE ratio.
         track_ms_median: median over runs of the per-frame tracking time median, ms.
         track_ms_p95: median over runs of the per-frame tracking time 95th percentile, ms.
         frame_ms_median: median over runs of the per-frame median of tracking plus the mapping work done in
@@ -105,6 +108,8 @@ class BenchRow:
     feed_fps: float | None = None
     dropped_pct: float | None = None
     finish_s: float | None = None
+    early_scale: list[float] | None = None
+    early_error: list[float] | None = None
     system: str = "vslam"
     peer_of: str | None = None
     version: str | None = None
@@ -142,6 +147,8 @@ def _headline(evaluation: dict[str, Any]) -> dict[str, Any]:
         "reference_poses",
         "kitti_t_err_pct",
         "kitti_r_err_deg_per_100m",
+        "early_scale_ratio",
+        "early_error_ratio",
     )
     return {k: evaluation[k] for k in keys if k in evaluation}
 
@@ -283,4 +290,6 @@ def aggregate(entry: SuiteEntry, records: list[RunRecord]) -> BenchRow:
         feed_fps=_med(_values(ok, lambda r: r.summary.get("feed_fps"))),
         dropped_pct=_med(_values(ok, dropped)),
         finish_s=_med(_values(ok, lambda r: r.summary.get("finish_s"))),
+        early_scale=_spread(_values(ok, lambda r: r.metrics["early_scale_ratio"])),
+        early_error=_spread(_values(ok, lambda r: r.metrics["early_error_ratio"])),
     )

@@ -25,7 +25,8 @@ def _range(values: list[float] | None, digits: int) -> str:
 
 TABLE_HEADER = (
     "| sequence | mode | align | frames | tracked % (after init) | ATE rmse m, median [min-max] "
-    "| RPE trans m / rot deg | track ms median | track ms p95 | frame ms median / p95 | feed fps | dropped % "
+    "| RPE trans m / rot deg | early map: scale / ATE ratio | track ms median | track ms p95 "
+    "| frame ms median / p95 | feed fps | dropped % "
     "| finish s | peak MB | runs (failed) | commit |"
 )
 
@@ -52,6 +53,12 @@ def _frame_ms(r: BenchRow) -> str:
     return f"{_f(r.frame_ms_median, 1)} / {_f(r.frame_ms_p95, 1)}"
 
 
+def _early(r: BenchRow) -> str:
+    if r.early_scale is None or r.early_error is None:
+        return "-"
+    return f"{_range(r.early_scale, 2)} / {_range(r.early_error, 2)}"
+
+
 def markdown_table(rows: list[BenchRow], commit: str) -> str:
     """The Markdown table of the rows; with peer rows, it has the ``ours / peer`` column."""
     with_peer = any(r.system == "peer" for r in rows)
@@ -64,7 +71,7 @@ def markdown_table(rows: list[BenchRow], commit: str) -> str:
         rpe = "-" if r.rpe_trans_m is None else f"{r.rpe_trans_m:.4f} / {_f(r.rpe_rot_deg, 3)}"
         frames = "-" if r.frames is None else f"{r.frames:.0f}"
         lines.append(
-            f"| {r.name} | {r.mode} | {r.align} | {frames} | {tracked} | {_range(r.ate_m, 4)} | {rpe} "
+            f"| {r.name} | {r.mode} | {r.align} | {frames} | {tracked} | {_range(r.ate_m, 4)} | {rpe} | {_early(r)} "
             f"| {_f(r.track_ms_median, 1)} | {_f(r.track_ms_p95, 1)} | {_frame_ms(r)} | {_f(r.feed_fps, 1)} "
             f"| {_f(r.dropped_pct, 1)} | {_f(r.finish_s, 1)} | {_f(r.peak_rss_mb, 0)} "
             f"| {r.runs} ({r.failed}) |{f' {_ratio_cell(rows, i)} |' if with_peer else ''} "
@@ -116,7 +123,10 @@ def benchmarks_markdown(
         + (" (uncommitted changes)." if commit.endswith("-dirty") else "."),
         "",
         "ATE: RMSE of the translation error after the listed Umeyama alignment, median [min-max] over runs; "
-        "RPE: RMSE over consecutive frames (median over runs); tracked %: frames tracked / frames "
+        "RPE: RMSE over consecutive frames (median over runs); early map: the first 200 matched poses (half of "
+        "them when fewer than 400) and the poses after them, each part aligned on its own: its alignment scale "
+        "over the rest's, and its ATE over the rest's, median [min-max] over runs (1 and 1: the early map holds; "
+        "`vslam.trajectory.early_map`); tracked %: frames tracked / frames "
         "(in parentheses: after initialization); track ms: per-frame tracking time (median over runs of each "
         "run's median and p95); frame ms: tracking plus the mapping work done in line on the tracking thread "
         "(keyframe insertion, applying the back end's results, waiting for the mapper; triangulation, fusion "

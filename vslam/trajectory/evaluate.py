@@ -10,6 +10,7 @@ from typing import Any
 from vslam.errors import InputError
 from vslam.trajectory.align import Alignment, AlignMethod, align
 from vslam.trajectory.associate import DEFAULT_MAX_DT, Association, associate
+from vslam.trajectory.early_map import EarlyMapResult, early_map
 from vslam.trajectory.io import Format, Trajectory, read_trajectory
 from vslam.trajectory.metrics import (
     AteResult,
@@ -68,6 +69,8 @@ class Evaluation:
         rpe: relative pose error.
         kitti: the KITTI odometry metric (``None`` when not asked for or the ground truth is too short).
         tracked_fraction: estimated poses / ``options.frames`` (``None`` without ``frames``).
+        early: the first 200 matched poses (half of them when fewer than 400) against the rest, each part
+            aligned on its own (:mod:`vslam.trajectory.early_map`); ``None`` when a part is too short.
         sources: file names of the ground truth and the estimate, when read from files.
     """
 
@@ -79,6 +82,7 @@ class Evaluation:
     rpe: RpeResult
     kitti: KittiResult | None
     tracked_fraction: float | None
+    early: EarlyMapResult | None = None
     sources: dict[str, str] = field(default_factory=dict)
 
     def to_json(self) -> dict[str, Any]:
@@ -124,6 +128,13 @@ class Evaluation:
         if self.tracked_fraction is not None:
             out["frames"] = self.options.frames
             out["tracked_fraction"] = self.tracked_fraction
+        if self.early is not None:
+            e = self.early
+            out["early_scale_ratio"] = e.scale_ratio
+            out["early_error_ratio"] = e.error_ratio
+            out["early_map"] = {"early_poses": e.early_poses, "rest_poses": e.rest_poses,
+                                "early_scale": e.early_scale, "rest_scale": e.rest_scale,
+                                "early_ate_rmse_m": e.early_rmse_m, "rest_ate_rmse_m": e.rest_rmse_m}
         if self.sources:
             out["sources"] = dict(self.sources)
         return out
@@ -145,6 +156,13 @@ class Evaluation:
             lines.append(
                 f"KITTI  t_err {self.kitti.translation_pct:.4f} %  "
                 f"r_err {self.kitti.rotation_deg_per_100m:.4f} deg/100m  ({self.kitti.segments} segments)"
+            )
+        if self.early is not None:
+            e = self.early
+            lines.append(
+                f"early map  first {e.early_poses} poses / the {e.rest_poses} after, each aligned alone: "
+                f"scale ratio {e.scale_ratio:.3f}, ATE {e.early_rmse_m:.6f} / {e.rest_rmse_m:.6f} m "
+                f"(ratio {e.error_ratio:.2f})"
             )
         if self.tracked_fraction is not None:
             lines.append(f"tracked {100.0 * self.tracked_fraction:.1f} % of {self.options.frames} frames")
@@ -186,6 +204,7 @@ def evaluate(
         rpe=rpe(asc.reference, aligned, opts.rpe_delta, opts.rpe_unit, opts.rpe_all_pairs),
         kitti=kitti,
         tracked_fraction=tracked,
+        early=early_map(asc.reference, asc.estimate, opts.align),
     )
 
 
