@@ -195,7 +195,6 @@ class Feed:
             if frame is not None:
                 yield frame
 
-
     def _idle(self, seconds: float) -> bool:
         return self.idle is not None and self.idle(min(seconds, _NAP_S))
 
