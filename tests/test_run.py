@@ -325,6 +325,45 @@ def test_pacer_gives_its_waits_to_the_idle_work() -> None:
     assert clock.events == [("sleep", 0.75)] * 3 and pacer.waited_s == pytest.approx(3 * 0.75)
 
 
+def test_pacer_prefetches_the_next_frame_when_behind() -> None:
+    """Loading takes 0.3 s on the consumer; frames come every 1 s. After handing out a late frame the pacer loads
+    the next one beside the consumer (a prefetch thread, here a load that costs the consumer nothing), so that a
+    consumer that is behind finds it ready; a prefetched frame superseded before it is asked for counts as wasted."""
+    from concurrent.futures import Future
+
+    from vslam.pacing import Pacer
+
+    clock = FakeClock()
+    beside: list[int] = []
+
+    def load(i: int) -> str:
+        clock.events.append(("load", i))
+        clock.now += 0.3
+        return f"image{i}"
+
+    def prefetch(fn, item: int) -> Future:  # type: ignore[no-untyped-def]
+        beside.append(item)
+        done: Future = Future()
+        done.set_result(f"image{item}")  # loaded on another thread: the consumer's clock does not move
+        return done
+
+    track = {0: 0.8, 1: 0.8, 2: 2.5, 5: 2.5}  # frames 2 and 5 are slow
+    pacer = Pacer(range(8), stamp=float, load=load, clock=clock, sleep=clock.sleep, prefetch=prefetch)
+    taken = []
+    for i, image in pacer:
+        assert image == f"image{i}"
+        taken.append((i, round(clock.now - 100.0, 9)))
+        clock.now += track.get(i, 0.2)
+    # 0 is asked for at its arrival (not early): loaded 0-0.3, 1 prefetched; 0 done 1.1, 1 (arrived 1.0) ready,
+    # 2 prefetched; 1 done 1.9, early for 2: ready, taken at 2.0 (early: nothing prefetched); 2 done 4.5: 3 and 4
+    # arrived, 3 dropped, 4 loaded 4.5-4.8, 5 prefetched; 4 done 5.0: 5 ready, 6 prefetched; 5 done 7.5: 6 and 7
+    # arrived, 6 dropped (its prefetch wasted), 7 loaded 7.5-7.8
+    assert taken == [(0, 0.3), (1, 1.1), (2, 2.0), (4, 4.8), (5, 5.0), (7, 7.8)]
+    assert beside == [1, 2, 5, 6] and (pacer.prefetched, pacer.prefetch_wasted) == (4, 1)
+    assert pacer.dropped == 2
+    assert [e[1] for e in clock.events if e[0] == "load"] == [0, 4, 7]
+
+
 def test_pacer_stops_during_a_wait() -> None:
     from vslam.pacing import Pacer
 
@@ -424,6 +463,23 @@ def test_corrupt_image_is_skipped_and_counted(tmp_path: Path) -> None:
     summary = json.loads((out / "summary.json").read_text())
     assert summary["skipped_frames"] == 1
     assert summary["frames"] == 7 and summary["frames_listed"] == 8
+
+
+def test_corrupt_image_is_skipped_and_counted_when_paced(tmp_path: Path) -> None:
+    """Live-camera mode reads (and may prefetch) the images itself: the unreadable last frame (never dropped) is
+    skipped and counted once, named in the log; every frame is fed, dropped or skipped."""
+    seq = tum_copy(tmp_path / "seq", 8)
+    victim = sorted((seq / "rgb").iterdir())[-1]
+    data = victim.read_bytes()
+    victim.write_bytes(data[: len(data) // 2])  # truncated PNG
+    out = tmp_path / "o"
+    proc = vslam_run(seq, "--out", out, "--sync", "--realtime", "--no-viewer", "--quiet")
+    assert proc.returncode == 0, proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert victim.name in proc.stderr and "truncated" in proc.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["skipped_frames"] == 1
+    assert summary["frames"] + summary["frames_dropped"] + summary["skipped_frames"] == 8
 
 
 def test_bad_option_values(tmp_path: Path) -> None:

@@ -4,14 +4,17 @@ Frame ``i`` (timestamp ``t_i``) *arrives* at wall time ``start + (t_i - t_0)``, 
 first frame is asked for. Each time the consumer (the tracker) asks for a frame, :class:`Pacer` gives it the
 newest frame that has arrived; when none is waiting it sleeps until the next one arrives. The frames that arrived
 while the consumer was busy and were superseded by a newer one before it asked again are *dropped*: counted in
-:attr:`Pacer.dropped` and never loaded. The last frame of the sequence is never dropped.
+:attr:`Pacer.dropped` and never loaded (unless prefetched, below). The last frame of the sequence is never
+dropped.
 
 Loading (reading and decoding an image) happens on the consumer's thread, so it is placed where it costs least:
 a frame that has not arrived yet is loaded *before* the sleep until its arrival (the wait hides the decoding);
 when the consumer is late, the pacer first skips over the frames that have already been superseded, looking only
-at their timestamps (``stamp``), and then loads only the one it hands out. When the items cannot be looked at
-without decoding (a video), the items are the decoded frames themselves and the superseded ones are decoded and
-dropped.
+at their timestamps (``stamp``), and then loads only the one it hands out. With ``prefetch`` (a thread beside the
+consumer), a consumer that is behind does not wait for that load either: after handing out a late frame the
+pacer starts loading the next one, which has usually arrived by the time the consumer asks. When the items cannot
+be looked at without decoding (a video), the items are the decoded frames themselves and the superseded ones are
+decoded and dropped.
 
 The clock and the sleep are injected, so that the schedule can be tested with made-up timings::
 
@@ -25,6 +28,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import Future
 from typing import Generic, TypeVar
 
 T = TypeVar("T")
@@ -48,6 +52,11 @@ class Pacer(Generic[T, R]):
             until it arrives: it waits at most about that long for something to do and does it (it may run past
             the arrival: the frame is then taken late, and dropped only if a newer one has arrived meanwhile);
             returns False when there is nothing to wait for, and the pacer sleeps instead.
+        prefetch: runs a load beside the consumer (e.g. a one-thread ``ThreadPoolExecutor.submit``): after
+            handing out a frame that came late, the pacer starts loading the next frame at once, so that when
+            the consumer asks again (that frame arrived meanwhile: it is behind) the frame is ready instead of
+            being loaded then; if a newer frame has arrived by then, the prefetched one is dropped all the same
+            (the only case in which a dropped frame was loaded: :attr:`prefetch_wasted`).
     """
 
     def __init__(
@@ -59,6 +68,7 @@ class Pacer(Generic[T, R]):
         sleep: Callable[[float], None] = time.sleep,
         should_stop: Callable[[], bool] | None = None,
         idle: Callable[[float], bool] | None = None,
+        prefetch: Callable[[Callable[[T], R], T], Future[R]] | None = None,
     ) -> None:
         self._items = items
         self._stamp = stamp
@@ -67,6 +77,11 @@ class Pacer(Generic[T, R]):
         self._sleep = sleep
         self._should_stop = should_stop
         self._idle = idle
+        self._prefetch = prefetch
+        self.prefetched: int = 0
+        """Frames loaded beside the consumer (``prefetch``)."""
+        self.prefetch_wasted: int = 0
+        """Prefetched frames that were dropped (superseded before the consumer asked)."""
         self.taken: int = 0
         """Items handed out so far."""
         self.dropped: int = 0
@@ -95,17 +110,27 @@ class Pacer(Generic[T, R]):
             self._sleep(when - now)
             self.waited_s += max(0.0, min(self._clock(), when) - now)
 
+    def _take(self, item: T, ahead: tuple[T, Future[R]] | None) -> R:
+        """``item`` loaded: the prefetched load when it is that item, otherwise a load now."""
+        if ahead is not None:
+            if ahead[0] is item:
+                return ahead[1].result()
+            self.prefetch_wasted += 1
+        return self._load(item)
+
     def __iter__(self) -> Iterator[tuple[T, R]]:
         it = iter(self._items)
         held: object = next(it, _END)  # the oldest item not handed out or dropped yet
+        ahead: tuple[T, Future[R]] | None = None  # the item being loaded beside the consumer
         while held is not _END:
             pending: T = held  # type: ignore[assignment]
             held = _END
             if self.start is None:
                 self.start, self._t0 = self._clock(), self._stamp(pending)
             arrival = self.arrival(pending)
-            if arrival > self._clock():  # early: load it while waiting for it
-                chosen, loaded = pending, self._load(pending)
+            late = arrival <= self._clock()
+            if not late:  # early: load it while waiting for it
+                chosen, loaded = pending, self._take(pending, ahead)
                 if not self._wait_until(arrival):
                     return
             else:  # late: skip to the newest arrived item, looking only at timestamps
@@ -120,8 +145,15 @@ class Pacer(Generic[T, R]):
                     else:
                         held = candidate
                         break
-                loaded = self._load(chosen)
+                loaded = self._take(chosen, ahead)
+            ahead = None
             self.taken += 1
+            if late and self._prefetch is not None:  # behind: the next frame is likely late too
+                if held is _END:
+                    held = next(it, _END)
+                if held is not _END:
+                    ahead = (held, self._prefetch(self._load, held))  # type: ignore[arg-type]
+                    self.prefetched += 1
             yield chosen, loaded
             if held is _END:
                 held = next(it, _END)

@@ -11,6 +11,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import ExitStack, contextmanager
 from types import FrameType
 from typing import TYPE_CHECKING, Any
@@ -160,16 +161,15 @@ class Feed:
         own = self._realtime and isinstance(self._sequence, FileSequence)
         return self._skipped if own else self._sequence.skipped
 
-    def _decode(self, ref: FrameRef) -> Frame | None:
-        """One listed image file as a frame (as :meth:`FileSequence.frames` reads it); ``None`` if unreadable."""
+    def _decode(self, ref: FrameRef) -> Frame | str:
+        """One listed image file as a frame (as :meth:`FileSequence.frames` reads it), or why it is unreadable.
+        (It may run on the prefetch thread, for a frame that is then dropped: the consumer counts the skips.)"""
         from vslam.sources import Frame
         from vslam.sources.base import check_size, decode_gray, read_depth
 
         image, reason = decode_gray(ref.path)
         if image is None:
-            self._skipped += 1
-            log.warning("skipping frame %d: %s: %s", ref.index, ref.path, reason)
-            return None
+            return f"{ref.path}: {reason}"
         camera = self._sequence.camera
         check_size(camera, image.shape[1], image.shape[0], ref.path)
         depth = read_depth(ref, camera.depth_scale or 5000.0, image.shape) if self._sequence.with_depth else None
@@ -185,15 +185,21 @@ class Feed:
             yield from read_ahead(iter(self._sequence), READ_AHEAD_FRAMES, self._should_stop)
             return
         sequence = self._sequence
-        if isinstance(sequence, FileSequence):  # timestamps known up front: superseded images are never read
-            self._pacer = Pacer(sequence.refs, lambda r: r.timestamp, self._decode, sleep=_nap,
-                                should_stop=self._should_stop, idle=self._idle)
-        else:  # a video: decoded in order, the superseded frames dropped after decoding
+        if not isinstance(sequence, FileSequence):  # a video: decoded in order, superseded frames dropped after
             self._pacer = Pacer(iter(sequence), lambda f: f.timestamp, lambda f: f, sleep=_nap,
                                 should_stop=self._should_stop, idle=self._idle)
-        for _, frame in self._pacer:
-            if frame is not None:
-                yield frame
+            yield from (frame for _, frame in self._pacer)
+            return
+        # timestamps known up front: superseded images are never read (but for a prefetched one)
+        with ThreadPoolExecutor(1, thread_name_prefix="vslam-decode") as pool:
+            self._pacer = Pacer(sequence.refs, lambda r: r.timestamp, self._decode, sleep=_nap,
+                                should_stop=self._should_stop, idle=self._idle, prefetch=pool.submit)
+            for ref, frame in self._pacer:
+                if isinstance(frame, str):
+                    self._skipped += 1
+                    log.warning("skipping frame %d: %s", ref.index, frame)
+                else:
+                    yield frame
 
     def _idle(self, seconds: float) -> bool:
         return self.idle is not None and self.idle(min(seconds, _NAP_S))
