@@ -9,6 +9,7 @@ from vslam.slam.geometry import optimize_pose, project, triangulate
 from vslam.slam.map import Map
 from vslam.slam.matching import (
     PixelGrid,
+    best_matches,
     hamming,
     hamming_matrix,
     hamming_pairs,
@@ -74,6 +75,36 @@ def test_mutual_best_pairs_agree_with_the_dense_masked_matrix() -> None:
         ok = (part[:, 0] <= 50) & (part[:, 0] < 0.6 * part[:, 1]) & (masked.argmin(0)[best] == np.arange(nq))
         np.testing.assert_array_equal(got_q, np.flatnonzero(ok), err_msg=f"trial {trial}")
         np.testing.assert_array_equal(got_p, best[ok], err_msg=f"trial {trial}")
+
+
+@pytest.mark.parametrize("ratio", [None, 0.8])
+def test_best_matches_agree_with_the_dense_masked_matrix(ratio: float | None) -> None:
+    """Each query's best candidate (ties: its first pair), kept under ``max_dist`` and the ratio to its second
+    best; each point then to its closest query (ties: the lowest). The same from pairs grouped by query (no sort,
+    as PixelGrid returns them) and from the query groups in another order (sorted first)."""
+    rng = np.random.default_rng(9)
+    big = np.iinfo(np.int32).max
+    for trial in range(40):
+        nq, npt = rng.integers(2, 40, 2)
+        dense = rng.integers(0, 60, (nq, npt)).astype(np.int32)  # small range: many ties
+        mask = rng.random((nq, npt)) < 0.3
+        masked = np.where(mask, dense, big).astype(np.int64)
+        qi, pi = np.nonzero(mask)
+        best = masked.argmin(1)  # the first of equal minima: the pair order
+        part = np.sort(masked, axis=1)
+        ok = part[:, 0] <= 40
+        if ratio is not None:
+            ok &= part[:, 0] < ratio * part[:, 1]
+        want: dict[int, tuple[int, int]] = {}  # point -> (distance, query), the closest, then the lowest query
+        for q in np.flatnonzero(ok).tolist():
+            cand = (int(part[q, 0]), q)
+            want[int(best[q])] = min(want.get(int(best[q]), cand), cand)
+        want_pairs = sorted((q, p) for p, (_, q) in want.items())
+        blocks = np.argsort(rng.permutation(nq)[qi], kind="stable")  # query groups shuffled, inside kept
+        for order in (np.arange(len(qi)), blocks):
+            got_q, got_p, got_d = best_matches(qi[order], pi[order], dense[qi, pi][order], 40, ratio)
+            assert sorted(zip(got_q.tolist(), got_p.tolist(), strict=True)) == want_pairs, f"trial {trial}"
+            np.testing.assert_array_equal(got_d, dense[got_q, got_p])
 
 
 @pytest.mark.parametrize("dense", [True, False])
