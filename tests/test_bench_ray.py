@@ -26,6 +26,7 @@ import pytest
 
 from vslam.bench import RunSpec, SuiteEntry, bench, load_suite, parse_sweep
 from vslam.bench.ray_runner import import_ray, run_task, task_input
+from vslam.bench.table import TABLE_HEADER
 from vslam.cli import main
 from vslam.trajectory.io import Trajectory, write_trajectory
 
@@ -49,8 +50,9 @@ needs_proc = pytest.mark.skipif(not Path("/proc/self/stat").is_file(), reason="n
 
 #: keys of summary.json / results.json whose values are timings or memory, different in every run
 TIMING = re.compile(r"(_s|fps|_ms_\w+|_ms|_mb)$")
-#: columns of the Markdown table that hold timings (0-based, after the leading '|')
-TIMING_COLUMNS = (7, 8, 9, 10, 12, 13)
+#: columns of the Markdown table that hold timings or memory (0-based, after the leading '|'), by their headers
+TIMING_COLUMNS = tuple(i for i, c in enumerate(TABLE_HEADER.strip().strip("|").split("|")) if c.strip() in (
+    "track ms median", "track ms p95", "frame ms median / p95", "feed fps", "finish s", "peak MB"))
 
 
 # ------------------------------------------------------------------------------------------------ helpers

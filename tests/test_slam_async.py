@@ -67,8 +67,10 @@ def test_initialization_in_the_worker_tries_the_same_frames_as_in_line() -> None
 @pytest.mark.slow
 def test_live_initialization_tracks_the_frames_that_came_during_its_attempt() -> None:
     """Live camera: frames that come while an initialization attempt runs in the worker are kept, not tried, and
-    tracked once an attempt succeeds; the frames fed here flat out come much faster than attempts end, so some are
-    kept. Every frame after the second initial keyframe gets a pose, and the map is as good as in line."""
+    tracked once an attempt succeeds. The frames are fed at the sequence's rate, the waits for them given to
+    ``Slam.idle`` (as ``vslam run --realtime`` does; no frame is dropped here): an attempt takes several frame
+    periods, so some are kept. The kept frames of the attempt that succeeded get poses, and the frames after it
+    (>= 95 %, the bound of the sample's other runs), and the map is as good as in line."""
     sequence = vslam.sources.open_sequence(SAMPLE)
     frames = list(sequence)[:60]
     camera = sequence.camera
@@ -76,18 +78,29 @@ def test_live_initialization_tracks_the_frames_that_came_during_its_attempt() ->
                       live=True)
     try:
         assert slam.wait_ready()
-        kept = 0
+        kept: set[int] = set()  # frames kept at some point (a failed attempt's are let go)
+        kept_at_success: set[int] = set()  # those of the attempt that succeeded
+        start = time.monotonic()
         for f in frames:
-            result = slam.track(f.image, f.timestamp)
-            kept += result.state == vslam.TrackingState.NOT_INITIALIZED and len(slam.start.kept) > 0
+            arrival = start + f.timestamp - frames[0].timestamp
+            while (left := arrival - time.monotonic()) > 0:
+                if not slam.idle(left):
+                    time.sleep(left)
+            before = {k.index for k in slam.start.kept}
+            initialized = slam.initialized_at_frame is not None
+            slam.track(f.image, f.timestamp)
+            kept |= {k.index for k in slam.start.kept}
+            if not initialized and slam.initialized_at_frame is not None:
+                kept_at_success = before
         slam.finish()
     finally:
         slam.close()
-    assert kept > 0
+    assert kept and kept_at_success
     assert slam.initialized_at_frame is not None and slam.initialized_at_frame <= 30
     indices, stamps, cam_from_world = slam.trajectory()
+    assert kept_at_success <= set(indices.tolist()), (sorted(kept_at_success), indices)
     after = [i for i in indices.tolist() if i > slam.initialized_at_frame]  # the kept frames and those after them
-    assert after == list(range(slam.initialized_at_frame + 1, len(frames))), indices
+    assert len(after) >= 0.95 * (len(frames) - slam.initialized_at_frame - 1), indices
     assert len(indices) >= 0.95 * (len(frames) - int(indices[0]))  # between the initial keyframes: as in line
     assert sequence.groundtruth is not None
     ev = evaluate(sequence.groundtruth, Trajectory(stamps, invert_pose(cam_from_world)), EvalOptions(align="sim3"))
