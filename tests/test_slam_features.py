@@ -53,7 +53,8 @@ def _reference(config: SlamConfig, camera: Camera, pts: np.ndarray, score: np.nd
     out: list[int] = []
     for lv in range(config.n_levels):
         budget, cell, cols, rows, per_cell = _grid(config, camera, lv)
-        mine = sorted((i for i in range(len(pts)) if octaves[i] == lv), key=lambda i: -score[i])  # stable
+        # by decreasing score, ties by row, then column
+        mine = sorted((i for i in range(len(pts)) if octaves[i] == lv), key=lambda i: (-score[i], pts[i][1], pts[i][0]))
         counts: dict[int, int] = {}
         picked, spare = [], []
         for i in mine:
@@ -114,9 +115,13 @@ class _CountingOrb:
 
 
 def test_one_pyramid_one_detection_and_one_description_per_level(monkeypatch: pytest.MonkeyPatch) -> None:
+    """One pyramid, and per level one description and one detection once the extractor knows the level: a
+    first look for strong corners only, where the previous image's level had enough of them (the sample's
+    levels do not: the first image tries them, the next ones detect at once down to the weak threshold)."""
     extractor = OrbExtractor(Camera.load(CAMERA), SlamConfig.for_image(640, 480))
     counting = [_CountingOrb(orb) for orb in extractor._orbs]
-    extractor._orbs = counting  # type: ignore[assignment]
+    strong = [_CountingOrb(orb) for orb in extractor._strong_orbs]
+    extractor._orbs, extractor._strong_orbs = counting, strong  # type: ignore[assignment]
     resizes: list[tuple[int, int]] = []
     real_resize = cv2.resize
 
@@ -125,10 +130,42 @@ def test_one_pyramid_one_detection_and_one_description_per_level(monkeypatch: py
         return real_resize(src, size, **kw)
 
     monkeypatch.setattr(cv2, "resize", resize)
-    features = extractor(_frames()[0])
-    assert len(features) > 500
+    first, second = _frames()[:2]
+    assert len(extractor(first)) > 500
     assert [c.calls for c in counting] == [["detect", "compute"]] * len(counting)
+    assert [c.calls for c in strong] == [["detect"]] * len(strong)
+    assert extractor._strong_enough == [False] * len(counting)
+    for c in counting + strong:
+        c.calls.clear()
+    resizes.clear()
+    assert len(extractor(second)) > 500
+    assert [c.calls for c in counting] == [["detect", "compute"]] * len(counting)
+    assert [c.calls for c in strong] == [[]] * len(strong)
     assert len(resizes) == len(counting) - 1  # each coarser level once
+
+
+@pytest.mark.parametrize("sequence", ["teddy", "kitti_07"])
+def test_the_features_do_not_depend_on_looking_for_strong_corners_first(sequence: str) -> None:
+    """A level with enough corners of ``fast_threshold`` gets them from a detection at that threshold, the others
+    from one down to ``fast_threshold_min``: the same candidates (scores and the non-maximum suppression among
+    the strong do not depend on the threshold), hence the same features, either way. On KITTI the fine levels have
+    enough strong corners; on teddy none has."""
+    if sequence == "teddy":
+        images, camera = _frames(), Camera.load(CAMERA)
+    else:
+        folder = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti_07" / "sequences" / "07"
+        if not folder.is_dir():
+            pytest.skip(f"shared data not available: {folder}")
+        images = [cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) for p in sorted((folder / "image_0").glob("*.png"))[:60:20]]
+        camera = Camera.load(Path(__file__).resolve().parents[1] / "calib" / "kitti_04-12.yaml")
+    config = SlamConfig.for_image(camera.width, camera.height)
+    guessing, weak_only = OrbExtractor(camera, config), OrbExtractor(camera, config)
+    for image in images:
+        weak_only._strong_enough = [False] * config.n_levels
+        a, b = guessing(image), weak_only(image)
+        for name in ("pixels", "octaves", "angles", "descriptors"):
+            np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+    assert any(guessing._strong_enough) == (sequence == "kitti_07")
 
 
 def test_features_are_opencv_orb_corners_with_its_descriptors() -> None:

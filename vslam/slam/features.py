@@ -89,6 +89,9 @@ class OrbExtractor:
         """The grid of each pyramid level, coarser levels with larger cells."""
         self._orbs: list[cv2.ORB] = []
         """One single-level ORB per pyramid level: detects that level's candidates and describes its kept ones."""
+        self._strong_orbs: list[cv2.ORB] = []
+        """The same with the ``fast_threshold`` of strong corners: a level with enough of them has the same
+        candidates (:meth:`candidates`), found for less."""
         self._sizes: list[tuple[int, int]] = []
         """``(width, height)`` of each level image."""
         for lv, budget in enumerate(budgets):
@@ -100,8 +103,15 @@ class OrbExtractor:
             self._orbs.append(cv2.ORB_create(
                 nfeatures=int(round(budget * self.candidate_factor)), nlevels=1, edgeThreshold=self.edge_px,
                 patchSize=31, fastThreshold=config.fast_threshold_min, scoreType=cv2.ORB_FAST_SCORE))
+            self._strong_orbs.append(cv2.ORB_create(
+                nfeatures=int(round(budget * self.candidate_factor)), nlevels=1, edgeThreshold=self.edge_px,
+                patchSize=31, fastThreshold=config.fast_threshold, scoreType=cv2.ORB_FAST_SCORE))
             scale = config.scale_factor**lv
             self._sizes.append((int(round(camera.width / scale)), int(round(camera.height / scale))))
+        self._wanted = [int(round(g.budget * self.candidate_factor)) for g in self.levels]
+        """Candidates detected on each level (the ORBs' ``nfeatures``)."""
+        self._strong_enough = [True] * config.n_levels
+        """Per level: whether the last image had enough strong corners (:meth:`_detect`)."""
 
     def pyramid(self, image: np.ndarray) -> list[np.ndarray]:
         """The level images of a ``(H, W)`` uint8 image, finest first; each resized from the one above (bilinear,
@@ -117,7 +127,7 @@ class OrbExtractor:
                                                             np.ndarray]:
         """The candidates of each level image: ``(keypoints per level, in level pixels, with their orientations;
         positions (N, 2) in level-0 pixels, FAST scores (N,), levels (N,))``, levels in turn."""
-        keypoints = [orb.detect(img, None) for orb, img in zip(self._orbs, levels, strict=False)]
+        keypoints = [self._detect(lv, img) for lv, img in enumerate(levels)]
         pts, score, octaves = [], [], []
         for lv, kps in enumerate(keypoints):
             if kps:
@@ -130,6 +140,24 @@ class OrbExtractor:
         if not pts:
             return keypoints, np.zeros((0, 2)), np.zeros(0), np.zeros(0, np.int64)
         return keypoints, np.concatenate(pts), np.concatenate(score), np.concatenate(octaves)
+
+    def _detect(self, level: int, image: np.ndarray) -> list[cv2.KeyPoint]:
+        """The level's candidates: FAST corners down to ``fast_threshold_min``, the best ``candidate_factor`` x
+        its budget by score, with orientations. A FAST corner's score does not depend on the detection threshold,
+        nor does the non-maximum suppression among corners of at least a threshold, so when the level has that
+        many corners of ``fast_threshold`` they are the candidates, and the weak corners need not be looked for.
+        Whether to look for the strong ones first is learnt from the previous image's level (a guess: the
+        candidates are the same either way, only their order in the list differs, which :meth:`distribute` does
+        not depend on)."""
+        wanted = self._wanted[level]
+        if self._strong_enough[level]:  # the level had enough strong corners in the previous image: try them
+            strong = self._strong_orbs[level].detect(image, None)
+            if len(strong) >= wanted:
+                return strong
+        found = self._orbs[level].detect(image, None)
+        strongest = np.fromiter((k.response for k in found), np.float64, len(found))
+        self._strong_enough[level] = int((strongest >= self.config.fast_threshold).sum()) >= wanted
+        return found
 
     def __call__(self, image: np.ndarray) -> Features:
         """Features ``(N <= n_features, fewer where the image has too few corners)`` of a ``(H, W)`` uint8 image."""
@@ -171,7 +199,7 @@ class OrbExtractor:
 
         ``pts`` ``(N, 2)`` level-0 pixels, ``score`` ``(N,)`` FAST scores, ``octaves`` ``(N,)`` pyramid levels.
         On each level the candidates are taken by decreasing score (strong ones, score at least
-        ``fast_threshold``, hence first; ties in candidate order) while their cell has room (``per_cell``); the
+        ``fast_threshold``, hence first; ties by row, then column) while their cell has room (``per_cell``); the
         budget is then trimmed by score, or topped up with the best strong candidates that found their cell full.
         Weak candidates thus only fill cells that have too few strong ones.
         """
@@ -181,7 +209,9 @@ class OrbExtractor:
             on_level = np.flatnonzero(octaves == lv)
             if on_level.size == 0:
                 continue
-            seq = on_level[np.argsort(-score[on_level], kind="stable")]  # strong first: their scores are higher
+            # by decreasing score (strong first: their scores are higher), ties by position: the same order
+            # whatever the order of the candidates
+            seq = on_level[np.lexsort((pts[on_level, 0], pts[on_level, 1], -score[on_level]))]
             cx = np.minimum((pts[seq, 0] / grid.cell).astype(np.int64), grid.cols - 1)
             cy = np.minimum((pts[seq, 1] / grid.cell).astype(np.int64), grid.rows - 1)
             c = cy * grid.cols + cx
