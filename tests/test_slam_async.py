@@ -111,8 +111,8 @@ def test_live_initialization_tracks_the_frames_that_came_during_its_attempt() ->
 def test_idle_time_between_frames_applies_the_back_ends_results() -> None:
     """A live camera's tracking thread waits for its next frame: ``Slam.idle`` gives that wait to the map work
     (the mapping results of keyframes, their bundle adjustments), so that a frame no longer begins with it. Fed with
-    a wait after every frame, every result is applied in the waits (none is left for the next frame to begin with),
-    and the map is as good."""
+    a wait after every frame (and at the camera's rate before the map starts), every result is applied in the waits
+    (none is left for the next frame to begin with), and the map is as good."""
     sequence = vslam.sources.open_sequence(SAMPLE)
     frames = list(sequence)[:60]
     camera = sequence.camera
@@ -121,7 +121,11 @@ def test_idle_time_between_frames_applies_the_back_ends_results() -> None:
     try:
         assert slam.wait_ready()
         assert not slam.idle(0.01)  # not initialized: nothing of the map's to wait for
-        for f in frames:
+        start = time.monotonic()
+        for f in frames:  # at the camera's rate: fed flat out, a loaded machine's attempts may outlast all frames
+            arrival = start + f.timestamp - frames[0].timestamp
+            while (left := arrival - time.monotonic()) > 0:
+                time.sleep(left)
             slam.track(f.image, f.timestamp)
             if slam.state == vslam.TrackingState.NOT_INITIALIZED:
                 continue  # the attempts are the initialization's: each frame takes what came
@@ -130,6 +134,7 @@ def test_idle_time_between_frames_applies_the_back_ends_results() -> None:
                 assert slam.idle(deadline - time.monotonic())
             assert not slam.backend.pending, "a result did not come within 1 s"
             assert not slam.idle(0.01)  # nothing left to wait for: the caller sleeps
+        assert slam.state != vslam.TrackingState.NOT_INITIALIZED
         slam.finish()
     finally:
         slam.close()
