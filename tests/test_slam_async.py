@@ -64,6 +64,15 @@ def test_initialization_in_the_worker_tries_the_same_frames_as_in_line() -> None
     assert first["process"] == first["inline"]
 
 
+def _live_sample(n: int) -> tuple[vslam.sources.Sequence, list[vslam.sources.Frame], vslam.Slam]:
+    """The sample, its first ``n`` frames, and a live-camera ``Slam`` on it with the back end in a process."""
+    sequence = vslam.sources.open_sequence(SAMPLE)
+    camera = sequence.camera
+    slam = vslam.Slam(camera, vslam.SlamConfig.for_image(camera.width, camera.height, seed=0), backend="process",
+                      live=True)
+    return sequence, list(sequence)[:n], slam
+
+
 @pytest.mark.slow
 def test_live_initialization_tracks_the_frames_that_came_during_its_attempt() -> None:
     """Live camera: frames that come while an initialization attempt runs in the worker are kept, not tried, and
@@ -71,11 +80,7 @@ def test_live_initialization_tracks_the_frames_that_came_during_its_attempt() ->
     ``Slam.idle`` (as ``vslam run --realtime`` does; no frame is dropped here): an attempt takes several frame
     periods, so some are kept. The kept frames of the attempt that succeeded get poses, and the frames after it
     (>= 95 %, the bound of the sample's other runs), and the map is as good as in line."""
-    sequence = vslam.sources.open_sequence(SAMPLE)
-    frames = list(sequence)[:60]
-    camera = sequence.camera
-    slam = vslam.Slam(camera, vslam.SlamConfig.for_image(camera.width, camera.height, seed=0), backend="process",
-                      live=True)
+    sequence, frames, slam = _live_sample(60)
     try:
         assert slam.wait_ready()
         kept: set[int] = set()  # frames kept at some point (a failed attempt's are let go)
@@ -113,11 +118,7 @@ def test_idle_time_between_frames_applies_the_back_ends_results() -> None:
     (the mapping results of keyframes, their bundle adjustments), so that a frame no longer begins with it. Fed with
     a wait after every frame (and at the camera's rate before the map starts), every result is applied in the waits
     (none is left for the next frame to begin with), and the map is as good."""
-    sequence = vslam.sources.open_sequence(SAMPLE)
-    frames = list(sequence)[:60]
-    camera = sequence.camera
-    slam = vslam.Slam(camera, vslam.SlamConfig.for_image(camera.width, camera.height, seed=0), backend="process",
-                      live=True)
+    sequence, frames, slam = _live_sample(60)
     try:
         assert slam.wait_ready()
         assert not slam.idle(0.01)  # not initialized: nothing of the map's to wait for
