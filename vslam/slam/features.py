@@ -100,12 +100,11 @@ class OrbExtractor:
             rows = max(1, int(np.ceil(camera.height / cell)))
             per_cell = max(1, int(np.ceil(budget / (cols * rows))))
             self.levels.append(LevelGrid(int(budget), float(cell), cols, rows, per_cell))
-            self._orbs.append(cv2.ORB_create(
-                nfeatures=int(round(budget * self.candidate_factor)), nlevels=1, edgeThreshold=self.edge_px,
-                patchSize=31, fastThreshold=config.fast_threshold_min, scoreType=cv2.ORB_FAST_SCORE))
-            self._strong_orbs.append(cv2.ORB_create(
-                nfeatures=int(round(budget * self.candidate_factor)), nlevels=1, edgeThreshold=self.edge_px,
-                patchSize=31, fastThreshold=config.fast_threshold, scoreType=cv2.ORB_FAST_SCORE))
+            for orbs, threshold in ((self._orbs, config.fast_threshold_min),
+                                    (self._strong_orbs, config.fast_threshold)):
+                orbs.append(cv2.ORB_create(
+                    nfeatures=int(round(budget * self.candidate_factor)), nlevels=1, edgeThreshold=self.edge_px,
+                    patchSize=31, fastThreshold=threshold, scoreType=cv2.ORB_FAST_SCORE))
             scale = config.scale_factor**lv
             self._sizes.append((int(round(camera.width / scale)), int(round(camera.height / scale))))
         self._wanted = [int(round(g.budget * self.candidate_factor)) for g in self.levels]
