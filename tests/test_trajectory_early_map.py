@@ -76,3 +76,22 @@ def test_the_evaluation_reports_it() -> None:
     assert js["early_scale_ratio"] == pytest.approx(1 / 0.9, rel=1e-9)
     assert js["early_map"]["early_poses"] == 150
     assert any(line.startswith("early map") for line in ev.summary_lines())
+
+
+def test_segment_tool_finds_where_the_scale_was_other() -> None:
+    """``tools/segment_errors.py``: a straight path whose first 10 estimated steps are half as long as the ground
+    truth's (a map at half the scale there): the first segment's relative scale is 2, the others' 1, and only the
+    first segment has an error."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
+    from segment_errors import segments
+
+    gt = np.stack([np.arange(40.0), np.zeros(40), np.zeros(40)], 1)
+    est = gt.copy()
+    est[:11, 0] = 10.0 - 0.5 * (10.0 - np.arange(11.0))  # steps 0-9 halved, meeting the ground truth at pose 10
+    rows = segments(gt, est, np.arange(40), 10, 10)
+    assert [first for first, _, _ in rows] == [0, 10, 20, 30]
+    assert [scale for _, _, scale in rows] == pytest.approx([2.0, 1.0, 1.0, 1.0])
+    assert rows[0][1] > 0 and [err for _, err, _ in rows[1:]] == pytest.approx([0.0, 0.0, 0.0])
