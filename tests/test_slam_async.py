@@ -154,3 +154,34 @@ def test_idle_does_nothing_in_line() -> None:
         slam.track(f.image, f.timestamp)
         assert not slam.idle(0.01)  # in line, every result was applied in the frame
     assert slam.initialized_at_frame is not None and slam.idle_map_s == 0.0
+
+
+def test_a_dead_worker_process_is_reported_by_poll_and_by_wait_any() -> None:
+    """The back end's worker killed with a job pending: both ways of waiting for results (``poll`` in a frame,
+    ``wait_any`` between frames) raise, naming the death, instead of waiting for ever or returning nothing."""
+    import os
+    import signal
+
+    import numpy as np
+    from ba_scene import CAMERA, arc_scene
+
+    from vslam.slam.backend import Backend
+    from vslam.slam.bundle import BundleProblem
+
+    poses, pts, _ = arc_scene(0)
+    kf, pt = np.repeat(np.arange(2), 3), np.tile(np.arange(3), 2)
+    uv = np.ones((6, 2)) * 100.0
+    problem = BundleProblem((CAMERA.fx, CAMERA.fy, CAMERA.cx, CAMERA.cy), np.arange(2), poses[:2],
+                            np.array([True, False]), np.arange(3), pts[:3], kf, pt, uv, np.ones(6))
+    backend = Backend("process")
+    try:
+        assert backend.wait_ready(60.0)
+        os.kill(backend._worker.pid, signal.SIGKILL)
+        backend._worker.join(10.0)
+        backend.submit(problem)
+        with pytest.raises(RuntimeError, match="died"):
+            backend.wait_any(0.2)
+        with pytest.raises(RuntimeError, match="died"):
+            backend.poll(wait=True)
+    finally:
+        backend.close()

@@ -95,3 +95,10 @@ def test_segment_tool_finds_where_the_scale_was_other() -> None:
     assert [first for first, _, _ in rows] == [0, 10, 20, 30]
     assert [scale for _, _, scale in rows] == pytest.approx([2.0, 1.0, 1.0, 1.0])
     assert rows[0][1] > 0 and [err for _, err, _ in rows[1:]] == pytest.approx([0.0, 0.0, 0.0])
+
+
+def test_a_part_that_never_moved_cannot_be_compared() -> None:
+    gt = _ground_truth(40)
+    poses = gt.poses.copy()
+    poses[:20, :3, 3] = 0.0  # the early estimate stood still: no alignment of its own
+    assert early_map(gt, Trajectory(gt.timestamps, poses), "sim3") is None

@@ -168,19 +168,9 @@ class Backend:
         """Finished ``(job, result)`` pairs in submission order (at most ``limit``; the others wait for the next
         call); with ``wait``, the next one at least (when any job is pending)."""
         if self.kind != "inline":
+            # a blocking wait wakes up now and then to notice a dead worker
             block = wait and bool(self._pending) and not self._done
-            while True:
-                try:
-                    # a blocking wait wakes up now and then to notice a dead worker
-                    item = self._results.get(block=block, timeout=1.0 if block else 0)
-                except queue.Empty:
-                    if self.kind == "process" and self._pending and not self._worker.is_alive():
-                        code = self._worker.exitcode
-                        raise RuntimeError(f"the back-end worker process died (exit code {code})") from None
-                    break
-                if isinstance(item, BaseException):
-                    raise RuntimeError("the back-end worker failed") from item
-                self._done.append(item)
+            while self._receive(1.0 if block else None):
                 block = False
         out = []
         while self._done and (limit is None or len(out) < limit):
@@ -192,9 +182,18 @@ class Backend:
         :meth:`poll`); returns whether a result is ready. ``inline``: every result is ready at once."""
         if self._done or not self._pending or self.kind == "inline":
             return bool(self._done)
+        return self._receive(max(timeout_s, 0.0))
+
+    def _receive(self, timeout_s: float | None) -> bool:
+        """Move one result from the worker to the finished ones, waiting at most ``timeout_s`` seconds for it
+        (``None``: not at all); returns whether one came. A worker's exception, or its process found dead with
+        jobs pending, raises."""
         try:
-            item = self._results.get(block=True, timeout=max(timeout_s, 0.0))
+            item = self._results.get(block=timeout_s is not None, timeout=timeout_s)
         except queue.Empty:
+            if self.kind == "process" and self._pending and not self._worker.is_alive():
+                code = self._worker.exitcode
+                raise RuntimeError(f"the back-end worker process died (exit code {code})") from None
             return False
         if isinstance(item, BaseException):
             raise RuntimeError("the back-end worker failed") from item

@@ -94,21 +94,22 @@ class OrbExtractor:
         candidates (:meth:`candidates`), found for less."""
         self._sizes: list[tuple[int, int]] = []
         """``(width, height)`` of each level image."""
+        self._wanted: list[int] = []
+        """Candidates detected on each level (the ORBs' ``nfeatures``)."""
         for lv, budget in enumerate(budgets):
             cell = config.grid_cell_px * config.scale_factor**lv
             cols = max(1, int(np.ceil(camera.width / cell)))
             rows = max(1, int(np.ceil(camera.height / cell)))
             per_cell = max(1, int(np.ceil(budget / (cols * rows))))
             self.levels.append(LevelGrid(int(budget), float(cell), cols, rows, per_cell))
+            self._wanted.append(int(round(budget * self.candidate_factor)))
             for orbs, threshold in ((self._orbs, config.fast_threshold_min),
                                     (self._strong_orbs, config.fast_threshold)):
                 orbs.append(cv2.ORB_create(
-                    nfeatures=int(round(budget * self.candidate_factor)), nlevels=1, edgeThreshold=self.edge_px,
-                    patchSize=31, fastThreshold=threshold, scoreType=cv2.ORB_FAST_SCORE))
+                    nfeatures=self._wanted[-1], nlevels=1, edgeThreshold=self.edge_px, patchSize=31,
+                    fastThreshold=threshold, scoreType=cv2.ORB_FAST_SCORE))
             scale = config.scale_factor**lv
             self._sizes.append((int(round(camera.width / scale)), int(round(camera.height / scale))))
-        self._wanted = [int(round(g.budget * self.candidate_factor)) for g in self.levels]
-        """Candidates detected on each level (the ORBs' ``nfeatures``)."""
         self._strong_enough = [True] * config.n_levels
         """Per level: whether the last image had enough strong corners (:meth:`_detect`)."""
 

@@ -205,27 +205,20 @@ def best_matches(
     if len(qi) == 0:
         e = np.zeros(0, np.int64)
         return e, e, np.zeros(0, np.int32)
-    missing = np.iinfo(np.int32).max
-    if np.all(qi[1:] >= qi[:-1]):  # grouped by query already (PixelGrid.pairs_within): no sort
-        heads = _run_heads(qi)
-        run = np.repeat(np.arange(len(heads)), np.diff(np.append(heads, len(qi))))
-        best_d = np.minimum.reduceat(dist, heads)
-        at_best = np.flatnonzero(dist == best_d[run])
-        first = at_best[_run_heads(run[at_best])]  # the first pair of each query at its best (a stable sort's)
-        best_q, best_p = qi[first], pi[first]
-        ok = best_d <= max_dist
-        if ratio is not None:
-            rest = dist.astype(np.int64)
-            rest[first] = missing
-            ok &= best_d < ratio * np.minimum.reduceat(rest, heads)
-    else:
-        order = np.lexsort((dist, qi))
+    if not np.all(qi[1:] >= qi[:-1]):  # PixelGrid.pairs_within gives them grouped by query already
+        order = np.argsort(qi, kind="stable")  # a query's pairs keep their order: ties go to its first
         qi, pi, dist = qi[order], pi[order], dist[order]
-        idx_first = _run_heads(qi)
-        best_q, best_p, best_d = qi[idx_first], pi[idx_first], dist[idx_first]
-        ok = best_d <= max_dist
-        if ratio is not None:
-            ok &= best_d < ratio * _second_of_run(idx_first, dist, missing)
+    heads = _run_heads(qi)
+    run = np.repeat(np.arange(len(heads)), np.diff(np.append(heads, len(qi))))
+    best_d = np.minimum.reduceat(dist, heads)
+    at_best = np.flatnonzero(dist == best_d[run])
+    first = at_best[_run_heads(run[at_best])]  # the first pair of each query at its best distance
+    best_q, best_p = qi[first], pi[first]
+    ok = best_d <= max_dist
+    if ratio is not None:
+        rest = dist.astype(np.int64)
+        rest[first] = np.iinfo(np.int32).max
+        ok &= best_d < ratio * np.minimum.reduceat(rest, heads)
     best_q, best_p, best_d = best_q[ok], best_p[ok], best_d[ok]
     # resolve conflicts: each point to its closest query
     order = np.lexsort((best_d, best_p))

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from vslam.errors import InputError
 from vslam.trajectory.align import AlignMethod, align
 from vslam.trajectory.io import Trajectory
 from vslam.trajectory.metrics import ate
@@ -82,10 +83,10 @@ def early_map(reference: Trajectory, estimate: Trajectory, method: AlignMethod,
     parts = []
     for idx in (np.arange(k), np.arange(k, n)):
         ref, est = reference.subset(idx), estimate.subset(idx)
-        src = est.positions
-        if float(np.sum((src - src.mean(axis=0)) ** 2)) <= 1e-24:
+        try:
+            alignment = align(ref, est, method)
+        except InputError:  # its estimated positions all the same
             return None
-        alignment = align(ref, est, method)
         parts.append((alignment.scale, float(ate(ref, alignment.apply(est)).stats.rmse)))
     (s_early, e_early), (s_rest, e_rest) = parts
     return EarlyMapResult(k, n - k, float(s_early), float(s_rest), e_early, e_rest)
