@@ -14,12 +14,13 @@ from hypothesis import strategies as st
 
 from vslam.slam.bundle import BundleProblem, BundleResult
 from vslam.slam.features import Features
+from vslam.slam.landmarks import representative_descriptors
 from vslam.slam.map import Map
 from vslam.transforms import make_pose, so3_exp
 
 N_KP = 30
-OPS = ("insert", "insert", "landmarks", "observe", "unobserve", "remove_landmark", "merge", "remove_keyframe",
-       "similarity", "bundle", "update")
+OPS = ("insert", "insert", "landmarks", "observe", "observe_many", "unobserve", "remove_landmark", "merge",
+       "remove_keyframe", "similarity", "bundle", "update")
 
 
 def _features(rng: np.random.Generator) -> Features:
@@ -44,6 +45,8 @@ def _apply(m: Map, op: str, rng: np.random.Generator) -> None:  # noqa: C901 - o
         if len(live):
             n = int(rng.integers(0, min(len(live), N_KP) + 1))
             point_ids[rng.choice(N_KP, n, replace=False)] = rng.choice(live, n, replace=False)
+            if n and rng.random() < 0.3:  # tracking matched one landmark at two keypoints
+                point_ids[rng.integers(0, N_KP)] = point_ids[point_ids >= 0][0]
         m.insert_keyframe(len(kfs), float(len(kfs)), _features(rng), _pose(rng), point_ids)
     elif op == "landmarks":
         ids = m.add_landmarks(rng.normal(0, 5, (5, 3)), rng.integers(0, 256, (5, 32), dtype=np.uint8), kfs[-1])
@@ -55,6 +58,17 @@ def _apply(m: Map, op: str, rng: np.random.Generator) -> None:  # noqa: C901 - o
     elif op == "observe" and len(live):
         kf_id = int(rng.choice(kfs))
         m.add_observation(int(rng.choice(live)), kf_id, int(rng.integers(0, N_KP)))
+    elif op == "observe_many" and len(live):
+        kf_id = int(rng.choice(kfs))
+        n = int(rng.integers(1, min(len(live), N_KP) + 1))
+        if rng.random() < 0.5:  # free keypoints, landmarks the keyframe does not see: the one-pass path
+            free = _free_keypoints(m, kf_id)
+            unseen = np.array([p for p in live.tolist() if kf_id not in m.observations[p]], dtype=np.int64)
+            n = min(n, len(free), len(unseen))
+            pids, kps = rng.choice(unseen, n, replace=False), rng.choice(free, n, replace=False)
+        else:  # anything, repeats included
+            pids, kps = rng.choice(live, n), rng.integers(0, N_KP, n)
+        m.add_observations(kf_id, pids, kps)
     elif op == "unobserve" and len(live):
         pid = int(rng.choice(live))
         if m.observations[pid]:
@@ -114,6 +128,14 @@ def _check(m: Map) -> None:
             assert pid in live, "a dead landmark is still observed"
             assert m.observations[pid][kf_id] == kp
             seen_by.setdefault(kf_id, set()).add(pid)
+    # the keyframe-side gathers agree with the landmark-side observations
+    some = np.array(sorted(live)[::2], dtype=np.int64)
+    kf_ids = sorted(m.keyframes)
+    rows, kfs, kps = m.observations_in(kf_ids, some)
+    assert sorted(zip(some[rows].tolist(), kfs.tolist(), kps.tolist(), strict=True)) == sorted(
+        (p, k, kp) for p in some.tolist() for k, kp in m.observations[p].items())
+    np.testing.assert_array_equal(m.count_seen(kf_ids, some), [np.isin(m.keyframes[k].point_ids, some).sum()
+                                                                for k in kf_ids])
     # covisibility: symmetric, no zero weights, equal to a count from scratch
     for a, kf in m.keyframes.items():
         for b, w in kf.covisibility.items():
@@ -238,3 +260,28 @@ def test_set_tree_rejects_what_is_not_a_tree() -> None:
     for bad in ([[ids[0], ids[1]], [ids[2], ids[1]]], [[ids[1], ids[2]], [ids[2], ids[1]]], [[ids[0], 99]]):
         with pytest.raises(ValueError):
             m.set_tree(np.array(bad))
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.integers(1, 40), min_size=1, max_size=30), st.integers(0, 2**31), st.booleans())
+def test_representative_descriptor_has_the_smallest_median_distance(counts: list[int], seed: int,
+                                                                    near: bool) -> None:
+    """Against a plain per-landmark median: ties go to the first observation (``near`` makes many ties: the
+    descriptors of a landmark differ from one base in a few bits)."""
+    rng = np.random.default_rng(seed)
+    c = np.array(counts, dtype=np.int64)
+    starts = np.concatenate([[0], np.cumsum(c)[:-1]])
+    descs = rng.integers(0, 256, (int(c.sum()), 32), dtype=np.uint8)
+    if near:
+        base = np.repeat(rng.integers(0, 256, (len(c), 32), dtype=np.uint8), c, axis=0)
+        flips = rng.random((len(descs), 32, 8)) < 0.02
+        descs = base ^ np.packbits(flips, axis=2)[..., 0]
+    got = representative_descriptors(descs, starts, c)
+    bits = np.unpackbits(descs, axis=1)
+    for i, (s0, n) in enumerate(zip(starts.tolist(), c.tolist(), strict=True)):
+        if n <= 2:
+            want = s0
+        else:
+            d = (bits[s0:s0 + n, None, :] != bits[None, s0:s0 + n, :]).sum(2)
+            want = s0 + int(np.argmin(np.median(d, axis=1)))
+        np.testing.assert_array_equal(got[i], descs[want])

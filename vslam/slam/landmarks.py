@@ -107,7 +107,10 @@ def representative_descriptors(descs: np.ndarray, starts: np.ndarray, counts: np
         rows = np.flatnonzero(counts == c)
         idx = starts[rows, None] + np.arange(c)[None, :]  # (R, c)
         w = all_words[idx]  # (R, c, 4)
-        d = np.bitwise_count(w[:, :, None, :] ^ w[:, None, :, :]).sum(axis=3, dtype=np.int32)  # (R, c, c)
+        a, b = w[:, :, None, :], w[:, None, :, :]
+        d = np.bitwise_count(a[..., 0] ^ b[..., 0]).astype(np.int32)  # (R, c, c), word by word: no short-axis sum
+        for j in range(1, w.shape[2]):
+            d += np.bitwise_count(a[..., j] ^ b[..., j])
         best = np.argmin(_median_last(d), axis=1)
         out[rows] = descs[idx[np.arange(len(rows)), best]]
     return out

@@ -11,10 +11,12 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
 
+from vslam.bow.vocabulary import BowVector
 from vslam.camera import Camera
 from vslam.slam import depth
 from vslam.slam.backend import Backend, Job, Result
@@ -41,6 +43,26 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 
+@dataclass(frozen=True)
+class _Chore:
+    """What is left of a keyframe's mapping once its landmarks are in the map and its bundle adjustment is
+    queued, none of which tracking needs at once: indexing its bag-of-words vector in the keyframe database, the
+    scale monitor's depth ratio, the query for loops and merges. Beside tracking they wait for a frame that applies
+    no back-end result (or for the wait between a live camera's frames), which evens out the tracking thread's
+    frame times: the frame that applies a mapping result is the one that also inserts the next keyframe."""
+
+    kf_id: int
+    bow: BowVector | None
+    """The keyframe's bag-of-words vector (None without a vocabulary)."""
+    cam_from_world: np.ndarray
+    """``(4, 4)`` the keyframe's pose when its new landmarks were triangulated."""
+    tracked: tuple[np.ndarray, np.ndarray, np.ndarray] | None
+    """For the scale monitor: the world positions ``(P, 3)`` and undistorted keypoints ``(P, 2)`` of the
+    landmarks the keyframe tracked before its mapping, and the keypoints ``(Q, 2)`` of its new landmarks."""
+    new_positions: np.ndarray
+    """``(Q, 3)`` the new landmarks as triangulated, world frame of ``cam_from_world``."""
+
+
 class LocalMapper:
     """Schedules and applies the mapping and local bundle-adjustment jobs of new keyframes."""
 
@@ -55,6 +77,7 @@ class LocalMapper:
         self._remove_keyframe = remove_keyframe
         self.scale_monitor = scale_monitor
         self._recent = np.zeros(0, dtype=np.int64)
+        self._chores: list[_Chore] = []
         self.applied_stale = 0
         """Bundle results dropped because a similarity correction came after their problem."""
         self.loops = LoopCloser(camera, config, the_map, backend, self._apply_ops, keyframe_view, self._table,
@@ -80,15 +103,25 @@ class LocalMapper:
         like triangulated ones when tracking rarely finds them."""
         self._recent = np.concatenate([self._recent, np.asarray(ids, dtype=np.int64)])
 
+    @property
+    def chores_pending(self) -> int:
+        """Mapped keyframes whose chores (:class:`_Chore`) have not run yet."""
+        return len(self._chores)
+
     def step(self, protected: set[int], wait: bool = False) -> int:
         """Apply a finished job (beside tracking: one per call, which bounds the cost of a frame), or with
         ``inline`` every job and the jobs they lead to; with ``wait``, everything queued. ``protected``
-        keyframes are not culled. Returns the jobs applied."""
+        keyframes are not culled. Beside tracking, a call that finds no finished job runs the chores of the
+        keyframes mapped before. Returns the jobs applied."""
         inline = self.backend.kind == "inline"
         applied = 0
         while True:
             done = self.backend.drain() if wait else self.backend.poll(limit=None if inline else 1)
             if not done:
+                if self._chores and (wait or not applied):
+                    self.run_chores()
+                    if wait:
+                        continue  # the chores may have queued loop checks
                 return applied
             for job, result in done:
                 self._apply(job, result, protected)
@@ -137,27 +170,44 @@ class LocalMapper:
         kf = m.keyframes.get(result.kf_id)
         if kf is None:
             return
-        if result.kf_words is not None and result.kf_nodes is not None and result.kf_bow is not None:
-            m.set_words(kf.id, result.kf_words, result.kf_nodes, result.kf_bow)
+        if result.kf_words is not None and result.kf_nodes is not None:
+            m.set_words(kf.id, result.kf_words, result.kf_nodes)  # the next mapping jobs group by its nodes
+        tracked = None
         if self.scale_monitor is not None:
             kp = np.flatnonzero(kf.point_ids >= 0)
             kp = kp[m.alive[kf.point_ids[kp]]]
             uv = kf.features.undistorted
-            ratio = depth_ratio(self.camera.K, job.kf.cam_from_world, m.positions[kf.point_ids[kp]], uv[kp],
-                                result.positions, uv[result.kf_keypoints])
-            log.debug("keyframe %d: new landmarks at %s of the tracked ones' depth", kf.id,
-                      "-" if ratio is None else f"{ratio:.2f}")
-            self.scale_monitor.observe(kf.id, kf.frame_index, ratio)
+            tracked = (m.positions[kf.point_ids[kp]], uv[kp], uv[result.kf_keypoints])
         touched = self._apply_mapping(kf, result, job.kf.cam_from_world, kf.scale / job.kf_scale)
         self._cull_recent(kf.id)
         if not self.mapping_pending:  # else a newer keyframe's bundle adjustment will cover this one
             problem = self.local_problem(kf)
             if problem is not None:
                 self.backend.submit(problem)
-        if self.merger is None or not self.merger.keyframe_mapped(kf):
-            self.loops.keyframe_mapped(kf)
+        self._chores.append(_Chore(kf.id, result.kf_bow, job.kf.cam_from_world, tracked, result.positions))
+        if self.backend.kind == "inline":
+            self.run_chores()
         if len(touched):
             log.debug("keyframe %d: %d landmarks touched by mapping", kf.id, len(touched))
+
+    def run_chores(self) -> None:
+        """Run the chores of the keyframes mapped so far, oldest first (:class:`_Chore`)."""
+        m = self.map
+        chores, self._chores = self._chores, []
+        for c in chores:
+            kf = m.keyframes.get(c.kf_id)
+            if kf is None:
+                continue
+            if c.bow is not None:
+                m.index_words(kf.id, c.bow)
+            if self.scale_monitor is not None and c.tracked is not None:
+                tracked_w, tracked_uv, new_uv = c.tracked
+                ratio = depth_ratio(self.camera.K, c.cam_from_world, tracked_w, tracked_uv, c.new_positions, new_uv)
+                log.debug("keyframe %d: new landmarks at %s of the tracked ones' depth", kf.id,
+                          "-" if ratio is None else f"{ratio:.2f}")
+                self.scale_monitor.observe(kf.id, kf.frame_index, ratio)
+            if self.merger is None or not self.merger.keyframe_mapped(kf):
+                self.loops.keyframe_mapped(kf)
 
     def _apply_mapping(self, kf: KeyFrame, result: MappingResult, job_pose: np.ndarray,
                        scale: float = 1.0) -> np.ndarray:
@@ -185,11 +235,11 @@ class LocalMapper:
             ids = m.add_landmarks(positions, result.descriptors[sel], kf.id,
                                   kf.colors[result.kf_keypoints[sel]])
             new_ids[sel] = ids
-            for pid, kp1, nid, kp2 in zip(ids.tolist(), result.kf_keypoints[sel].tolist(),
-                                          result.partner_ids[sel].tolist(), result.partner_keypoints[sel].tolist(),
-                                          strict=True):
-                m.add_observation(pid, kf.id, kp1)
-                m.add_observation(pid, nid, kp2)
+            m.add_observations(kf.id, ids, result.kf_keypoints[sel])
+            partner_of = result.partner_ids[sel]
+            for nid in np.unique(partner_of).tolist():
+                at = np.flatnonzero(partner_of == nid)
+                m.add_observations(nid, ids[at], result.partner_keypoints[sel][at])
             self._recent = np.concatenate([self._recent, ids])
         ids = np.union1d(new_ids[new_ids >= 0], self._apply_ops(result.ops, new_ids, update=False))
         m.update_landmarks(ids)
@@ -253,12 +303,13 @@ class LocalMapper:
         point_ids = m.landmarks_of(local)
         if len(point_ids) == 0:
             return None
-        rows, kfs, kps = m.observation_arrays(point_ids)
-        local_arr = np.array(local, dtype=np.int64)
-        outside = ~np.isin(kfs, local_arr)
-        counts = np.bincount(kfs[outside]) if outside.any() else np.zeros(0, np.int64)
+        # the other observers of the local landmarks are covisible with a local keyframe: the fixed ones are
+        # those that see the most of them (ties: the older)
+        local_set = set(local)
+        around = sorted({k for kf_id in local for k in m.keyframes[kf_id].covisibility} - local_set)
+        counts = m.count_seen(around, point_ids)
         order = np.argsort(-counts, kind="stable")
-        fixed = [int(k) for k in order[counts[order] > 0][:max_fixed]]
+        fixed = [around[i] for i in order[counts[order] > 0][:max_fixed].tolist()]
         gauge = 1 if self.config.has_depth else 2  # depth fixes the scale: one keyframe holds the gauge
         if len(fixed) < gauge:
             # gauge of a monocular map: position, orientation and scale; two fixed keyframes hold all three
@@ -269,7 +320,7 @@ class LocalMapper:
         if not local:
             return None
         return build_problem(m, self.camera, self.config, local, fixed, point_ids, self.config.ba_iterations,
-                             (rows, kfs, kps))
+                             m.observations_in(local + fixed, point_ids))
 
     def global_problem(self, iterations: int) -> BundleProblem | None:
         """A bundle adjustment of every keyframe and landmark of the map, its first two keyframes fixed (a

@@ -16,7 +16,8 @@ project thousands of them at once.
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping
+from collections import Counter
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from itertools import chain
 
@@ -168,9 +169,10 @@ class Map:
         self.keyframes[kf.id] = kf
         self.tree.add(kf.id)
         kps = np.flatnonzero(point_ids >= 0)
-        for kp, pid in zip(kps.tolist(), point_ids[kps].tolist(), strict=True):
-            if self.points.alive[pid] and kf.id not in self.observations[pid]:
-                self._observe(pid, kf.id, kp)
+        kps = kps[self.points.alive[point_ids[kps]]]
+        _, first = np.unique(point_ids[kps], return_index=True)  # a landmark matched twice: its first keypoint
+        kps = kps[np.sort(first)]
+        self._observe_many(kf.id, point_ids[kps], kps)
         best = kf.best_covisible(1)
         self.tree.attach(kf.id, best[0] if best else previous)
         ids = kf.point_ids[kf.point_ids >= 0]
@@ -214,6 +216,13 @@ class Map:
             self.database.add(kf_id, bow)
         self.version += 1
 
+    def index_words(self, kf_id: int, bow: BowVector) -> None:
+        """Index keyframe ``kf_id``'s bag-of-words vector in :attr:`database` (its words set before)."""
+        if kf_id not in self.keyframes:
+            raise KeyError(f"keyframe {kf_id} is not in the map")
+        self.database.add(kf_id, bow)
+        self.version += 1
+
     def remove_keyframe(self, kf_id: int) -> None:
         """Remove a keyframe and its observations; landmarks left with fewer than 2 observations are removed.
         Its children in the spanning tree are re-parented (see :meth:`SpanningTree.remove`)."""
@@ -253,6 +262,22 @@ class Map:
         if kf_id in self.observations[pid]:
             self._unobserve(pid, kf_id)
         self._observe(pid, kf_id, kp)
+        self.version += 1
+
+    def add_observations(self, kf_id: int, pids: np.ndarray, kps: np.ndarray) -> None:
+        """:meth:`add_observation` of landmarks ``pids`` ``(Q,)`` at keypoints ``kps`` ``(Q,)`` of keyframe
+        ``kf_id``, in that order (in one pass over their observers when the keypoints are free, the landmarks not
+        yet seen by the keyframe, and neither repeats)."""
+        pids, kps = np.asarray(pids, dtype=np.int64), np.asarray(kps, dtype=np.int64)
+        kf = self.keyframes[kf_id]
+        plain = (len(np.unique(pids)) == len(pids) and len(np.unique(kps)) == len(kps)
+                 and bool((kf.point_ids[kps] < 0).all())
+                 and not any(kf_id in self.observations[p] for p in pids.tolist()))
+        if plain:
+            self._observe_many(kf_id, pids, kps)
+        else:
+            for pid, kp in zip(pids.tolist(), kps.tolist(), strict=True):
+                self.add_observation(pid, kf_id, kp)
         self.version += 1
 
     def remove_observation(self, pid: int, kf_id: int) -> None:
@@ -537,6 +562,41 @@ class Map:
         kps = np.fromiter(chain.from_iterable(o.values() for o in obs), np.int64, total)
         return np.repeat(np.arange(len(obs), dtype=np.int64), counts), kfs, kps
 
+    def observations_in(self, kf_ids: Sequence[int], point_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray,
+                                                                                   np.ndarray]:
+        """The observations of landmarks ``point_ids`` ``(P,)`` (unique) in keyframes ``kf_ids``, as ``(row in
+        point_ids, keyframe id, keypoint)`` arrays ``(M,)``, grouped by keyframe in the order of ``kf_ids``
+        and by keypoint within one (from the keyframes' landmark ids: no loop over observations)."""
+        row_of = self._rows_of(point_ids)
+        rows, kfs, kps = [], [], []
+        for k in kf_ids:
+            pids = self.keyframes[k].point_ids
+            kp = np.flatnonzero(pids >= 0)
+            r = row_of[pids[kp]]
+            sel = r >= 0
+            rows.append(r[sel])
+            kps.append(kp[sel])
+            kfs.append(np.full(int(sel.sum()), k, dtype=np.int64))
+        if not rows:
+            return (np.zeros(0, np.int64),) * 3
+        return np.concatenate(rows), np.concatenate(kfs), np.concatenate(kps)
+
+    def count_seen(self, kf_ids: Sequence[int], point_ids: np.ndarray) -> np.ndarray:
+        """How many of the landmarks ``point_ids`` ``(P,)`` each of keyframes ``kf_ids`` observes, ``(K,)``."""
+        seen = np.zeros(len(self.points.positions), dtype=bool)
+        seen[point_ids] = True
+        counts = np.zeros(len(kf_ids), dtype=np.int64)
+        for i, k in enumerate(kf_ids):
+            pids = self.keyframes[k].point_ids
+            counts[i] = seen[pids[pids >= 0]].sum()
+        return counts
+
+    def _rows_of(self, point_ids: np.ndarray) -> np.ndarray:
+        """``(capacity,)`` the row of each landmark id in ``point_ids`` (unique), -1 for the others."""
+        row_of = np.full(len(self.points.positions), -1, dtype=np.int64)
+        row_of[point_ids] = np.arange(len(point_ids))
+        return row_of
+
     def observer_counts(self, point_ids: np.ndarray) -> dict[int, int]:
         """Keyframe id -> how many of the landmarks ``point_ids`` ``(M,)`` (-1 entries ignored) it observes."""
         counts: dict[int, int] = {}
@@ -595,6 +655,20 @@ class Map:
             oc[kf_id] = oc.get(kf_id, 0) + 1
         obs[kf_id] = kp
         kf.point_ids[kp] = pid
+
+    def _observe_many(self, kf_id: int, pids: np.ndarray, kps: np.ndarray) -> None:
+        """:meth:`_observe` of distinct live landmarks ``pids`` ``(Q,)`` not seen by keyframe ``kf_id`` yet, at
+        distinct keypoints ``kps`` ``(Q,)``: the covisibility weights counted once per other keyframe."""
+        kf = self.keyframes[kf_id]
+        obs = [self.observations[p] for p in pids.tolist()]
+        cov = kf.covisibility
+        for other, n in Counter(chain.from_iterable(obs)).items():
+            cov[other] = cov.get(other, 0) + n
+            oc = self.keyframes[other].covisibility
+            oc[kf_id] = oc.get(kf_id, 0) + n
+        for o, kp in zip(obs, kps.tolist(), strict=True):
+            o[kf_id] = kp
+        kf.point_ids[kps] = pids
 
     def _unobserve(self, pid: int, kf_id: int) -> None:
         obs = self.observations[pid]

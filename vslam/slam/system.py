@@ -197,11 +197,19 @@ class Slam:
 
     def idle(self, timeout_s: float) -> bool:
         """Map work between frames, for a caller that waits for its next frame (a live camera's, :class:`Pacer`):
-        waits at most ``timeout_s`` seconds for a back-end result and applies the one that came, so that the next
-        frame does not begin with it. Returns whether there was any to wait for (False: the caller may sleep).
+        runs the chores of the keyframes mapped so far (:meth:`LocalMapper.run_chores`), or else waits at most
+        ``timeout_s`` seconds for a back-end result and applies the one that came, so that the next frame does not
+        begin with it. Returns whether there was any work to do or wait for (False: the caller may sleep).
         The applying may run past ``timeout_s``; its time is summed in :attr:`idle_map_s`."""
-        if (self._finished or self.tracker.state == TrackingState.NOT_INITIALIZED or self.backend.kind == "inline"
-                or not self.backend.pending):
+        if self._finished or self.tracker.state == TrackingState.NOT_INITIALIZED or self.backend.kind == "inline":
+            return False
+        if self.mapper.chores_pending:
+            t0 = time.perf_counter()
+            with self._one_blas_thread():
+                self.mapper.run_chores()
+            self.idle_map_s += time.perf_counter() - t0
+            return True
+        if not self.backend.pending:
             return False
         if self.backend.wait_any(timeout_s):
             t0 = time.perf_counter()
@@ -416,6 +424,7 @@ class Slam:
     def _start_map(self, the_map: Map) -> None:
         """Make ``the_map`` the one tracked and mapped into, with new frame records and a local mapper."""
         if hasattr(self, "mapper"):
+            self.mapper.run_chores()  # the old map's last keyframes join its database
             self._loops_before = self.loop_stats()
         self.map = the_map
         self.records = FrameRecords(self.camera, self.config, self._maps_started)
