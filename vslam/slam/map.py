@@ -302,11 +302,32 @@ class Map:
         ``new`` afterwards (once for a batch of merges)."""
         if old == new or old not in self.observations or new not in self.observations:
             return
-        obs_new = self.observations[new]
-        for kf_id, kp in list(self.observations[old].items()):
-            self._unobserve(old, kf_id)
-            if kf_id not in obs_new:
-                self._observe(new, kf_id, kp)
+        obs_old, obs_new = self.observations[old], self.observations[new]
+        moved = [k for k in obs_old if k not in obs_new]
+        shared = [k for k in obs_old if k in obs_new]
+        only_new = [k for k in obs_new if k not in obs_old]
+        # covisibility, the net change of removing old and observing new in the moved keyframes: +1 between a
+        # moved keyframe and one that saw only new, -1 between two that saw both (the other pairs lose an old
+        # shared landmark and gain a new one)
+        for a in moved:
+            ca = self.keyframes[a].covisibility
+            for b in only_new:
+                ca[b] = ca.get(b, 0) + 1
+                cb = self.keyframes[b].covisibility
+                cb[a] = cb.get(a, 0) + 1
+        for i, a in enumerate(shared):
+            ca = self.keyframes[a].covisibility
+            for b in shared[i + 1:]:
+                _decrement(ca, b)
+                _decrement(self.keyframes[b].covisibility, a)
+        for kf_id, kp in obs_old.items():
+            kf = self.keyframes[kf_id]
+            if kf_id in obs_new:
+                if kf.point_ids[kp] == old:
+                    kf.point_ids[kp] = -1
+            else:
+                obs_new[kf_id] = kp
+                kf.point_ids[kp] = new
         self.points.visible[new] += self.points.visible[old]
         self.points.found[new] += self.points.found[old]
         del self.observations[old]
@@ -607,7 +628,10 @@ class Map:
 
     def n_observations(self, ids: np.ndarray) -> np.ndarray:
         """Number of observations ``(P,)`` of landmarks ``ids`` (0 for dead ones)."""
-        return np.array([len(self.observations.get(int(p), ())) for p in ids], dtype=np.int64)
+        empty: dict[int, int] = {}
+        get = self.observations.get
+        ids = np.asarray(ids, dtype=np.int64)
+        return np.fromiter(map(len, (get(p, empty) for p in ids.tolist())), np.int64, len(ids))
 
     def predict_levels(self, ids: np.ndarray, distances: np.ndarray) -> np.ndarray:
         """Predicted pyramid level ``(P,)`` of landmarks ``ids`` seen from ``distances`` ``(P,)``."""
