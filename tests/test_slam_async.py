@@ -117,7 +117,8 @@ def test_idle_time_between_frames_applies_the_back_ends_results() -> None:
     """A live camera's tracking thread waits for its next frame: ``Slam.idle`` gives that wait to the map work
     (the mapping results of keyframes, their bundle adjustments), so that a frame no longer begins with it. Fed with
     a wait after every frame (and at the camera's rate before the map starts), every result is applied in the waits
-    (none is left for the next frame to begin with), and the map is as good."""
+    (none is left for the next frame to begin with), as are the chores of the mapped keyframes (their
+    bag-of-words indexing, loop query), and the map is as good."""
     sequence, frames, slam = _live_sample(60)
     try:
         assert slam.wait_ready()
@@ -131,9 +132,10 @@ def test_idle_time_between_frames_applies_the_back_ends_results() -> None:
             if slam.state == vslam.TrackingState.NOT_INITIALIZED:
                 continue  # the attempts are the initialization's: each frame takes what came
             deadline = time.monotonic() + 1.0
-            while slam.backend.pending and time.monotonic() < deadline:
+            while (slam.backend.pending or slam.mapper.chores_pending) and time.monotonic() < deadline:
                 assert slam.idle(deadline - time.monotonic())
             assert not slam.backend.pending, "a result did not come within 1 s"
+            assert not slam.mapper.chores_pending  # the mapped keyframes' chores ran in the waits too
             assert not slam.idle(0.01)  # nothing left to wait for: the caller sleeps
         assert slam.state != vslam.TrackingState.NOT_INITIALIZED
         slam.finish()
@@ -141,6 +143,7 @@ def test_idle_time_between_frames_applies_the_back_ends_results() -> None:
         slam.close()
     assert slam.initialized_at_frame is not None and slam.idle_map_s > 0
     assert len(slam.map.keyframes) >= 5
+    assert all(k in slam.map.database for k in slam.map.keyframes)  # every keyframe's chores ran
     indices, stamps, cam_from_world = slam.trajectory()
     assert sequence.groundtruth is not None
     ev = evaluate(sequence.groundtruth, Trajectory(stamps, invert_pose(cam_from_world)), EvalOptions(align="sim3"))
