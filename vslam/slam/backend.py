@@ -29,7 +29,7 @@ from typing import Any
 from vslam.bow.vocabulary import Vocabulary, load_any
 from vslam.slam.bundle import BundleProblem, BundleResult, solve_any
 from vslam.slam.essential_graph import EssentialGraphJob, EssentialGraphResult, optimize_essential_graph
-from vslam.slam.initializer import InitJob, InitOutcome, attempt_initialization
+from vslam.slam.initializer import InitJob, InitOutcome, attempt_initialization, with_words
 from vslam.slam.keyframe_mapping import KeyframeView, MappingJob, MappingResult, map_keyframe
 from vslam.slam.loop_closing import LoopJob, LoopOutcome, verify_loop
 from vslam.slam.worker import serve
@@ -67,7 +67,8 @@ def run_job(job: Job, vocabularies: Vocabularies, should_stop: Callable[[], bool
     if isinstance(job, MappingJob):
         return map_keyframe(job, vocabularies.get(job.config.vocabulary))
     if isinstance(job, InitJob):
-        return attempt_initialization(job)
+        return with_words(attempt_initialization(job), vocabularies.get(job.config.vocabulary),
+                          job.config.bow_direct_level)
     if isinstance(job, LoopJob):
         return verify_loop(job)
     if isinstance(job, EssentialGraphJob):

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pycolmap
@@ -26,6 +27,9 @@ from vslam.slam.geometry import triangulate_checked
 from vslam.slam.matching import PixelGrid, match_by_radius
 from vslam.slam.two_view_direction import direction_profile
 from vslam.transforms import rotation_angle
+
+if TYPE_CHECKING:
+    from vslam.bow.vocabulary import Vocabulary
 
 log = logging.getLogger(__name__)
 
@@ -250,6 +254,9 @@ class InitialMap:
     """``(P, 3)`` landmark positions, world frame."""
     keypoints: tuple[np.ndarray, np.ndarray]
     """``(P,)`` keypoint of each landmark in the first and the second frame."""
+    words: tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]] | None = None
+    """``(words (N,), direct-index nodes (N,))`` of the keypoints of the first and the second frame, when the
+    attempt ran where a vocabulary was loaded (:func:`with_words`): the owner then need not compute them."""
 
 
 InitFrame = tuple[int, float, Features]
@@ -304,6 +311,16 @@ def attempt_initialization(job: InitJob) -> InitOutcome:
     points, kp1, kp2, pose2 = refined
     initial = InitialMap(((ref_index, ref_ts, f1), (index, timestamp, f2)), (np.eye(4), pose2), points, (kp1, kp2))
     return InitOutcome(matches, initial, False)
+
+
+def with_words(outcome: InitOutcome, vocabulary: Vocabulary | None, direct_level: int) -> InitOutcome:
+    """A successful outcome with the vocabulary words and direct-index nodes of its two frames' keypoints
+    (:attr:`InitialMap.words`); other outcomes, or without a vocabulary, unchanged."""
+    if outcome.initial is None or vocabulary is None:
+        return outcome
+    words = tuple(vocabulary.transform(f.descriptors, direct_level) for _, _, f in outcome.initial.frames)
+    assert len(words) == 2
+    return replace(outcome, initial=replace(outcome.initial, words=(words[0], words[1])))
 
 
 def refine_initial(camera: Camera, config: SlamConfig, points: np.ndarray, kp1: np.ndarray, kp2: np.ndarray,

@@ -133,6 +133,9 @@ class Slam:
         """Time spent applying back-end results between frames (:meth:`idle`), seconds."""
         self.start = MonocularStart(self.tracker, self.backend, cfg, live)
         """The frames and attempts of a monocular initialization."""
+        self._init_backlog: tuple[int, int, tuple[InitFrame, ...]] | None = None
+        """Live camera: the initial keyframes ``(first id, second id, frames between them)`` whose indexing and
+        in-between poses wait for the first wait between frames (:meth:`_clear_init_backlog`)."""
         self._lost_since: float | None = None
         """Timestamp of the first frame of the current run of lost frames."""
         self.localize = localize
@@ -203,9 +206,10 @@ class Slam:
         The applying may run past ``timeout_s``; its time is summed in :attr:`idle_map_s`."""
         if self._finished or self.tracker.state == TrackingState.NOT_INITIALIZED or self.backend.kind == "inline":
             return False
-        if self.mapper.chores_pending:
+        if self._init_backlog is not None or self.mapper.chores_pending:
             t0 = time.perf_counter()
             with self._one_blas_thread():
+                self._clear_init_backlog()
                 self.mapper.run_chores()
             self.idle_map_s += time.perf_counter() - t0
             return True
@@ -341,6 +345,7 @@ class Slam:
             started = self.start.finish()  # the last attempt (it may still initialize)
             if started is not None:
                 self._begin_map(started)
+        self._clear_init_backlog()
         self._apply_backend(wait=True)
         self.backend.close()
         if self.localize:  # the map stays as it was: only the frames are refined on it
@@ -424,6 +429,7 @@ class Slam:
     def _start_map(self, the_map: Map) -> None:
         """Make ``the_map`` the one tracked and mapped into, with new frame records and a local mapper."""
         if hasattr(self, "mapper"):
+            self._clear_init_backlog()
             self.mapper.run_chores()  # the old map's last keyframes join its database
             self._loops_before = self.loop_stats()
         self.map = the_map
@@ -483,17 +489,35 @@ class Slam:
         kp0, kp1 = initial.keypoints
         kf0 = m.insert_keyframe(i0, t0, f0, initial.cam_from_world[0], np.full(len(f0), -1, np.int64))
         ids = m.add_landmarks(initial.points, f0.descriptors[kp0], kf0.id, colors[kp1])
-        for pid, kp in zip(ids.tolist(), kp0.tolist(), strict=True):
-            m.add_observation(pid, kf0.id, kp)
+        m.add_observations(kf0.id, ids, kp0)
         point_ids = np.full(len(f1), -1, np.int64)
         point_ids[kp1] = ids
         kf1 = m.insert_keyframe(i1, t1, f1, initial.cam_from_world[1], point_ids, colors)
         self.records.add(i0, t0, kf0.id, np.eye(4))
         self._last_record = self.records.add(i1, t1, kf1.id, np.eye(4))
-        self._index_words(m, [kf0, kf1])
-        self._track_between(kf0, kf1, between)
+        if initial.words is not None:  # the attempt's worker computed them
+            for kf, (words, nodes) in zip((kf0, kf1), initial.words, strict=True):
+                m.set_words(kf.id, words, nodes)
+        self._init_backlog = (kf0.id, kf1.id, between)
+        if not self.start.live:  # a live camera's next frames are due: the kept frames are tracked first
+            self._clear_init_backlog()
         self.tracker.initialized(i1, i0, f1, kf1.id, kf1.cam_from_world, kf1.point_ids)
         return kf1.cam_from_world, len(ids)
+
+    def _clear_init_backlog(self) -> None:
+        """Index the initial keyframes in the keyframe database and record the poses of the frames between them
+        (none of which tracking needs at once: a live camera's frames kept during the attempt are due first)."""
+        if self._init_backlog is None:
+            return
+        k0, k1, between = self._init_backlog
+        self._init_backlog = None
+        kf0, kf1 = self.map.keyframes.get(k0), self.map.keyframes.get(k1)
+        self._index_words(self.map, [kf for kf in (kf0, kf1) if kf is not None])
+        if kf0 is not None and kf1 is not None:
+            self._track_between(kf0, kf1, between)
+        elif between:
+            log.info("frames %s between the initial keyframes left untracked: a keyframe was culled first",
+                     [f[0] for f in between])
 
     def _track_between(self, kf0: KeyFrame, kf1: KeyFrame, between: tuple[InitFrame, ...]) -> None:
         """Record the poses of the frames ``between`` the two initial keyframes (:mod:`vslam.slam.backfill`),
