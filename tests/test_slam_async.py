@@ -79,7 +79,9 @@ def test_live_initialization_tracks_the_frames_that_came_during_its_attempt() ->
     tracked once an attempt succeeds. The frames are fed at the sequence's rate, the waits for them given to
     ``Slam.idle`` (as ``vslam run --realtime`` does; no frame is dropped here): an attempt takes several frame
     periods, so some are kept. The kept frames of the attempt that succeeded get poses, and the frames after it
-    (>= 95 %, the bound of the sample's other runs), and the map is as good as in line."""
+    (>= 95 %, the bound of the sample's other runs), and the map is as good as in line. The frames between the
+    initial keyframes get theirs, and the initial keyframes their place in the keyframe database, later, in a
+    wait between frames (the kept frames are due first)."""
     sequence, frames, slam = _live_sample(60)
     try:
         assert slam.wait_ready()
@@ -107,6 +109,7 @@ def test_live_initialization_tracks_the_frames_that_came_during_its_attempt() ->
     after = [i for i in indices.tolist() if i > slam.initialized_at_frame]  # the kept frames and those after them
     assert len(after) >= 0.95 * (len(frames) - slam.initialized_at_frame - 1), indices
     assert len(indices) >= 0.95 * (len(frames) - int(indices[0]))  # between the initial keyframes: as in line
+    assert all(k in slam.map.database for k in slam.map.keyframes)  # the initial ones too, indexed in a wait
     assert sequence.groundtruth is not None
     ev = evaluate(sequence.groundtruth, Trajectory(stamps, invert_pose(cam_from_world)), EvalOptions(align="sim3"))
     assert ev.ate.stats.rmse <= MAX_ATE_M, ev.ate.stats.rmse
