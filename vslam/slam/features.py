@@ -127,21 +127,22 @@ class OrbExtractor:
                                                             np.ndarray]:
         """The candidates of each level image: ``(keypoints per level, in level pixels, with their orientations;
         positions (N, 2) in level-0 pixels, FAST scores (N,), levels (N,))``, levels in turn."""
-        keypoints = [self._detect(lv, img) for lv, img in enumerate(levels)]
+        detected = [self._detect(lv, img) for lv, img in enumerate(levels)]
+        keypoints = [kps for kps, _ in detected]
         pts, score, octaves = [], [], []
-        for lv, kps in enumerate(keypoints):
+        for lv, (kps, responses) in enumerate(detected):
             if kps:
                 # scaled in single precision, as OpenCV's multi-level ORB reports its keypoints
                 level_px = cv2.KeyPoint_convert(kps).reshape(-1, 2)
                 scale = np.float32(float(np.float32(self.config.scale_factor)) ** lv)
                 pts.append((level_px * scale).astype(np.float64))
-                score.append(np.fromiter((k.response for k in kps), np.float64, len(kps)))
+                score.append(responses)
                 octaves.append(np.full(len(kps), lv, np.int64))
         if not pts:
             return keypoints, np.zeros((0, 2)), np.zeros(0), np.zeros(0, np.int64)
         return keypoints, np.concatenate(pts), np.concatenate(score), np.concatenate(octaves)
 
-    def _detect(self, level: int, image: np.ndarray) -> list[cv2.KeyPoint]:
+    def _detect(self, level: int, image: np.ndarray) -> tuple[list[cv2.KeyPoint], np.ndarray]:
         """The level's candidates: FAST corners down to ``fast_threshold_min``, the best ``candidate_factor`` x
         its budget by score, with orientations. A FAST corner's score does not depend on the detection threshold,
         nor does the non-maximum suppression among corners of at least a threshold, so when the level has that
@@ -153,11 +154,11 @@ class OrbExtractor:
         if self._strong_enough[level]:  # the level had enough strong corners in the previous image: try them
             strong = self._strong_orbs[level].detect(image, None)
             if len(strong) >= wanted:
-                return strong
+                return strong, _responses(strong)
         found = self._orbs[level].detect(image, None)
-        strongest = np.fromiter((k.response for k in found), np.float64, len(found))
-        self._strong_enough[level] = int((strongest >= self.config.fast_threshold).sum()) >= wanted
-        return found
+        responses = _responses(found)
+        self._strong_enough[level] = int((responses >= self.config.fast_threshold).sum()) >= wanted
+        return found, responses
 
     def __call__(self, image: np.ndarray) -> Features:
         """Features ``(N <= n_features, fewer where the image has too few corners)`` of a ``(H, W)`` uint8 image."""
@@ -226,6 +227,11 @@ class OrbExtractor:
                 picked = np.concatenate([picked, leftovers[: grid.budget - len(picked)]])
             chosen.append(picked)
         return np.concatenate(chosen) if chosen else np.zeros(0, dtype=np.int64)
+
+
+def _responses(keypoints: list[cv2.KeyPoint]) -> np.ndarray:
+    """``(N,)`` float64 corner scores of OpenCV keypoints."""
+    return np.fromiter((k.response for k in keypoints), np.float64, len(keypoints))
 
 
 def scale_sigma2(config: SlamConfig, octaves: np.ndarray) -> np.ndarray:
