@@ -95,6 +95,11 @@ class SlamConfig:
     (``maps/<k>/`` in the output folder)."""
     keyframe_min_interval: int = 0
     """Frames after a keyframe before the next one may be inserted (0: a tenth of a second of frames)."""
+    mapping_queue: int = 2
+    """Keyframes that may be in the back end's mapping at once (their mapping jobs queued or running). With one,
+    a new keyframe waits for the last one's mapping result, which leaves the worker idle between the two and
+    thins the keyframes of a fast camera; with two the next one is queued behind it, and each mapping result
+    queues its local bundle adjustment, which the next mapping job interrupts (:class:`LocalMapper`)."""
     keyframe_tracked_ratio: float = 0.9
     """A keyframe is due when the frame tracks fewer than this fraction of the reference keyframe's points."""
     keyframe_urgent_ratio: float = 0.5

@@ -130,8 +130,9 @@ class LocalMapper:
                 return applied
 
     def wait_for_mapping(self, protected: set[int]) -> None:
-        """Block until no keyframe waits for its mapping, applying results as they come."""
-        while self.mapping_pending:
+        """Block until the oldest keyframe waiting for its mapping has it, applying results as they come."""
+        target = self.mapping_pending - 1
+        while self.mapping_pending > target:
             for job, result in self.backend.poll(wait=True, limit=1):
                 self._apply(job, result, protected)
 
@@ -180,7 +181,7 @@ class LocalMapper:
             tracked = (m.positions[kf.point_ids[kp]], uv[kp], uv[result.kf_keypoints])
         touched = self._apply_mapping(kf, result, job.kf.cam_from_world, kf.scale / job.kf_scale)
         self._cull_recent(kf.id)
-        if not self.mapping_pending:  # else a newer keyframe's bundle adjustment will cover this one
+        if self.mapping_pending < self.config.mapping_queue:  # else newer keyframes' adjustments will cover it
             problem = self.local_problem(kf)
             if problem is not None:
                 self.backend.submit(problem)

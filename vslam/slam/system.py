@@ -535,7 +535,8 @@ class Slam:
         r = tracked.result
         if not self.localize:
             m.count_tracking(tracked.visible, r.point_ids[r.point_ids >= 0])
-        if keyframe_ok and tracked.wants_keyframe and not self.localize and self.mapper.mapping_pending == 0:
+        if (keyframe_ok and tracked.wants_keyframe and not self.localize
+                and self.mapper.mapping_pending < self.config.mapping_queue):
             kf = m.insert_keyframe(index, timestamp, features, r.cam_from_world, r.point_ids, colors)
             if self.config.has_depth:  # close keypoints make landmarks at once (tracked from the next frame)
                 self.mapper.add_recent(rgbd.add_depth_landmarks(m, kf.id, self.camera, self.config))
