@@ -191,3 +191,32 @@ def test_a_dead_worker_process_is_reported_by_poll_and_by_wait_any() -> None:
             backend.poll(wait=True)
     finally:
         backend.close()
+
+
+@pytest.mark.slow
+def test_a_mapping_queue_of_two_keeps_the_bounds() -> None:
+    """``SlamConfig.mapping_queue = 2``, fed flat out: a second keyframe is queued behind the one being mapped
+    (two are in the back end at some point), every mapping result queues its bundle adjustment, and the run
+    meets the sample's bounds of the default (every frame after initialization tracked, ATE)."""
+    sequence = vslam.sources.open_sequence(SAMPLE)
+    camera = sequence.camera
+    config = vslam.SlamConfig.for_image(camera.width, camera.height, seed=0, mapping_queue=2)
+    slam = vslam.Slam(camera, config, backend="process")
+    most_in_mapping = 0
+    try:
+        assert slam.wait_ready()
+        frames = list(sequence)
+        for f in frames:
+            slam.track(f.image, f.timestamp)
+            most_in_mapping = max(most_in_mapping, slam.mapper.mapping_pending)
+        slam.finish()
+    finally:
+        slam.close()
+    assert most_in_mapping == 2
+    assert slam.initialized_at_frame is not None and slam.initialized_at_frame <= 30
+    indices, stamps, cam_from_world = slam.trajectory()
+    assert len([i for i in indices.tolist() if i > slam.initialized_at_frame]) >= 0.95 * (
+        len(frames) - slam.initialized_at_frame - 1)
+    assert sequence.groundtruth is not None
+    ev = evaluate(sequence.groundtruth, Trajectory(stamps, invert_pose(cam_from_world)), EvalOptions(align="sim3"))
+    assert ev.ate.stats.rmse <= MAX_ATE_M, ev.ate.stats.rmse

@@ -95,11 +95,14 @@ class SlamConfig:
     (``maps/<k>/`` in the output folder)."""
     keyframe_min_interval: int = 0
     """Frames after a keyframe before the next one may be inserted (0: a tenth of a second of frames)."""
-    mapping_queue: int = 2
+    mapping_queue: int = 1
     """Keyframes that may be in the back end's mapping at once (their mapping jobs queued or running). With one,
     a new keyframe waits for the last one's mapping result, which leaves the worker idle between the two and
     thins the keyframes of a fast camera; with two the next one is queued behind it, and each mapping result
-    queues its local bundle adjustment, which the next mapping job interrupts (:class:`LocalMapper`)."""
+    queues its local bundle adjustment, which the next mapping job interrupts (:class:`LocalMapper`). Measured
+    with two (``docs/profile.md``, 10 flat-out runs each): KITTI 07 made 70-76 keyframes instead of about 52,
+    but its ATE stayed (0.378 m median against 0.382) and its frame p95 rose to 2.02x the median (1.84x);
+    teddy's frame p95 fell to 1.56x (1.79x), its ATE 8.6 mm against 8.0."""
     keyframe_tracked_ratio: float = 0.9
     """A keyframe is due when the frame tracks fewer than this fraction of the reference keyframe's points."""
     keyframe_urgent_ratio: float = 0.5
