@@ -131,7 +131,7 @@ class LocalMapper:
 
     def wait_for_mapping(self, protected: set[int]) -> None:
         """Block until the oldest keyframe waiting for its mapping has it, applying results as they come."""
-        target = self.mapping_pending - 1
+        target = max(self.mapping_pending - 1, 0)
         while self.mapping_pending > target:
             for job, result in self.backend.poll(wait=True, limit=1):
                 self._apply(job, result, protected)

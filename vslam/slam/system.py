@@ -499,7 +499,7 @@ class Slam:
             for kf, (words, nodes) in zip((kf0, kf1), initial.words, strict=True):
                 m.set_words(kf.id, words, nodes)
         self._init_backlog = (kf0.id, kf1.id, between)
-        if not self.start.live:  # a live camera's next frames are due: the kept frames are tracked first
+        if not self.start.live or self.backend.kind == "inline":  # else the kept frames are due first
             self._clear_init_backlog()
         self.tracker.initialized(i1, i0, f1, kf1.id, kf1.cam_from_world, kf1.point_ids)
         return kf1.cam_from_world, len(ids)
