@@ -318,9 +318,9 @@ def with_words(outcome: InitOutcome, vocabulary: Vocabulary | None, direct_level
     (:attr:`InitialMap.words`); other outcomes, or without a vocabulary, unchanged."""
     if outcome.initial is None or vocabulary is None:
         return outcome
-    words = tuple(vocabulary.transform(f.descriptors, direct_level) for _, _, f in outcome.initial.frames)
-    assert len(words) == 2
-    return replace(outcome, initial=replace(outcome.initial, words=(words[0], words[1])))
+    (_, _, f1), (_, _, f2) = outcome.initial.frames
+    words = (vocabulary.transform(f1.descriptors, direct_level), vocabulary.transform(f2.descriptors, direct_level))
+    return replace(outcome, initial=replace(outcome.initial, words=words))
 
 
 def refine_initial(camera: Camera, config: SlamConfig, points: np.ndarray, kp1: np.ndarray, kp2: np.ndarray,

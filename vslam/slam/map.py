@@ -212,9 +212,9 @@ class Map:
         index its bag-of-words vector, when given, in :attr:`database`."""
         kf = self.keyframes[kf_id]
         kf.words, kf.nodes = words, nodes
-        if bow is not None:
-            self.database.add(kf_id, bow)
         self.version += 1
+        if bow is not None:
+            self.index_words(kf_id, bow)
 
     def index_words(self, kf_id: int, bow: BowVector) -> None:
         """Index keyframe ``kf_id``'s bag-of-words vector in :attr:`database` (its words set before)."""
@@ -588,7 +588,8 @@ class Map:
         """The observations of landmarks ``point_ids`` ``(P,)`` (unique) in keyframes ``kf_ids``, as ``(row in
         point_ids, keyframe id, keypoint)`` arrays ``(M,)``, grouped by keyframe in the order of ``kf_ids``
         and by keypoint within one (from the keyframes' landmark ids: no loop over observations)."""
-        row_of = self._rows_of(point_ids)
+        row_of = np.full(len(self.points.positions), -1, dtype=np.int64)  # landmark id -> row in point_ids
+        row_of[point_ids] = np.arange(len(point_ids))
         rows, kfs, kps = [], [], []
         for k in kf_ids:
             pids = self.keyframes[k].point_ids
@@ -611,12 +612,6 @@ class Map:
             pids = self.keyframes[k].point_ids
             counts[i] = seen[pids[pids >= 0]].sum()
         return counts
-
-    def _rows_of(self, point_ids: np.ndarray) -> np.ndarray:
-        """``(capacity,)`` the row of each landmark id in ``point_ids`` (unique), -1 for the others."""
-        row_of = np.full(len(self.points.positions), -1, dtype=np.int64)
-        row_of[point_ids] = np.arange(len(point_ids))
-        return row_of
 
     def observer_counts(self, point_ids: np.ndarray) -> dict[int, int]:
         """Keyframe id -> how many of the landmarks ``point_ids`` ``(M,)`` (-1 entries ignored) it observes."""

@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import time
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
@@ -207,20 +208,24 @@ class Slam:
         if self._finished or self.tracker.state == TrackingState.NOT_INITIALIZED or self.backend.kind == "inline":
             return False
         if self._init_backlog is not None or self.mapper.chores_pending:
-            t0 = time.perf_counter()
-            with self._one_blas_thread():
-                self._clear_init_backlog()
-                self.mapper.run_chores()
-            self.idle_map_s += time.perf_counter() - t0
+            self._idle_work(self._run_chores)
             return True
         if not self.backend.pending:
             return False
         if self.backend.wait_any(timeout_s):
-            t0 = time.perf_counter()
-            with self._one_blas_thread():
-                self._apply_backend(wait=False)
-            self.idle_map_s += time.perf_counter() - t0
+            self._idle_work(lambda: self._apply_backend(wait=False))
         return True
+
+    def _run_chores(self) -> None:
+        self._clear_init_backlog()
+        self.mapper.run_chores()
+
+    def _idle_work(self, work: Callable[[], None]) -> None:
+        """Run map work between frames, its time counted in :attr:`idle_map_s`."""
+        t0 = time.perf_counter()
+        with self._one_blas_thread():
+            work()
+        self.idle_map_s += time.perf_counter() - t0
 
     def _one_blas_thread(self) -> contextlib.AbstractContextManager[object]:
         """BLAS on one thread while the system works: its products are small and the second core belongs to the
