@@ -35,6 +35,20 @@ def test_triangulate_exact() -> None:
     np.testing.assert_allclose(triangulate(K, np.eye(4), pose2, uv1, uv2), pts, atol=1e-8)
 
 
+def test_triangulate_noisy_pixels_and_parallel_rays() -> None:
+    pts, pose2 = _scene(3)
+    rng = np.random.default_rng(4)
+    uv1 = project(K, np.eye(4), pts)[0] + rng.normal(0, 0.5, (len(pts), 2))
+    uv2 = project(K, pose2, pts)[0] + rng.normal(0, 0.5, (len(pts), 2))
+    est = triangulate(K, np.eye(4), pose2, uv1, uv2)
+    # half a pixel of noise at 3-8 m and a ~0.5 m baseline: centimetres, not metres
+    assert np.median(np.linalg.norm(est - pts, axis=1)) < 0.1
+    # the same pixel from two cameras shifted sideways: parallel rays, no finite point
+    shifted = make_pose(np.eye(3), [0.5, 0.0, 0.0])
+    centre = np.array([[K[0, 2], K[1, 2]]])
+    assert not np.isfinite(triangulate(K, np.eye(4), shifted, centre, centre)).all()
+
+
 def test_optimize_pose_recovers_truth_and_rejects_outliers() -> None:
     pts, truth = _scene(1)
     uv, _ = project(K, truth, pts)

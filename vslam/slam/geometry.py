@@ -39,28 +39,44 @@ def triangulate(
     uv1: np.ndarray,
     uv2: np.ndarray,
 ) -> np.ndarray:
-    """Linear (DLT) triangulation of pixel pairs ``(N, 2)``; returns world points ``(N, 3)``."""
+    """Linear (DLT) triangulation of pixel pairs ``(N, 2)``; returns world points ``(N, 3)`` (inf or NaN where
+    the two rays are parallel).
+
+    Each pair gives the four equations ``x P_3 - P_1 = 0``, ``y P_3 - P_2 = 0`` of both cameras (``P`` the 3 x 4
+    ``cam_from_world`` rows, ``(x, y)`` normalized coordinates) in the homogeneous point ``h``; the DLT point is
+    the eigenvector of the smallest eigenvalue of their 4 x 4 normal matrix ``N = [[M, n], [n^T, s]]``. It is
+    found by inverse iteration in closed form, for all pairs at once (several times faster than a batched
+    eigensolver): ``X_0 = -M^-1 n`` (the least-squares point with ``h = (X, 1)``, itself one inverse-iteration
+    step from ``(0, 0, 0, 1)``), then ``N^-1 (X_k, 1)`` in block form, ``X_{k+1} = X_0 + c M^-1 X_k / (1 + X_0 .
+    X_k)`` with ``c = s + n . X_0``; ``M^-1`` is the adjugate over the determinant. Three steps meet the
+    eigensolver's point to ~1e-10 relative on well-conditioned pairs.
+    """
     kinv = np.linalg.inv(K)
-    x1 = np.c_[uv1, np.ones(len(uv1))] @ kinv.T
-    x2 = np.c_[uv2, np.ones(len(uv2))] @ kinv.T
-    p1 = cam1_from_world[:3]
-    p2 = cam2_from_world[:3]
-    a = np.stack(
-        [
-            x1[:, 0:1] * p1[2] - p1[0],
-            x1[:, 1:2] * p1[2] - p1[1],
-            x2[:, 0:1] * p2[2] - p2[0],
-            x2[:, 1:2] * p2[2] - p2[1],
-        ],
-        axis=1,
-    )
-    # the homogeneous point is the right singular vector of the smallest singular value of each (4, 4) system,
-    # i.e. the eigenvector of the smallest eigenvalue of its normal matrix (a symmetric eigensolver is twice
-    # as fast as the SVD on a batch of 4 x 4 systems)
-    _, vectors = np.linalg.eigh(a.transpose(0, 2, 1) @ a)
-    h = vectors[:, :, 0]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return h[:, :3] / h[:, 3:4]
+    x1 = (uv1 @ kinv[:2, :2].T + kinv[:2, 2]).T
+    x2 = (uv2 @ kinv[:2, :2].T + kinv[:2, 2]).T
+    p1, p2 = cam1_from_world[:3], cam2_from_world[:3]
+    # the equations' coefficients (4 equations, 4 unknowns, N pairs): a[k, i] (N,)
+    a = np.stack([p1[2][:, None] * x1[0] - p1[0][:, None], p1[2][:, None] * x1[1] - p1[1][:, None],
+                  p2[2][:, None] * x2[0] - p2[0][:, None], p2[2][:, None] * x2[1] - p2[1][:, None]])
+    a0, a1, a2, a3 = a[:, 0], a[:, 1], a[:, 2], a[:, 3]
+    m00, m01, m02 = (a0 * a0).sum(0), (a0 * a1).sum(0), (a0 * a2).sum(0)
+    m11, m12, m22 = (a1 * a1).sum(0), (a1 * a2).sum(0), (a2 * a2).sum(0)
+    n0, n1, n2, s = (a0 * a3).sum(0), (a1 * a3).sum(0), (a2 * a3).sum(0), (a3 * a3).sum(0)
+    c00, c01, c02 = m11 * m22 - m12 * m12, m02 * m12 - m01 * m22, m01 * m12 - m02 * m11
+    c11, c12, c22 = m00 * m22 - m02 * m02, m01 * m02 - m00 * m12, m00 * m11 - m01 * m01
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        inv_det = 1.0 / (m00 * c00 + m01 * c01 + m02 * c02)
+
+        def m_inv(v: np.ndarray) -> np.ndarray:
+            return np.stack([c00 * v[0] + c01 * v[1] + c02 * v[2], c01 * v[0] + c11 * v[1] + c12 * v[2],
+                             c02 * v[0] + c12 * v[1] + c22 * v[2]]) * inv_det
+
+        x0 = m_inv(-np.stack([n0, n1, n2]))
+        c = s + (np.stack([n0, n1, n2]) * x0).sum(0)
+        x = x0
+        for _ in range(3):
+            x = x0 + m_inv(x) * (c / (1.0 + (x0 * x).sum(0)))
+        return x.T
 
 
 def triangulate_checked(

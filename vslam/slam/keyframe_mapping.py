@@ -350,8 +350,9 @@ def _fuse_into(work: _Work, view_id: int, ids: np.ndarray) -> None:
     rows = work.rows(ids)
     rows = rows[work.alive[rows]]
     pids = work.point_ids[view_id]
-    taken_rows = work.rows(pids[pids >= 0])
-    rows = np.setdiff1d(rows, taken_rows)
+    in_view = np.zeros(len(work.alive), dtype=bool)
+    in_view[work.rows(pids[pids >= 0])] = True
+    rows = np.unique(rows[~in_view[rows]])  # (a mask and a sort: several times faster than np.setdiff1d)
     if len(rows) == 0:
         return
     view = work.views[view_id]
