@@ -380,6 +380,25 @@ def test_pacer_stops_during_a_wait() -> None:
     assert clock.now < 100.3 and pacer.taken == 1
 
 
+def test_pacer_tells_when_the_next_frame_arrives() -> None:
+    """With ``peek``, while the consumer has a frame the pacer says when the next one arrives (None after the
+    last); the frames taken and dropped are the same as without."""
+    from vslam.pacing import Pacer
+
+    stamps = [0.0, 1.0, 2.0, 3.0, 4.0, 5.0]
+    clock = FakeClock()
+    pacer = Pacer(range(len(stamps)), stamp=lambda i: stamps[i], load=lambda i: i, clock=clock, sleep=clock.sleep,
+                  peek=True)
+    seen = []
+    for i, _ in pacer:
+        seen.append((i, None if pacer.next_arrival is None else round(pacer.next_arrival - 100.0, 9)))
+        clock.now += 2.5 if i == 1 else 0.25  # frame 1 is slow: frame 2 is dropped, 3 taken late
+    assert seen == [(0, 1.0), (1, 2.0), (3, 4.0), (4, 5.0), (5, None)]
+    assert pacer.dropped == 1
+    plain, taken, _ = paced(stamps, lambda i: 2.5 if i == 1 else 0.25)
+    assert [i for i, _ in taken] == [i for i, _ in seen] and plain.dropped == 1 and plain.next_arrival is None
+
+
 def test_pacer_empty_and_single() -> None:
     assert paced([], 1.0)[1] == []
     pacer, taken, _ = paced([7.0], 1.0)

@@ -153,6 +153,46 @@ def test_idle_time_between_frames_applies_the_back_ends_results() -> None:
     assert ev.ate.stats.rmse <= MAX_ATE_M, ev.ate.stats.rmse
 
 
+@pytest.mark.slow
+def test_settle_waits_for_the_keyframe_in_mapping_when_the_frame_has_time() -> None:
+    """A live camera's frame that has time to spare before the next one (``Slam.settle``, called by ``vslam run
+    --realtime`` with the pacer's next arrival) waits for the keyframe being mapped, and its result is in the map
+    before the frame is tracked. Fed at the camera's rate; the map is as good."""
+    sequence, frames, slam = _live_sample(60)
+    try:
+        assert slam.wait_ready()
+        start = time.monotonic()
+        settled = 0
+        for f in frames:
+            arrival = start + f.timestamp - frames[0].timestamp
+            while (left := arrival - time.monotonic()) > 0:
+                time.sleep(left)
+            if slam.mapper.mapping_pending:
+                slam.settle(-1.0)  # the next frame is already due: only results already there are taken
+                if slam.mapper.mapping_pending:
+                    slam.settle(30.0)
+                    assert not slam.mapper.mapping_pending
+                    settled += 1
+            slam.track(f.image, f.timestamp)
+        slam.finish()
+    finally:
+        slam.close()
+    assert settled >= 1 and slam.settle_s > 0
+    indices, stamps, cam_from_world = slam.trajectory()
+    assert sequence.groundtruth is not None
+    ev = evaluate(sequence.groundtruth, Trajectory(stamps, invert_pose(cam_from_world)), EvalOptions(align="sim3"))
+    assert ev.ate.stats.rmse <= MAX_ATE_M, ev.ate.stats.rmse
+
+
+def test_settle_does_nothing_in_line() -> None:
+    camera = vslam.sources.open_sequence(SAMPLE).camera
+    slam = vslam.Slam(camera, vslam.SlamConfig.for_image(camera.width, camera.height, seed=0), backend="inline")
+    for f in list(vslam.sources.open_sequence(SAMPLE))[:15]:
+        slam.settle(1.0)
+        slam.track(f.image, f.timestamp)
+    assert slam.initialized_at_frame is not None and slam.settle_s == 0.0
+
+
 def test_idle_does_nothing_in_line() -> None:
     camera = vslam.sources.open_sequence(SAMPLE).camera
     slam = vslam.Slam(camera, vslam.SlamConfig.for_image(camera.width, camera.height, seed=0), backend="inline")

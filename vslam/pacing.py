@@ -57,6 +57,8 @@ class Pacer(Generic[T, R]):
             the consumer asks again (that frame arrived meanwhile: it is behind) the frame is ready instead of
             being loaded then; if a newer frame has arrived by then, the prefetched one is dropped all the same
             (the only case in which a dropped frame was loaded: :attr:`prefetch_wasted`).
+        peek: the items are cheap to look at (references with timestamps): the next one is taken from
+            ``items`` before an item is handed out, so that :attr:`next_arrival` is always known.
     """
 
     def __init__(
@@ -69,6 +71,7 @@ class Pacer(Generic[T, R]):
         should_stop: Callable[[], bool] | None = None,
         idle: Callable[[float], bool] | None = None,
         prefetch: Callable[[Callable[[T], R], T], Future[R]] | None = None,
+        peek: bool = False,
     ) -> None:
         self._items = items
         self._stamp = stamp
@@ -78,6 +81,7 @@ class Pacer(Generic[T, R]):
         self._should_stop = should_stop
         self._idle = idle
         self._prefetch = prefetch
+        self._peek = peek
         self.prefetched: int = 0
         """Frames loaded beside the consumer (``prefetch``)."""
         self.prefetch_wasted: int = 0
@@ -90,6 +94,10 @@ class Pacer(Generic[T, R]):
         """Total time slept waiting for frames to arrive, seconds."""
         self.start: float | None = None
         """Clock time of the first frame's arrival (``None`` before the first one)."""
+        self.next_arrival: float | None = None
+        """While the consumer has an item: the clock time at which the next one arrives (``None`` after the last
+        one, or when the items cannot be looked at without loading them: ``peek`` off), so that the consumer
+        knows how long it has."""
         self._t0 = 0.0
 
     def arrival(self, item: T) -> float:
@@ -154,6 +162,9 @@ class Pacer(Generic[T, R]):
                 if held is not _END:
                     ahead = (held, self._prefetch(self._load, held))  # type: ignore[arg-type]
                     self.prefetched += 1
+            if self._peek and held is _END:  # the next item's timestamp, for next_arrival
+                held = next(it, _END)
+            self.next_arrival = None if held is _END else self.arrival(held)  # type: ignore[arg-type]
             yield chosen, loaded
             if held is _END:
                 held = next(it, _END)

@@ -25,13 +25,16 @@ waiting. A frame that arrived while the tracker was busy and was superseded by a
 became free is dropped: never decoded (image files; a video's frames are decoded and dropped), never given to
 ``Slam.track``, and counted in ``frames_dropped``. An image that has not arrived yet is decoded while waiting for
 it. While the tracker waits for a frame it applies the back end's finished results (``Slam.idle``), so that
-the next frame does not begin with them. Without ``realtime`` every frame is fed as fast as the tracker takes it.
+the next frame does not begin with them; a frame that has time to spare before the next one arrives first waits
+for the keyframe being mapped (``Slam.settle``), so that it is tracked against that keyframe's new landmarks.
+Without ``realtime`` every frame is fed as fast as the tracker takes it.
 
 ``summary.json`` (:attr:`RunResult.summary`) holds at least ``frames`` (frames fed to the tracker, i.e. given
 to ``Slam.track``), ``frames_listed`` (frames of the sequence's list), ``frames_arrived`` (frames the run went
 through: fed, dropped or unreadable; ``frames_listed`` unless interrupted), ``frames_dropped`` (live-camera
 mode; 0 otherwise), ``realtime``, ``idle_map_s`` (live-camera mode: seconds spent applying back-end results
-between frames), ``frames_tracked`` (poses in ``trajectory.tum``), ``initialized_at_frame``
+between frames), ``settle_s`` (live-camera mode: seconds frames waited, before being tracked, for the keyframe
+being mapped: ``Slam.settle``), ``frames_tracked`` (poses in ``trajectory.tum``), ``initialized_at_frame``
 (0-based, counted in frames fed; ``null`` when never initialized), ``keyframes``, ``landmarks``,
 ``lost_events``, ``relocalizations`` (lost frames that found their place again in the map), ``scale_collapses``
 (monocular: scale collapses seen while mapping, :mod:`vslam.slam.scale_monitor`), ``loops_closed``,
@@ -407,6 +410,8 @@ def run_config(config: RunConfig, viewer: LiveViewer | None = None) -> RunResult
                     if feed_start is None:
                         feed_start = time.perf_counter()
                     with sigint_deferred():
+                        if feed.next_arrival is not None:  # a live camera: the time to the next frame
+                            slam.settle(feed.next_arrival - time.perf_counter())
                         result = slam.track(frame.image, frame.timestamp, frame.depth, frame.right)
                     feed_end = time.perf_counter()
                     results.append(result)
@@ -507,6 +512,7 @@ def run_config(config: RunConfig, viewer: LiveViewer | None = None) -> RunResult
         "frames_dropped": feed.dropped,
         "realtime": config.realtime,
         "idle_map_s": round(slam.idle_map_s, 3),
+        "settle_s": round(slam.settle_s, 3),
         "skipped_frames": feed.skipped + without_depth,
         "frames_tracked": len(trajectory),
         # frames with a pose in any map (an initialization attempt that succeeds in the worker makes its frame a

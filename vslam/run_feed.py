@@ -155,6 +155,12 @@ class Feed:
         return 0 if self._pacer is None else self._pacer.dropped
 
     @property
+    def next_arrival(self) -> float | None:
+        """Paced: the ``time.perf_counter()`` time at which the frame after the one handed out arrives (None when
+        not known: not paced, a video, the last frame)."""
+        return None if self._pacer is None else self._pacer.next_arrival
+
+    @property
     def skipped(self) -> int:
         from vslam.sources import FileSequence
 
@@ -193,7 +199,7 @@ class Feed:
         # timestamps known up front: superseded images are never read (but for a prefetched one)
         with ThreadPoolExecutor(1, thread_name_prefix="vslam-decode") as pool:
             self._pacer = Pacer(sequence.refs, lambda r: r.timestamp, self._decode, sleep=_nap,
-                                should_stop=self._should_stop, idle=self._idle, prefetch=pool.submit)
+                                should_stop=self._should_stop, idle=self._idle, prefetch=pool.submit, peek=True)
             for ref, frame in self._pacer:
                 if isinstance(frame, str):
                     self._skipped += 1

@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import time
+from collections import deque
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -42,6 +43,11 @@ log = logging.getLogger(__name__)
 
 SLOW_FRAME_S = 0.1
 """A frame that keeps the tracking thread longer than this is logged (``-v``) with where its time went."""
+
+SETTLE_HISTORY = 20
+"""Frames whose tracking-thread times :meth:`Slam.settle` looks at (and needs half of before it waits)."""
+SETTLE_MARGIN_S = 0.005
+"""Time :meth:`Slam.settle` leaves free beyond what the next frame is expected to take, seconds."""
 
 __all__ = ["FrameResult", "Slam", "TrackingState"]
 
@@ -130,6 +136,10 @@ class Slam:
         self._finished = False
         self._blas = ThreadpoolController()
         self._waited_s = 0.0
+        self._frame_s: deque[float] = deque(maxlen=SETTLE_HISTORY)
+        """Tracking-thread seconds of the last frames (what :meth:`settle` expects the next one to take)."""
+        self.settle_s = 0.0
+        """Time spent in :meth:`settle` waiting for and applying mapping results, seconds."""
         self.idle_map_s = 0.0
         """Time spent applying back-end results between frames (:meth:`idle`), seconds."""
         self.start = MonocularStart(self.tracker, self.backend, cfg, live)
@@ -216,6 +226,24 @@ class Slam:
             self._idle_work(lambda: self._apply_backend(wait=False))
         return True
 
+    def settle(self, seconds_to_next: float) -> None:
+        """Before tracking a live camera's frame, with ``seconds_to_next`` until the next frame arrives: when a
+        keyframe is being mapped and the frame can afford it (the time left beyond what the last frames took,
+        their 90th percentile plus :data:`SETTLE_MARGIN_S`), wait that long at most for the mapping result and
+        apply it, so that the frame is tracked against the keyframe's new landmarks, as the next frame would be
+        in line (``--sync``). Tracked without them, the frame still finds the old landmarks it shares with the
+        keyframe, asks for no keyframe, and the map gets fewer keyframes than the camera's motion calls for
+        (KITTI 07 at 10 Hz, docs/profile.md). A camera whose frames leave no time to spare never waits."""
+        if self._finished or self.backend.kind == "inline" or not self.mapper.mapping_pending \
+                or self.tracker.state == TrackingState.NOT_INITIALIZED or len(self._frame_s) < SETTLE_HISTORY // 2:
+            return
+        t0 = time.perf_counter()
+        deadline = t0 + seconds_to_next - float(np.percentile(self._frame_s, 90)) - SETTLE_MARGIN_S
+        with self._one_blas_thread():
+            while self.mapper.mapping_pending and self.backend.wait_any(deadline - time.perf_counter()):
+                self._apply_backend(wait=False)
+        self.settle_s += time.perf_counter() - t0
+
     def _run_chores(self) -> None:
         self._clear_init_backlog()
         self.mapper.run_chores()
@@ -262,6 +290,7 @@ class Slam:
         track_s, map_s = time.perf_counter() - t1 - step.map_s, map_s + step.map_s
         if pose is not None:
             self._last_pose = pose
+        self._frame_s.append(track_s + map_s)
         if track_s + map_s > SLOW_FRAME_S:
             log.info("frame %d took %.0f ms: %s", index, 1000 * (track_s + map_s), clock.describe())
         return FrameResult(index, timestamp, self.tracker.state, None if pose is None else pose.copy(), inliers,
