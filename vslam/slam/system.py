@@ -140,6 +140,8 @@ class Slam:
         """Tracking-thread seconds of the last frames (what :meth:`settle` expects the next one to take)."""
         self.settle_s = 0.0
         """Time spent in :meth:`settle` waiting for and applying mapping results, seconds."""
+        self._settled_s = 0.0
+        """:meth:`settle`'s time before the next frame: map work of that frame."""
         self.idle_map_s = 0.0
         """Time spent applying back-end results between frames (:meth:`idle`), seconds."""
         self.start = MonocularStart(self.tracker, self.backend, cfg, live)
@@ -233,7 +235,8 @@ class Slam:
         apply it, so that the frame is tracked against the keyframe's new landmarks, as the next frame would be
         in line (``--sync``). Tracked without them, the frame still finds the old landmarks it shares with the
         keyframe, asks for no keyframe, and the map gets fewer keyframes than the camera's motion calls for
-        (KITTI 07 at 10 Hz, docs/profile.md). A camera whose frames leave no time to spare never waits."""
+        (KITTI 07 at 10 Hz, docs/profile.md). A camera whose frames leave no time to spare never waits. The time
+        counts as the frame's map work (its ``map_ms``, stage "waiting for the mapper before the frame")."""
         if self._finished or self.backend.kind == "inline" or not self.mapper.mapping_pending \
                 or self.tracker.state == TrackingState.NOT_INITIALIZED or len(self._frame_s) < SETTLE_HISTORY // 2:
             return
@@ -242,6 +245,7 @@ class Slam:
         with self._one_blas_thread():
             while self.mapper.mapping_pending and self.backend.wait_any(deadline - time.perf_counter()):
                 self._apply_backend(wait=False)
+        self._settled_s += time.perf_counter() - t0
         self.settle_s += time.perf_counter() - t0
 
     def _run_chores(self) -> None:
@@ -279,6 +283,9 @@ class Slam:
                 features = rgbd.with_depth(features, depth)
             colors = _colors_at(image, features.pixels)
         map_s = t1 - t0
+        settled_s, self._settled_s = self._settled_s, 0.0
+        if settled_s:
+            clock.add("waiting for the mapper before the frame", settled_s)
         if self.tracker.state == TrackingState.NOT_INITIALIZED:
             with clock.stage("initialization"):
                 step = self._initialize(FrameInput(index, timestamp, features, colors))
@@ -290,7 +297,8 @@ class Slam:
         track_s, map_s = time.perf_counter() - t1 - step.map_s, map_s + step.map_s
         if pose is not None:
             self._last_pose = pose
-        self._frame_s.append(track_s + map_s)
+        self._frame_s.append(track_s + map_s)  # the frame's own work (settle's wait would feed on itself)
+        map_s += settled_s
         if track_s + map_s > SLOW_FRAME_S:
             log.info("frame %d took %.0f ms: %s", index, 1000 * (track_s + map_s), clock.describe())
         return FrameResult(index, timestamp, self.tracker.state, None if pose is None else pose.copy(), inliers,
