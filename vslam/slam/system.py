@@ -245,8 +245,9 @@ class Slam:
         with self._one_blas_thread():
             while self.mapper.mapping_pending and self.backend.wait_any(deadline - time.perf_counter()):
                 self._apply_backend(wait=False)
-        self._settled_s += time.perf_counter() - t0
-        self.settle_s += time.perf_counter() - t0
+        spent = time.perf_counter() - t0
+        self._settled_s += spent
+        self.settle_s += spent
 
     def _run_chores(self) -> None:
         self._clear_init_backlog()
