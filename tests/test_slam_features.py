@@ -92,6 +92,31 @@ def test_distribution_follows_the_rule() -> None:
             assert np.sum(octaves[got] == lv) <= _grid(config, camera, lv)[0]
 
 
+def test_distribution_by_level_pixels_keeps_the_order() -> None:
+    """With the candidates' positions in whole level pixels (as OpenCV's FAST finds them) the order is taken by
+    one integer key instead of a three-key sort: the same keypoints in the same order, on real frames and on
+    made-up candidates with many ties."""
+    rng = np.random.default_rng(5)
+    camera = _camera()
+    config = SlamConfig(n_features=300, n_levels=3)
+    extractor = OrbExtractor(camera, config)
+    for trial in range(5):
+        n = 900
+        octaves = rng.integers(0, 3, n)
+        scale = np.float32(config.scale_factor) ** octaves.astype(np.float32)
+        level_px = np.c_[rng.integers(0, 640, n), rng.integers(0, 480, n)] // scale[:, None].astype(int)
+        level_px = np.floor(level_px).astype(np.float64)
+        pts = (level_px.astype(np.float32) * scale[:, None]).astype(np.float64)
+        score = rng.integers(config.fast_threshold_min, 30, n).astype(np.float64)  # many ties
+        got = extractor.distribute(pts, score, octaves, level_px)
+        assert got.tolist() == extractor.distribute(pts, score, octaves).tolist(), trial
+    teddy = Camera.load(CAMERA)
+    real = OrbExtractor(teddy, SlamConfig.for_image(teddy.width, teddy.height))
+    for image in _frames():
+        _, pts, score, octaves, level_px = real.candidates(real.pyramid(image))
+        assert real.distribute(pts, score, octaves, level_px).tolist() == real.distribute(pts, score, octaves).tolist()
+
+
 def test_level_grids_follow_the_geometric_series() -> None:
     config = SlamConfig.for_image(1226, 370)
     camera = Camera(width=1226, height=370, fx=700.0, fy=700.0, cx=613.0, cy=185.0)
@@ -198,7 +223,7 @@ def test_features_are_opencv_orb_corners_with_its_descriptors() -> None:
 
 def _candidates(extractor: OrbExtractor, image: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(positions (N, 2), FAST scores (N,), levels (N,))`` of the extractor's candidates of an image."""
-    _, pts, score, octaves = extractor.candidates(extractor.pyramid(image))
+    _, pts, score, octaves, _ = extractor.candidates(extractor.pyramid(image))
     return pts, score, octaves
 
 

@@ -124,12 +124,13 @@ class OrbExtractor:
         return out
 
     def candidates(self, levels: list[np.ndarray]) -> tuple[list[list[cv2.KeyPoint]], np.ndarray, np.ndarray,
-                                                            np.ndarray]:
+                                                            np.ndarray, np.ndarray]:
         """The candidates of each level image: ``(keypoints per level, in level pixels, with their orientations;
-        positions (N, 2) in level-0 pixels, FAST scores (N,), levels (N,))``, levels in turn."""
+        positions (N, 2) in level-0 pixels, FAST scores (N,), levels (N,), positions (N, 2) in their level's
+        pixels)``, levels in turn."""
         detected = [self._detect(lv, img) for lv, img in enumerate(levels)]
         keypoints = [kps for kps, _ in detected]
-        pts, score, octaves = [], [], []
+        pts, score, octaves, on_level = [], [], [], []
         for lv, (kps, responses) in enumerate(detected):
             if kps:
                 # scaled in single precision, as OpenCV's multi-level ORB reports its keypoints
@@ -138,9 +139,11 @@ class OrbExtractor:
                 pts.append((level_px * scale).astype(np.float64))
                 score.append(responses)
                 octaves.append(np.full(len(kps), lv, np.int64))
+                on_level.append(level_px)
         if not pts:
-            return keypoints, np.zeros((0, 2)), np.zeros(0), np.zeros(0, np.int64)
-        return keypoints, np.concatenate(pts), np.concatenate(score), np.concatenate(octaves)
+            return keypoints, np.zeros((0, 2)), np.zeros(0), np.zeros(0, np.int64), np.zeros((0, 2))
+        return (keypoints, np.concatenate(pts), np.concatenate(score), np.concatenate(octaves),
+                np.concatenate(on_level).astype(np.float64))
 
     def _detect(self, level: int, image: np.ndarray) -> tuple[list[cv2.KeyPoint], np.ndarray]:
         """The level's candidates: FAST corners down to ``fast_threshold_min``, the best ``candidate_factor`` x
@@ -167,8 +170,8 @@ class OrbExtractor:
     def extract(self, image: np.ndarray) -> tuple[Features, list[np.ndarray]]:
         """:meth:`__call__` and the pyramid the features were found on (:meth:`pyramid`, finest first)."""
         levels = self.pyramid(image)
-        keypoints, pts, score, octaves = self.candidates(levels)
-        keep = self.distribute(pts, score, octaves)
+        keypoints, pts, score, octaves, level_px = self.candidates(levels)
+        keep = self.distribute(pts, score, octaves, level_px)
         first = np.cumsum([0] + [len(k) for k in keypoints])
         angles = np.zeros(len(keep), np.float32)
         desc = np.zeros((len(keep), 32), np.uint8)
@@ -195,16 +198,20 @@ class OrbExtractor:
         undistorted = self.camera.undistort_pixels(pixels) if self.camera.is_distorted else pixels.copy()
         return Features(pixels, undistorted, octaves[keep].astype(int), angles[described], desc[described]), levels
 
-    def distribute(self, pts: np.ndarray, score: np.ndarray, octaves: np.ndarray) -> np.ndarray:
+    def distribute(self, pts: np.ndarray, score: np.ndarray, octaves: np.ndarray,
+                   level_px: np.ndarray | None = None) -> np.ndarray:
         """Indices ``(K,)`` into the ``N`` candidates of the keypoints kept, level by level.
 
-        ``pts`` ``(N, 2)`` level-0 pixels, ``score`` ``(N,)`` FAST scores, ``octaves`` ``(N,)`` pyramid levels.
+        ``pts`` ``(N, 2)`` level-0 pixels, ``score`` ``(N,)`` FAST scores, ``octaves`` ``(N,)`` pyramid levels;
+        ``level_px`` ``(N, 2)``, when given, the same positions in their level's pixels (their order on a level is
+        that of ``pts``: one scale per level).
         On each level the candidates are taken by decreasing score (strong ones, score at least
         ``fast_threshold``, hence first; ties by row, then column) while their cell has room (``per_cell``); the
         budget is then trimmed by score, or topped up with the best strong candidates that found their cell full.
         Weak candidates thus only fill cells that have too few strong ones.
         """
         strong = score >= self.config.fast_threshold
+        key = _order_key(score, level_px)
         chosen: list[np.ndarray] = []
         for lv, grid in enumerate(self.levels):
             on_level = np.flatnonzero(octaves == lv)
@@ -212,7 +219,10 @@ class OrbExtractor:
                 continue
             # by decreasing score (strong first: their scores are higher), ties by position: the same order
             # whatever the order of the candidates
-            seq = on_level[np.lexsort((pts[on_level, 0], pts[on_level, 1], -score[on_level]))]
+            if key is None:
+                seq = on_level[np.lexsort((pts[on_level, 0], pts[on_level, 1], -score[on_level]))]
+            else:
+                seq = on_level[np.argsort(key[on_level], kind="stable")]
             cx = np.minimum((pts[seq, 0] / grid.cell).astype(np.int64), grid.cols - 1)
             cy = np.minimum((pts[seq, 1] / grid.cell).astype(np.int64), grid.rows - 1)
             c = cy * grid.cols + cx
@@ -227,6 +237,20 @@ class OrbExtractor:
                 picked = np.concatenate([picked, leftovers[: grid.budget - len(picked)]])
             chosen.append(picked)
         return np.concatenate(chosen) if chosen else np.zeros(0, dtype=np.int64)
+
+
+def _order_key(score: np.ndarray, level_px: np.ndarray | None) -> np.ndarray | None:
+    """One int64 key ``(N,)`` per candidate ordering by decreasing score, then row, then column, when the
+    scores and the level pixels are whole numbers (FAST scores of corners at pixel positions, as OpenCV finds
+    them): one stable argsort instead of a three-key ``np.lexsort``, the same order. ``None`` otherwise."""
+    if level_px is None or len(score) == 0:
+        return None
+    px = level_px.astype(np.int64)
+    s = score.astype(np.int64)
+    if (px != level_px).any() or (s != score).any() or px.min() < 0 or s.min() < 0:
+        return None
+    width, height, top = int(px[:, 0].max()) + 1, int(px[:, 1].max()) + 1, int(s.max())
+    return ((top - s) * height + px[:, 1]) * width + px[:, 0]
 
 
 def _responses(keypoints: list[cv2.KeyPoint]) -> np.ndarray:
