@@ -75,41 +75,33 @@ def _camera() -> Camera:
 
 
 def test_distribution_follows_the_rule() -> None:
+    """The keypoints kept are those of the rule (``_reference``), in its order, whether the candidates are ordered
+    by a three-key sort of their positions or, given their whole level pixels, by one integer key."""
     rng = np.random.default_rng(4)
     camera = _camera()
     config = SlamConfig(n_features=300, n_levels=3)
     extractor = OrbExtractor(camera, config)
     for trial in range(5):
-        # clustered corners (some cells crowded, some empty), FAST-like integer scores with many ties
+        # clustered corners (some cells crowded, some empty), FAST-like integer scores with many ties, at whole
+        # pixels of their level, scaled to level 0 in single precision as OpenCV's ORB reports them
         n = 900
         centre = rng.uniform([0, 0], [640, 480], (4, 2))
-        pts = np.clip(centre[rng.integers(0, 4, n)] + rng.normal(0, 100, (n, 2)), 0, [639.9, 479.9])
-        score = rng.integers(config.fast_threshold_min, 60, n).astype(np.float64)
         octaves = rng.integers(0, 3, n)
+        scale = (np.float32(config.scale_factor) ** octaves.astype(np.float32))[:, None]
+        level0 = np.clip(centre[rng.integers(0, 4, n)] + rng.normal(0, 100, (n, 2)), 0, [639.9, 479.9])
+        level_px = np.floor(level0 / scale)
+        pts = (level_px.astype(np.float32) * scale).astype(np.float64)
+        score = rng.integers(config.fast_threshold_min, 60, n).astype(np.float64)
+        expected = _reference(config, camera, pts, score, octaves)
         got = extractor.distribute(pts, score, octaves)
-        assert got.tolist() == _reference(config, camera, pts, score, octaves), trial
+        assert got.tolist() == expected, trial
+        assert extractor.distribute(pts, score, octaves, level_px).tolist() == expected, trial
         for lv in range(3):
             assert np.sum(octaves[got] == lv) <= _grid(config, camera, lv)[0]
 
 
-def test_distribution_by_level_pixels_keeps_the_order() -> None:
-    """With the candidates' positions in whole level pixels (as OpenCV's FAST finds them) the order is taken by
-    one integer key instead of a three-key sort: the same keypoints in the same order, on real frames and on
-    made-up candidates with many ties."""
-    rng = np.random.default_rng(5)
-    camera = _camera()
-    config = SlamConfig(n_features=300, n_levels=3)
-    extractor = OrbExtractor(camera, config)
-    for trial in range(5):
-        n = 900
-        octaves = rng.integers(0, 3, n)
-        scale = np.float32(config.scale_factor) ** octaves.astype(np.float32)
-        level_px = np.c_[rng.integers(0, 640, n), rng.integers(0, 480, n)] // scale[:, None].astype(int)
-        level_px = np.floor(level_px).astype(np.float64)
-        pts = (level_px.astype(np.float32) * scale[:, None]).astype(np.float64)
-        score = rng.integers(config.fast_threshold_min, 30, n).astype(np.float64)  # many ties
-        got = extractor.distribute(pts, score, octaves, level_px)
-        assert got.tolist() == extractor.distribute(pts, score, octaves).tolist(), trial
+def test_distribution_by_level_pixels_on_real_frames() -> None:
+    """On teddy frames, ordering the candidates by one integer key of their level pixels keeps the features."""
     teddy = Camera.load(CAMERA)
     real = OrbExtractor(teddy, SlamConfig.for_image(teddy.width, teddy.height))
     for image in _frames():
