@@ -61,7 +61,7 @@ def triangulate(
     a0, a1, a2, a3 = a[:, 0], a[:, 1], a[:, 2], a[:, 3]
     m00, m01, m02 = (a0 * a0).sum(0), (a0 * a1).sum(0), (a0 * a2).sum(0)
     m11, m12, m22 = (a1 * a1).sum(0), (a1 * a2).sum(0), (a2 * a2).sum(0)
-    n0, n1, n2, s = (a0 * a3).sum(0), (a1 * a3).sum(0), (a2 * a3).sum(0), (a3 * a3).sum(0)
+    n, s = np.stack([(a0 * a3).sum(0), (a1 * a3).sum(0), (a2 * a3).sum(0)]), (a3 * a3).sum(0)
     c00, c01, c02 = m11 * m22 - m12 * m12, m02 * m12 - m01 * m22, m01 * m12 - m02 * m11
     c11, c12, c22 = m00 * m22 - m02 * m02, m01 * m02 - m00 * m12, m00 * m11 - m01 * m01
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
@@ -71,8 +71,8 @@ def triangulate(
             return np.stack([c00 * v[0] + c01 * v[1] + c02 * v[2], c01 * v[0] + c11 * v[1] + c12 * v[2],
                              c02 * v[0] + c12 * v[1] + c22 * v[2]]) * inv_det
 
-        x0 = m_inv(-np.stack([n0, n1, n2]))
-        c = s + (np.stack([n0, n1, n2]) * x0).sum(0)
+        x0 = m_inv(-n)
+        c = s + (n * x0).sum(0)
         x = x0
         for _ in range(3):
             x = x0 + m_inv(x) * (c / (1.0 + (x0 * x).sum(0)))

@@ -237,10 +237,10 @@ class LocalMapper:
                                   kf.colors[result.kf_keypoints[sel]])
             new_ids[sel] = ids
             m.add_observations(kf.id, ids, result.kf_keypoints[sel])
-            partner_of = result.partner_ids[sel]
+            partner_of, partner_kps = result.partner_ids[sel], result.partner_keypoints[sel]
             for nid in np.unique(partner_of).tolist():
                 at = np.flatnonzero(partner_of == nid)
-                m.add_observations(nid, ids[at], result.partner_keypoints[sel][at])
+                m.add_observations(nid, ids[at], partner_kps[at])
             self._recent = np.concatenate([self._recent, ids])
         ids = np.union1d(new_ids[new_ids >= 0], self._apply_ops(result.ops, new_ids, update=False))
         m.update_landmarks(ids)

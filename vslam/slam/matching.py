@@ -28,6 +28,10 @@ def hamming(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.bitwise_count(np.bitwise_xor(words_a, words_b)).sum(axis=1, dtype=np.int32)
 
 
+HAMMING_SPAN = 257
+"""Hamming distances of 256-bit descriptors are below this: the factor that puts a distance into a sort key."""
+
+
 def hamming_pairs(a: np.ndarray, b: np.ndarray, ia: np.ndarray, ib: np.ndarray) -> np.ndarray:
     """Hamming distances ``(C,)`` of the pairs ``(a[ia], b[ib])`` of descriptors ``(N, 32)`` and ``(M, 32)``
     (gathered as 64-bit words, which is faster than gathering bytes)."""
@@ -221,8 +225,8 @@ def best_matches(
         ok &= best_d < ratio * np.minimum.reduceat(rest, heads)
     best_q, best_p, best_d = best_q[ok], best_p[ok], best_d[ok]
     # resolve conflicts: each point to its closest query (ordered by point, then distance: a stable argsort of
-    # one key, several times faster than np.lexsort; distances are < 257)
-    order = np.argsort(best_p.astype(np.int64) * 257 + best_d, kind="stable")
+    # one key, several times faster than np.lexsort)
+    order = np.argsort(best_p.astype(np.int64) * HAMMING_SPAN + best_d, kind="stable")
     best_q, best_p, best_d = best_q[order], best_p[order], best_d[order]
     keep = _run_heads(best_p)
     return best_q[keep], best_p[keep], best_d[keep]
@@ -307,15 +311,15 @@ def mutual_best_pairs(
     if len(qi) == 0:
         e = np.zeros(0, np.int64)
         return e, e
-    # sort orders as one int64 key each (distances are < 257): a stable argsort is several times faster than
-    # np.lexsort, and the pairs are unique, so the orders are the same
+    # sort orders as one int64 key each: a stable argsort is several times faster than np.lexsort, and the pairs
+    # are unique, so the orders are the same
     n_q, n_p = int(qi.max()) + 1, int(pi.max()) + 1
     q64, p64 = qi.astype(np.int64), pi.astype(np.int64)
-    order = np.argsort((q64 * 257 + dist) * n_p + p64, kind="stable")  # by query, distance, point
+    order = np.argsort((q64 * HAMMING_SPAN + dist) * n_p + p64, kind="stable")  # by query, distance, point
     q, p, d = qi[order], pi[order], dist[order]
     at = _run_heads(q)
     ok = (d[at] <= max_dist) & (d[at] < ratio * _second_of_run(at, d, no_match))
-    order = np.argsort((p64 * 257 + dist) * n_q + q64, kind="stable")  # by point, distance, query
+    order = np.argsort((p64 * HAMMING_SPAN + dist) * n_q + q64, kind="stable")  # by point, distance, query
     pq, pp = qi[order], pi[order]
     head = _run_heads(pp)
     back = np.full(int(pp[-1]) + 1, -1, dtype=np.int64)  # each point's best query

@@ -220,12 +220,12 @@ class Slam:
         if self._finished or self.tracker.state == TrackingState.NOT_INITIALIZED or self.backend.kind == "inline":
             return False
         if self._init_backlog is not None or self.mapper.chores_pending:
-            self._idle_work(self._run_chores)
+            self.idle_map_s += self._timed_map_work(self._run_chores)
             return True
         if not self.backend.pending:
             return False
         if self.backend.wait_any(timeout_s):
-            self._idle_work(lambda: self._apply_backend(wait=False))
+            self.idle_map_s += self._timed_map_work(lambda: self._apply_backend(wait=False))
         return True
 
     def settle(self, seconds_to_next: float) -> None:
@@ -240,12 +240,13 @@ class Slam:
         if self._finished or self.backend.kind == "inline" or not self.mapper.mapping_pending \
                 or self.tracker.state == TrackingState.NOT_INITIALIZED or len(self._frame_s) < SETTLE_HISTORY // 2:
             return
-        t0 = time.perf_counter()
-        deadline = t0 + seconds_to_next - float(np.percentile(self._frame_s, 90)) - SETTLE_MARGIN_S
-        with self._one_blas_thread():
+        deadline = time.perf_counter() + seconds_to_next - float(np.percentile(self._frame_s, 90)) - SETTLE_MARGIN_S
+
+        def apply_until_deadline() -> None:
             while self.mapper.mapping_pending and self.backend.wait_any(deadline - time.perf_counter()):
                 self._apply_backend(wait=False)
-        spent = time.perf_counter() - t0
+
+        spent = self._timed_map_work(apply_until_deadline)
         self._settled_s += spent
         self.settle_s += spent
 
@@ -253,12 +254,13 @@ class Slam:
         self._clear_init_backlog()
         self.mapper.run_chores()
 
-    def _idle_work(self, work: Callable[[], None]) -> None:
-        """Run map work between frames, its time counted in :attr:`idle_map_s`."""
+    def _timed_map_work(self, work: Callable[[], None]) -> float:
+        """Run map work outside a frame's tracking (between frames, or before one), on one BLAS thread; returns
+        its seconds."""
         t0 = time.perf_counter()
         with self._one_blas_thread():
             work()
-        self.idle_map_s += time.perf_counter() - t0
+        return time.perf_counter() - t0
 
     def _one_blas_thread(self) -> contextlib.AbstractContextManager[object]:
         """BLAS on one thread while the system works: its products are small and the second core belongs to the
@@ -472,8 +474,7 @@ class Slam:
     def _start_map(self, the_map: Map) -> None:
         """Make ``the_map`` the one tracked and mapped into, with new frame records and a local mapper."""
         if hasattr(self, "mapper"):
-            self._clear_init_backlog()
-            self.mapper.run_chores()  # the old map's last keyframes join its database
+            self._run_chores()  # the old map's last keyframes join its database
             self._loops_before = self.loop_stats()
         self.map = the_map
         self.records = FrameRecords(self.camera, self.config, self._maps_started)
