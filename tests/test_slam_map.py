@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 from vslam.slam.bundle import BundleProblem, BundleResult
 from vslam.slam.features import Features
 from vslam.slam.landmarks import representative_descriptors
-from vslam.slam.map import Map
+from vslam.slam.map import Map, ray_spans
 from vslam.transforms import make_pose, so3_exp
 
 N_KP = 30
@@ -285,3 +285,18 @@ def test_representative_descriptor_has_the_smallest_median_distance(counts: list
             d = (bits[s0:s0 + n, None, :] != bits[None, s0:s0 + n, :]).sum(2)
             want = s0 + int(np.argmin(np.median(d, axis=1)))
         np.testing.assert_array_equal(got[i], descs[want])
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.lists(st.integers(1, 6), min_size=1, max_size=8), st.integers(0, 2**32 - 1))
+def test_ray_spans_are_the_largest_angle_between_each_landmarks_rays(counts: list[int], seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    units = rng.normal(size=(sum(counts), 3))
+    units /= np.linalg.norm(units, axis=1, keepdims=True)
+    spans = ray_spans(units, np.array(counts))
+    at = 0
+    for i, c in enumerate(counts):
+        u = units[at:at + c]
+        at += c
+        expected = max((np.arccos(np.clip(a @ b, -1, 1)) for a in u for b in u), default=0.0)
+        assert spans[i] == pytest.approx(expected, abs=1e-6)  # arccos near 1: sqrt(eps)

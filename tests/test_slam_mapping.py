@@ -57,7 +57,10 @@ def _features(cam_from_world: np.ndarray, points: np.ndarray, descriptors: np.nd
     return Features(uv.copy(), uv.copy(), np.zeros(n, np.int64), np.zeros(n, np.float32), desc)
 
 
-def _scene(seed: int = 0, n: int = 400) -> tuple[np.ndarray, MappingJob]:
+def _scene(seed: int = 0, n: int = 400, known_span: float = np.pi,
+           known_offset: float = 0.0) -> tuple[np.ndarray, MappingJob]:
+    """Two keyframes 0.6 m apart seeing ``n`` points; the partner already has landmarks for the first ten, their
+    rays spanning ``known_span`` radians and placed ``known_offset`` metres deeper than the truth."""
     rng = np.random.default_rng(seed)
     points = np.c_[rng.uniform(-2, 2, n), rng.uniform(-1.5, 1.5, n), rng.uniform(4, 8, n)]
     descriptors = _real_descriptors()[rng.choice(len(_real_descriptors()), n, replace=False)]
@@ -69,8 +72,9 @@ def _scene(seed: int = 0, n: int = 400) -> tuple[np.ndarray, MappingJob]:
     known = np.arange(10)
     partner_ids = free.copy()
     partner_ids[known] = known
-    table = LandmarkTable(known, points[known], descriptors[known], np.tile([0.0, 0.0, 1.0], (10, 1)),
-                          np.full(10, 0.1), np.full(10, 100.0), np.full(10, 2))
+    deeper = points[known] * (1.0 + known_offset / np.linalg.norm(points[known], axis=1))[:, None]
+    table = LandmarkTable(known, deeper, descriptors[known], np.tile([0.0, 0.0, 1.0], (10, 1)),
+                          np.full(10, 0.1), np.full(10, 100.0), np.full(10, 2), np.full(10, known_span))
     cfg = SlamConfig(seed=seed)
     job = MappingJob(KeyframeView(1, pose2, free.copy(), f2), (KeyframeView(0, pose1, partner_ids, f1),), (0,), (),
                      table, CAMERA, cfg, 0)
@@ -92,6 +96,24 @@ def test_triangulated_landmarks_are_at_their_true_positions(with_vocabulary: boo
         assert np.array_equal(result.kf_words, words) and np.array_equal(result.kf_nodes, nodes)
     else:
         assert result.kf_words is None and result.kf_nodes is None
+
+
+def test_a_landmark_resting_on_less_parallax_is_triangulated_again() -> None:
+    """The partner's ten landmarks sit 2 m too deep and their rays span 0.1 degree: the pair of keyframes (about
+    5-8 degrees at these points) triangulates them again at their true positions and replaces them."""
+    points, job = _scene(known_span=np.radians(0.1), known_offset=2.0)
+    result = map_keyframe(job, None)
+    assert sorted(result.replaced.tolist()) == list(range(10))
+    again = np.isin(result.kf_keypoints, np.arange(10))
+    assert again.sum() == 10
+    assert np.linalg.norm(result.positions[again] - points[result.kf_keypoints[again]], axis=1).max() < 1e-6
+
+
+def test_a_landmark_resting_on_more_parallax_keeps_its_keypoints() -> None:
+    _, job = _scene(known_span=np.radians(30.0), known_offset=2.0)
+    result = map_keyframe(job, None)
+    assert len(result.replaced) == 0
+    assert not np.isin(result.partner_keypoints, np.arange(10)).any()
 
 
 def test_vocabulary_candidates_are_a_large_subset_of_the_epipolar_search() -> None:

@@ -12,7 +12,7 @@ Landmark ids in a result: ids below :data:`NEW_ID_BASE` are existing landmarks; 
 from __future__ import annotations
 
 from collections import defaultdict
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -73,6 +73,8 @@ class LandmarkTable:
     """``(P,)`` upper end."""
     n_obs: np.ndarray
     """``(P,)`` number of observations."""
+    ray_spans: np.ndarray
+    """``(P,)`` largest angle between their observing rays, radians (:attr:`LandmarkArrays.ray_span`)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -130,6 +132,9 @@ class MappingResult:
     """``(N,)`` int32 its direct-index node (see :attr:`KeyframeView.nodes`)."""
     kf_bow: BowVector | None = None
     """The keyframe's bag-of-words vector (for the keyframe database)."""
+    replaced: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    """``(R,)`` landmarks whose keypoints new landmarks took over with more parallax (removed before the new
+    ones are created)."""
 
 
 class _Work:
@@ -219,17 +224,29 @@ def map_keyframe(job: MappingJob, vocabulary: Vocabulary | None = None) -> Mappi
     matches by its vocabulary's feature vectors), and the result carries the keyframe's words and nodes; without
     one, every pair near the epipolar line is a candidate."""
     work = _Work(job, vocabulary)
-    new = _triangulate(work)
+    *new, replaced = _triangulate(work)
     _fuse(work)
     ops = np.array(work.ops, dtype=np.int64).reshape(-1, 4)
     bow = None if vocabulary is None or work.words is None else vocabulary.bow_from_words(work.words)
-    return MappingResult(job.kf.id, job.map_version, *new, ops, work.words, work.nodes.get(job.kf.id), bow)
+    return MappingResult(job.kf.id, job.map_version, *new, ops, work.words, work.nodes.get(job.kf.id), bow,
+                         replaced)
 
 
 # ------------------------------------------------------------------------------------------ triangulation
 
 
-def _triangulate(work: _Work) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def _triangulate(work: _Work) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """New landmarks between the job's keyframe and its partners: ``(positions (Q, 3), descriptors (Q, 32), kf
+    keypoints (Q,), partner ids (Q,), partner keypoints (Q,), replaced landmark ids (R,))``.
+
+    Every keypoint is a candidate, whether it holds a landmark or not. Every partner's candidate pairs are
+    triangulated and checked, and each keypoint of the keyframe takes the pair with the most parallax; a pair at a
+    keypoint that holds a landmark must have more parallax than that landmark's rays span
+    (:attr:`LandmarkTable.ray_spans`), and the landmark is then replaced (:attr:`MappingResult.replaced`): its
+    position rests on less parallax than the new one. (The angle the two centres make at the old position is no
+    test: a landmark placed too far away makes a small one.) Forward motion triangulates its distant points first
+    from nearby keyframes, with little parallax and a poor depth; they would hold their keypoints for good, and
+    carry that depth's error into the map's scale (KITTI 07's first turn, ``docs/profile.md``)."""
     cfg = work.cfg
     K = work.K  # noqa: N806
     kinv = np.linalg.inv(K)
@@ -239,14 +256,14 @@ def _triangulate(work: _Work) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.nd
     sig1 = scale_sigma2(cfg, f1.octaves)
     c1 = camera_center(kf.cam_from_world)
     nodes1 = work.nodes.get(kf.id)
-    out_pos, out_desc, out_kp1, out_nid, out_kp2 = [], [], [], [], []
+    spans = work.job.landmarks.ray_spans  # rows of the table: the new landmarks are never taken over
+    found: list[_PairCandidates] = []
     for nid in work.job.partners:
         other = work.views[nid]
         theirs = work.point_ids[nid]
         c2 = camera_center(other.cam_from_world)
-        free1 = np.flatnonzero(own < 0)
-        free2 = np.flatnonzero(theirs < 0)
-        if len(free1) == 0 or len(free2) < 2:
+        open1, open2 = np.arange(len(own)), np.arange(len(theirs))  # occupied ones too: see _beats
+        if len(open1) == 0 or len(open2) < 2:
             continue
         ids = theirs[theirs >= 0]
         if len(ids):
@@ -257,36 +274,83 @@ def _triangulate(work: _Work) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.nd
         # fundamental matrix mapping kf pixels to epipolar lines in the other keyframe
         rel = other.cam_from_world @ np.linalg.inv(kf.cam_from_world)
         fmat = kinv.T @ (skew(rel[:3, 3]) @ rel[:3, :3]) @ kinv
-        x1 = np.c_[f1.undistorted[free1], np.ones(len(free1))]
-        x2 = np.c_[f2.undistorted[free2], np.ones(len(free2))]
+        x1 = np.c_[f1.undistorted[open1], np.ones(len(open1))]
+        x2 = np.c_[f2.undistorted[open2], np.ones(len(open2))]
         lines = x1 @ fmat.T  # (n1, 3) lines in image 2, scaled so that line . x2 is a distance in pixels
         lines /= np.maximum(np.hypot(lines[:, 0], lines[:, 1]), 1e-12)[:, None]
-        band = np.sqrt(CHI2_1DOF * scale_sigma2(cfg, f2.octaves[free2]))
+        band = np.sqrt(CHI2_1DOF * scale_sigma2(cfg, f2.octaves[open2]))
         if nodes1 is None:
             qa, qb = _near_epipolar_lines(lines, x2, band)
         else:  # candidates: keypoints of the same vocabulary node, then near the epipolar line
-            qa, qb = same_node_pairs(nodes1[free1], work.nodes[nid][free2])
+            qa, qb = same_node_pairs(nodes1[open1], work.nodes[nid][open2])
             la, lb, lc = lines.T.astype(np.float32)
             xb, yb = x2[:, 0].astype(np.float32), x2[:, 1].astype(np.float32)
             near = np.abs(la[qa] * xb[qb] + lb[qa] * yb[qb] + lc[qa]) < band.astype(np.float32)[qb]
             qa, qb = qa[near], qb[near]
-        dist = hamming_pairs(f1.descriptors[free1], f2.descriptors[free2], qa, qb)
+        dist = hamming_pairs(f1.descriptors[open1], f2.descriptors[open2], qa, qb)
         a, b = mutual_best_pairs(qa, qb, dist, cfg.match_threshold_low, 0.6)
-        i1, i2 = free1[a], free2[b]
+        i1, i2 = open1[a], open2[b]
         if len(i1) == 0:
             continue
-        pts, good, _ = triangulate_checked(K, kf.cam_from_world, other.cam_from_world, f1.undistorted[i1],
-                                           f2.undistorted[i2], sig1[i1], scale_sigma2(cfg, f2.octaves[i2]), 0.9998)
+        pts, good, cos_par = triangulate_checked(K, kf.cam_from_world, other.cam_from_world, f1.undistorted[i1],
+                                                 f2.undistorted[i2], sig1[i1], scale_sigma2(cfg, f2.octaves[i2]),
+                                                 0.9998)
         dist1 = np.linalg.norm(pts - c1, axis=1)
         dist2 = np.linalg.norm(pts - c2, axis=1)
         ratio_dist = dist2 / np.maximum(dist1, 1e-12)
         ratio_oct = cfg.scale_factor ** (f1.octaves[i1] - f2.octaves[i2]).astype(float)
         good &= (ratio_dist * 1.5 > ratio_oct) & (ratio_dist < ratio_oct * 1.5)
-        if not good.any():
+        parallax = np.arccos(np.clip(cos_par, -1.0, 1.0))
+        good &= _beats(work, own[i1], spans, parallax) & _beats(work, theirs[i2], spans, parallax)
+        if good.any():
+            found.append(_PairCandidates(nid, c2, i1[good], i2[good], pts[good], parallax[good], dist1[good],
+                                         dist2[good]))
+    return _take_best(work, found, c1)
+
+
+@dataclass(frozen=True)
+class _PairCandidates:
+    """The checked triangulations of one partner: keypoints ``(C,)`` in the keyframe and the partner, points
+    ``(C, 3)``, parallax angles ``(C,)`` radians, distances ``(C,)`` to both centres."""
+
+    nid: int
+    center: np.ndarray
+    i1: np.ndarray
+    i2: np.ndarray
+    points: np.ndarray
+    parallax: np.ndarray
+    d1: np.ndarray
+    d2: np.ndarray
+
+
+def _take_best(work: _Work, found: list[_PairCandidates], c1: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Each keyframe keypoint's candidate with the most parallax (ties: the earlier partner) becomes a landmark;
+    the landmarks at the keypoints taken over are replaced (dead in the work, their keypoints freed for fusion)."""
+    cfg = work.cfg
+    kf_id = work.job.kf.id
+    f1 = work.features(kf_id)
+    own = work.point_ids[kf_id]
+    e = np.zeros(0, np.int64)
+    if not found:
+        return np.zeros((0, 3)), np.zeros((0, 32), np.uint8), e, e, e, e
+    kp = np.concatenate([c.i1 for c in found])
+    parallax = np.concatenate([c.parallax for c in found])
+    order = np.lexsort((-parallax, kp))  # stable: by keypoint, then most parallax, then partner order
+    first = np.ones(len(order), dtype=bool)
+    first[1:] = kp[order[1:]] != kp[order[:-1]]
+    chosen = np.zeros(len(kp), dtype=bool)
+    chosen[order[first]] = True
+    out_pos, out_desc, out_kp1, out_nid, out_kp2, replaced = [], [], [], [], [], []
+    at = 0
+    for c in found:
+        sel = chosen[at:at + len(c.i1)]
+        at += len(c.i1)
+        if not sel.any():
             continue
-        i1, i2, pts = i1[good], i2[good], pts[good]
-        d1, d2 = dist1[good], dist2[good]
-        normal = (pts - c1) / np.maximum(d1, 1e-12)[:, None] + (pts - c2) / np.maximum(d2, 1e-12)[:, None]
+        theirs = work.point_ids[c.nid]
+        i1, i2, pts, d1, d2 = c.i1[sel], c.i2[sel], c.points[sel], c.d1[sel], c.d2[sel]
+        replaced += [own[i1][own[i1] >= 0], theirs[i2][theirs[i2] >= 0]]
+        normal = (pts - c1) / np.maximum(d1, 1e-12)[:, None] + (pts - c.center) / np.maximum(d2, 1e-12)[:, None]
         normal /= np.maximum(np.linalg.norm(normal, axis=1), 1e-12)[:, None]
         max_d = d1 * cfg.scale_factor ** f1.octaves[i1].astype(float)
         ids = work.append(pts, f1.descriptors[i1], normal, max_d / cfg.scale_factor ** (cfg.n_levels - 1), max_d)
@@ -295,13 +359,25 @@ def _triangulate(work: _Work) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.nd
         out_pos.append(pts)
         out_desc.append(f1.descriptors[i1])
         out_kp1.append(i1)
-        out_nid.append(np.full(len(i1), nid, dtype=np.int64))
+        out_nid.append(np.full(len(i1), c.nid, dtype=np.int64))
         out_kp2.append(i2)
-    if not out_pos:
-        e = np.zeros(0, np.int64)
-        return np.zeros((0, 3)), np.zeros((0, 32), np.uint8), e, e, e
+    gone = np.unique(np.concatenate(replaced))
+    if len(gone):
+        work.alive[work.rows(gone)] = False
+        for pids in work.point_ids.values():
+            pids[np.isin(pids, gone)] = -1
     return (np.concatenate(out_pos), np.concatenate(out_desc), np.concatenate(out_kp1), np.concatenate(out_nid),
-            np.concatenate(out_kp2))
+            np.concatenate(out_kp2), gone)
+
+
+def _beats(work: _Work, point_ids: np.ndarray, spans: np.ndarray, parallax: np.ndarray) -> np.ndarray:
+    """``(C,)`` whether triangulations with ``parallax`` ``(C,)`` radians may take over keypoints holding landmarks
+    ``point_ids`` ``(C,)`` (-1: free): more parallax than the landmark's rays span."""
+    ok = point_ids < 0
+    occupied = np.flatnonzero(~ok)
+    if len(occupied):
+        ok[occupied] = parallax[occupied] > spans[work.rows(point_ids[occupied])]
+    return ok
 
 
 EPIPOLAR_BLOCK = 1 << 18

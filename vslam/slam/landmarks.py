@@ -17,6 +17,7 @@ _FIELDS: tuple[tuple[str, tuple[int, ...], type], ...] = (
     ("found", (), np.int64),
     ("first_kf", (), np.int64),
     ("colors", (3,), np.uint8),
+    ("ray_span", (), np.float64),
 )
 
 
@@ -43,6 +44,9 @@ class LandmarkArrays:
     """``(capacity,)`` id of the keyframe that created it."""
     colors: np.ndarray
     """``(capacity, 3)`` uint8 RGB colour."""
+    ray_span: np.ndarray
+    """``(capacity,)`` the largest angle between the rays from its observing keyframes, radians (the parallax
+    its position rests on; 0 with one observer), as of its last :meth:`~vslam.slam.map.Map.update_landmarks`."""
 
     def __init__(self, capacity: int = 4096) -> None:
         for name, shape, dtype in _FIELDS:

@@ -222,6 +222,8 @@ class LocalMapper:
         m = self.map
         q = len(result.positions)
         new_ids = np.full(q, -1, dtype=np.int64)
+        for pid in result.replaced.tolist():  # triangulated again with more parallax (keyframe_mapping)
+            m.remove_landmark(pid)
         if q:
             partners = [m.keyframes.get(int(k)) for k in result.partner_ids]
             ok = np.array([p is not None and p.point_ids[kp2] < 0 for p, kp2 in
@@ -461,4 +463,4 @@ def landmark_table(the_map: Map, ids: np.ndarray, id_offset: int = 0) -> Landmar
     """Landmarks ``ids`` ``(P,)`` of ``the_map`` as a back-end job sees them, their ids offset by ``id_offset``."""
     p = the_map.points
     return LandmarkTable(ids + id_offset, p.positions[ids], p.descriptors[ids], p.normals[ids],
-                         p.min_distance[ids], p.max_distance[ids], the_map.n_observations(ids))
+                         p.min_distance[ids], p.max_distance[ids], the_map.n_observations(ids), p.ray_span[ids])

@@ -357,8 +357,8 @@ class Map:
         return out
 
     def update_landmarks(self, ids: np.ndarray, descriptors: bool = True) -> None:
-        """Recompute normal, distance range and (with ``descriptors``) representative descriptor of live landmarks
-        ``ids`` ``(P,)``.
+        """Recompute ray span, normal, distance range and (with ``descriptors``) representative descriptor of live
+        landmarks ``ids`` ``(P,)``.
 
         The representative descriptor is the observation with the smallest median Hamming distance to the
         others; the distance range comes from the first keyframe's observation and its pyramid level.
@@ -385,6 +385,7 @@ class Map:
         rays = self.points.positions[ids[row_a]] - centers[kf_pos]
         dists = np.sqrt((rays**2).sum(1))
         unit = rays / np.maximum(dists, 1e-12)[:, None]
+        self.points.ray_span[ids] = ray_spans(unit, counts)
         normal = np.zeros((len(ids), 3))
         np.add.at(normal, row_a, unit)
         normal /= np.maximum(counts, 1)[:, None]
@@ -705,6 +706,19 @@ class Map:
             self._unobserve(pid, kf_id)
         del self.observations[pid]
         self.points.alive[pid] = False
+
+
+def ray_spans(units: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """``(P,)`` the largest angle, radians, between the unit rays ``(M, 3)`` of each of ``P`` landmarks, landmark
+    ``i``'s ``counts[i]`` rays in a row after landmark ``i - 1``'s (0 for a landmark with one ray)."""
+    spans = np.zeros(len(counts))
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+    for c in np.unique(counts[counts > 1]).tolist():
+        group = np.flatnonzero(counts == c)
+        u = units[starts[group, None] + np.arange(c)[None, :]]  # (G, c, 3)
+        min_cos = np.einsum("gij,gkj->gik", u, u).reshape(len(group), -1).min(axis=1)
+        spans[group] = np.arccos(np.clip(min_cos, -1.0, 1.0))
+    return spans
 
 
 def _decrement(weights: dict[int, int], key: int) -> None:

@@ -195,7 +195,8 @@ class MapMerger:
 def _concat(a: LandmarkTable, b: LandmarkTable) -> LandmarkTable:
     """Two tables with disjoint ids, ``a``'s all below ``b``'s (the result's ids stay increasing)."""
     return LandmarkTable(*(np.concatenate([getattr(a, f), getattr(b, f)]) for f in
-                           ("ids", "positions", "descriptors", "normals", "min_distance", "max_distance", "n_obs")))
+                           ("ids", "positions", "descriptors", "normals", "min_distance", "max_distance", "n_obs",
+                            "ray_spans")))
 
 
 def _translate(ops: np.ndarray, id_map: np.ndarray) -> np.ndarray:
