@@ -24,6 +24,7 @@ from vslam.slam.geometry import (
     CHI2_1DOF,
     CHI2_2DOF,
     camera_center,
+    parallax_cos,
     project,
     triangulate_checked,
 )
@@ -239,14 +240,15 @@ def _triangulate(work: _Work) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.nd
     """New landmarks between the job's keyframe and its partners: ``(positions (Q, 3), descriptors (Q, 32), kf
     keypoints (Q,), partner ids (Q,), partner keypoints (Q,), replaced landmark ids (R,))``.
 
-    Every keypoint is a candidate, whether it holds a landmark or not. Every partner's candidate pairs are
-    triangulated and checked, and each keypoint of the keyframe takes the pair with the most parallax; a pair at a
-    keypoint that holds a landmark must have more parallax than that landmark's rays span
-    (:attr:`LandmarkTable.ray_spans`), and the landmark is then replaced (:attr:`MappingResult.replaced`): its
-    position rests on less parallax than the new one. (The angle the two centres make at the old position is no
-    test: a landmark placed too far away makes a small one.) Forward motion triangulates its distant points first
-    from nearby keyframes, with little parallax and a poor depth; they would hold their keypoints for good, and
-    carry that depth's error into the map's scale (KITTI 07's first turn, ``docs/profile.md``)."""
+    Every keypoint is a candidate, whether it holds a landmark or not, unless its landmark's rays span more than
+    the pair could give it (:func:`_may_gain`). Every partner's candidate pairs are triangulated and checked, and
+    each keypoint of the keyframe takes the pair with the most parallax; a pair at a keypoint that holds a
+    landmark must have more parallax than that landmark's rays span (:attr:`LandmarkTable.ray_spans`), and the
+    landmark is then replaced (:attr:`MappingResult.replaced`): its position rests on less parallax than the new
+    one. (The angle the two centres make at the old position is no test: a landmark placed too far away makes a
+    small one there.) Forward motion triangulates its distant points first from nearby keyframes, with little
+    parallax and a poor depth; they would hold their keypoints for good, and carry that depth's error into the
+    map's scale (KITTI 07's first turn, ``docs/profile.md``)."""
     cfg = work.cfg
     K = work.K  # noqa: N806
     kinv = np.linalg.inv(K)
@@ -262,7 +264,8 @@ def _triangulate(work: _Work) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.nd
         other = work.views[nid]
         theirs = work.point_ids[nid]
         c2 = camera_center(other.cam_from_world)
-        open1, open2 = np.arange(len(own)), np.arange(len(theirs))  # occupied ones too: see _beats
+        open1 = np.flatnonzero(_may_gain(work, own, spans, c1, c1, c2))
+        open2 = np.flatnonzero(_may_gain(work, theirs, spans, c2, c1, c2))
         if len(open1) == 0 or len(open2) < 2:
             continue
         ids = theirs[theirs >= 0]
@@ -368,6 +371,24 @@ def _take_best(work: _Work, found: list[_PairCandidates], c1: np.ndarray) -> tup
             pids[np.isin(pids, gone)] = -1
     return (np.concatenate(out_pos), np.concatenate(out_desc), np.concatenate(out_kp1), np.concatenate(out_nid),
             np.concatenate(out_kp2), gone)
+
+
+def _may_gain(work: _Work, point_ids: np.ndarray, spans: np.ndarray, seen_from: np.ndarray, c1: np.ndarray,
+              c2: np.ndarray) -> np.ndarray:
+    """``(N,)`` whether each keypoint of a view (centre ``seen_from``, landmark ids ``point_ids``) is a candidate
+    for the pair of centres ``c1``, ``c2``: free, or holding a landmark whose rays span less than the parallax the
+    pair would give it at the nearest distance its descriptor is valid from (``min_distance``) along the view's
+    ray: the most the pair can give it, whatever its true depth."""
+    candidate = point_ids < 0
+    occupied = np.flatnonzero(~candidate)
+    if len(occupied):
+        rows = work.rows(point_ids[occupied])
+        ray = work.positions[rows] - seen_from
+        ray /= np.maximum(np.linalg.norm(ray, axis=1), 1e-12)[:, None]
+        nearest = seen_from + ray * work.min_distance[rows][:, None]
+        most = np.arccos(np.clip(parallax_cos(c1, c2, nearest), -1.0, 1.0))
+        candidate[occupied] = spans[rows] < most
+    return candidate
 
 
 def _beats(work: _Work, point_ids: np.ndarray, spans: np.ndarray, parallax: np.ndarray) -> np.ndarray:
