@@ -378,10 +378,11 @@ def _may_gain(work: _Work, point_ids: np.ndarray, spans: np.ndarray, seen_from: 
     """``(N,)`` whether each keypoint of a view (centre ``seen_from``, landmark ids ``point_ids``) is a candidate
     for the pair of centres ``c1``, ``c2``: free, or holding a landmark whose rays span less than the parallax the
     pair would give it at the nearest distance its descriptor is valid from (``min_distance``) along the view's
-    ray: the most the pair can give it, whatever its true depth."""
+    ray: the most the pair can give it, whatever its true depth. With depth (RGB-D, stereo) a landmark's position
+    does not rest on parallax alone, and only free keypoints are candidates."""
     candidate = point_ids < 0
     occupied = np.flatnonzero(~candidate)
-    if len(occupied):
+    if len(occupied) and not work.cfg.has_depth:
         rows = work.rows(point_ids[occupied])
         ray = work.positions[rows] - seen_from
         ray /= np.maximum(np.linalg.norm(ray, axis=1), 1e-12)[:, None]
