@@ -14,8 +14,8 @@ from hypothesis import strategies as st
 
 from vslam.slam.bundle import BundleProblem, BundleResult
 from vslam.slam.features import Features
-from vslam.slam.landmarks import representative_descriptors
-from vslam.slam.map import Map, ray_spans
+from vslam.slam.landmarks import ray_spans, representative_descriptors
+from vslam.slam.map import Map
 from vslam.transforms import make_pose, so3_exp
 
 N_KP = 30
@@ -293,7 +293,8 @@ def test_ray_spans_are_the_largest_angle_between_each_landmarks_rays(counts: lis
     rng = np.random.default_rng(seed)
     units = rng.normal(size=(sum(counts), 3))
     units /= np.linalg.norm(units, axis=1, keepdims=True)
-    spans = ray_spans(units, np.array(counts))
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+    spans = ray_spans(units, starts, np.array(counts))
     at = 0
     for i, c in enumerate(counts):
         u = units[at:at + c]

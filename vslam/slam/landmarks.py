@@ -1,4 +1,5 @@
-"""Landmark attributes as a structure of arrays, and the vectorized representative-descriptor rule."""
+"""Landmark attributes as a structure of arrays, and the vectorized per-landmark rules over their observations
+(representative descriptor, ray span)."""
 
 from __future__ import annotations
 
@@ -118,6 +119,18 @@ def representative_descriptors(descs: np.ndarray, starts: np.ndarray, counts: np
         best = np.argmin(_median_last(d), axis=1)
         out[rows] = descs[idx[np.arange(len(rows)), best]]
     return out
+
+
+def ray_spans(units: np.ndarray, starts: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """``(P,)`` the largest angle, radians, between the unit rays of each of ``P`` landmarks: ``units`` ``(M, 3)``
+    holds landmark ``i``'s at rows ``starts[i]`` to ``starts[i] + counts[i] - 1`` (0 for a landmark with one)."""
+    spans = np.zeros(len(counts))
+    for c in np.unique(counts[counts > 1]).tolist():
+        group = np.flatnonzero(counts == c)
+        u = units[starts[group, None] + np.arange(c)[None, :]]  # (G, c, 3)
+        min_cos = np.einsum("gij,gkj->gik", u, u).reshape(len(group), -1).min(axis=1)
+        spans[group] = np.arccos(np.clip(min_cos, -1.0, 1.0))
+    return spans
 
 
 def _median_last(d: np.ndarray) -> np.ndarray:

@@ -28,7 +28,7 @@ from vslam.bow.vocabulary import BowVector
 from vslam.slam.bundle import BundleProblem, BundleResult
 from vslam.slam.features import Features
 from vslam.slam.geometry import camera_center
-from vslam.slam.landmarks import LandmarkArrays, representative_descriptors
+from vslam.slam.landmarks import LandmarkArrays, ray_spans, representative_descriptors
 from vslam.slam.snapshot import MapSnapshot
 from vslam.slam.spanning_tree import SpanningTree
 from vslam.transforms import invert_pose, orthonormalize_pose
@@ -385,7 +385,8 @@ class Map:
         rays = self.points.positions[ids[row_a]] - centers[kf_pos]
         dists = np.sqrt((rays**2).sum(1))
         unit = rays / np.maximum(dists, 1e-12)[:, None]
-        self.points.ray_span[ids] = ray_spans(unit, counts)
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])  # each landmark's rows in the arrays above
+        self.points.ray_span[ids] = ray_spans(unit, starts, counts)
         normal = np.zeros((len(ids), 3))
         np.add.at(normal, row_a, unit)
         normal /= np.maximum(counts, 1)[:, None]
@@ -393,7 +394,6 @@ class Map:
         self.points.normals[ids] = normal / np.maximum(norm, 1e-12)[:, None]
         # distance range from the creating keyframe's observation, else the first listed one
         is_first = kf_a == self.points.first_kf[ids[row_a]]
-        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
         ref = starts.copy()
         first_hit = np.flatnonzero(is_first)
         ref[row_a[first_hit[::-1]]] = first_hit[::-1]  # the earliest hit of each row wins
@@ -706,19 +706,6 @@ class Map:
             self._unobserve(pid, kf_id)
         del self.observations[pid]
         self.points.alive[pid] = False
-
-
-def ray_spans(units: np.ndarray, counts: np.ndarray) -> np.ndarray:
-    """``(P,)`` the largest angle, radians, between the unit rays ``(M, 3)`` of each of ``P`` landmarks, landmark
-    ``i``'s ``counts[i]`` rays in a row after landmark ``i - 1``'s (0 for a landmark with one ray)."""
-    spans = np.zeros(len(counts))
-    starts = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
-    for c in np.unique(counts[counts > 1]).tolist():
-        group = np.flatnonzero(counts == c)
-        u = units[starts[group, None] + np.arange(c)[None, :]]  # (G, c, 3)
-        min_cos = np.einsum("gij,gkj->gik", u, u).reshape(len(group), -1).min(axis=1)
-        spans[group] = np.arccos(np.clip(min_cos, -1.0, 1.0))
-    return spans
 
 
 def _decrement(weights: dict[int, int], key: int) -> None:
