@@ -41,13 +41,15 @@ def test_sample_run_meets_the_same_bounds_in_both_modes(asynchronous: bool) -> N
 
 @pytest.mark.slow
 def test_initialization_in_the_worker_tries_the_same_frames_as_in_line() -> None:
-    """Attempts run in the worker once it is ready (in line before), one frame at a time and in order, so the
-    initial map comes from the same frame pair, with the same seeded RANSAC, in both modes."""
+    """With ``init_in_order``, attempts run in the worker once it is ready (in line before), one frame at a time
+    and in order, so the initial map comes from the same frame pair, with the same seeded RANSAC, in both
+    modes."""
     frames = list(vslam.sources.open_sequence(SAMPLE))[:40]
     camera = vslam.sources.open_sequence(SAMPLE).camera
     first: dict[str, tuple[int | None, int]] = {}
     for backend in ("inline", "process"):
-        slam = vslam.Slam(camera, vslam.SlamConfig.for_image(camera.width, camera.height, seed=0), backend=backend)
+        slam = vslam.Slam(camera, vslam.SlamConfig.for_image(camera.width, camera.height, seed=0), backend=backend,
+                          init_in_order=True)
         try:
             deadline = time.monotonic() + 60.0
             while not slam.backend.ready and time.monotonic() < deadline:  # every attempt in the worker
@@ -68,8 +70,7 @@ def _live_sample(n: int) -> tuple[vslam.sources.Sequence, list[vslam.sources.Fra
     """The sample, its first ``n`` frames, and a live-camera ``Slam`` on it with the back end in a process."""
     sequence = vslam.sources.open_sequence(SAMPLE)
     camera = sequence.camera
-    slam = vslam.Slam(camera, vslam.SlamConfig.for_image(camera.width, camera.height, seed=0), backend="process",
-                      live=True)
+    slam = vslam.Slam(camera, vslam.SlamConfig.for_image(camera.width, camera.height, seed=0), backend="process")
     return sequence, list(sequence)[:n], slam
 
 

@@ -1,12 +1,14 @@
 """The sequencing of a monocular initialization: which frame is tried when, and what comes of a success.
 
 Each attempt (:func:`vslam.slam.initializer.attempt_initialization`) runs in the back end while it has no map to
-work on, in line until the worker has started. Fed from a file (flat out), the attempt of a frame runs while the
-next frame's features are extracted, and that frame then waits for it: every frame is tried, in order, as in line.
-From a live camera (``live``, ``vslam run --realtime``) frames do not wait: one attempt costs several frame
-periods, and waiting would drop the frames that come meanwhile. While an attempt runs they are kept, not tried;
-when it has failed, the next attempt takes the newest frame; when it succeeds, the kept frames are tracked against
-the new map (poses only: the map grows from the newest frame, as it would have without them).
+work on, in line until the worker has started. Beside tracking (a worker), frames do not wait for an attempt: one
+costs several frames' extraction (40-190 ms on 1241 x 376 frames, against 20-30 ms), and waiting would stall a
+file fed flat out on every attempt (the highway of the stress suite: a track p95 of 3-5x its median,
+``docs/profile.md``) and drop a live camera's frames. While an attempt runs, the frames that come are kept, not
+tried; when it has failed, the next attempt takes the newest frame; when it succeeds, the kept frames are tracked
+against the new map (poses only: the map grows from the newest frame, as it would have without them). With
+``in_order`` each frame instead waits for the previous frame's attempt, so that every frame is tried, in order,
+as in line (the attempt of a frame runs while the next frame's features are extracted).
 
 :class:`MonocularStart` keeps the frames and the attempts; the map's owner writes the initial map that a
 :class:`Started` carries, and tracks the frames it names.
@@ -51,7 +53,8 @@ class Started:
     between: tuple[InitFrame, ...]
     """The frames between the two initial frames, in order (their poses are filled in from both)."""
     kept: tuple[FrameInput, ...]
-    """Live camera: the frames kept since the second initial frame, to track in order, poses only."""
+    """The frames kept since the second initial frame (attempts beside tracking), to track in order, poses
+    only."""
     current_is_second: bool
     """The frame just offered is the second initial frame (its attempt ran in line), not one to track."""
 
@@ -59,23 +62,23 @@ class Started:
 class MonocularStart:
     """The frames of a monocular initialization and its attempts; see the module docstring."""
 
-    def __init__(self, tracker: Tracker, backend: Backend, config: SlamConfig, live: bool = False) -> None:
+    def __init__(self, tracker: Tracker, backend: Backend, config: SlamConfig, in_order: bool = False) -> None:
         self.tracker = tracker
         self.backend = backend
-        self.live = live
-        """Frames come from a live camera: attempts do not hold them up."""
+        self.in_order = in_order
+        """Each frame waits for the previous frame's attempt (every frame tried, as in line)."""
         self.frames: deque[InitFrame] = deque(maxlen=config.init_max_frames_apart + 2)
         """The latest frames, the ones between the initial frames among them."""
         self.kept: list[FrameInput] = []
-        """Live camera: the frames that came while the running attempt was made (none is tried)."""
+        """The frames that came while the running attempt was made (none is tried; attempts beside tracking)."""
         self._colors = np.zeros((0, 3), np.uint8)
 
     def offer(self, frame: FrameInput) -> Started | None:
         """Take the next frame (its attempt submitted, or kept); a :class:`Started` once an attempt succeeded (the
-        previous frame's, or with a live camera any earlier one's). The frame itself is to be tracked against the
-        new map unless :attr:`Started.current_is_second`."""
-        if self.live and self.backend.ready and self.backend.kind != "inline":
-            return self._offer_live(frame)
+        previous frame's, or beside tracking any earlier one's). The frame itself is to be tracked against the new
+        map unless :attr:`Started.current_is_second`."""
+        if not self.in_order and self.backend.ready and self.backend.kind != "inline":
+            return self._offer_beside(frame)
         started = self._first_success(self.backend.drain())  # the attempt of the previous frame
         if started is not None:
             return started
@@ -89,7 +92,7 @@ class MonocularStart:
         done = self.backend.poll()  # in line: done already
         return self._outcome(*done[0], True) if done else None
 
-    def _offer_live(self, frame: FrameInput) -> Started | None:
+    def _offer_beside(self, frame: FrameInput) -> Started | None:
         self.frames.append((frame.index, frame.timestamp, frame.features))
         started = self._first_success(self.backend.poll())
         if started is not None:

@@ -95,13 +95,14 @@ class Slam:
 
     def __init__(self, camera: Camera, config: SlamConfig | None = None, asynchronous: bool = False,
                  backend: str | None = None, initial_map: Map | None = None, localize: bool = False,
-                 live: bool = False) -> None:
+                 init_in_order: bool = False) -> None:
         """``backend``: ``inline``, ``thread`` or ``process`` (default: ``process`` when ``asynchronous``).
         ``initial_map``: a map made before (e.g. :meth:`vslam.mapio.SavedMap.to_map`): the first frame
         relocalizes in it, and mapping continues into it; with ``localize`` the map is only tracked against
         (localization mode: no keyframe is added, nothing of the map changes, a lost frame relocalizes).
-        ``live``: the frames come from a live camera (or are paced as one, ``vslam run --realtime``): a monocular
-        initialization attempt running in the back end never holds up a frame (:mod:`vslam.slam.monocular_start`)."""
+        ``init_in_order``: each frame waits for the previous frame's monocular initialization attempt in the
+        worker, so that every frame is tried, in order, as in line; by default an attempt never holds up a frame
+        (:mod:`vslam.slam.monocular_start`)."""
         self.camera = camera
         self.config = config or SlamConfig.for_image(camera.width, camera.height)
         cfg = self.config
@@ -144,7 +145,7 @@ class Slam:
         """:meth:`settle`'s time before the next frame: map work of that frame."""
         self.idle_map_s = 0.0
         """Time spent applying back-end results between frames (:meth:`idle`), seconds."""
-        self.start = MonocularStart(self.tracker, self.backend, cfg, live)
+        self.start = MonocularStart(self.tracker, self.backend, cfg, init_in_order)
         """The frames and attempts of a monocular initialization."""
         self._init_backlog: tuple[int, int, tuple[InitFrame, ...]] | None = None
         """Live camera: the initial keyframes ``(first id, second id, frames between them)`` whose indexing and
@@ -347,9 +348,9 @@ class Slam:
         return self._track_frame(frame, StageClock())
 
     def _begin_map(self, started: Started) -> tuple[np.ndarray, int]:
-        """Write a successful attempt's initial map, then track the frames kept meanwhile (live camera: past
-        frames, tracked in a burst, get poses; no keyframe is made from them). Returns ``(pose, landmarks)`` of
-        the second initial keyframe."""
+        """Write a successful attempt's initial map, then track the frames kept meanwhile (attempts beside
+        tracking: past frames, tracked in a burst, get poses; no keyframe is made from them). Returns ``(pose,
+        landmarks)`` of the second initial keyframe."""
         made = self._write_initial_map(started.initial, started.colors, started.between)
         for f in started.kept:
             if self.tracker.state == TrackingState.NOT_INITIALIZED:
@@ -543,14 +544,14 @@ class Slam:
             for kf, (words, nodes) in zip((kf0, kf1), initial.words, strict=True):
                 m.set_words(kf.id, words, nodes)
         self._init_backlog = (kf0.id, kf1.id, between)
-        if not self.start.live or self.backend.kind == "inline":  # else the kept frames are due first
+        if self.start.in_order or self.backend.kind == "inline":  # else the kept frames are due first
             self._clear_init_backlog()
         self.tracker.initialized(i1, i0, f1, kf1.id, kf1.cam_from_world, kf1.point_ids)
         return kf1.cam_from_world, len(ids)
 
     def _clear_init_backlog(self) -> None:
         """Index the initial keyframes in the keyframe database and record the poses of the frames between them
-        (none of which tracking needs at once: a live camera's frames kept during the attempt are due first)."""
+        (none of which tracking needs at once: the frames kept during the attempt are due first)."""
         if self._init_backlog is None:
             return
         k0, k1, between = self._init_backlog
