@@ -6,7 +6,7 @@ costs several frames' extraction (40-190 ms on 1241 x 376 frames, against 20-30 
 file fed flat out on every attempt (the highway of the stress suite: a track p95 of 3-5x its median,
 ``docs/profile.md``) and drop a live camera's frames. While an attempt runs, the frames that come are kept, not
 tried; when it has failed, the next attempt takes the newest frame; when it succeeds, the kept frames are tracked
-against the new map (poses only: the map grows from the newest frame, as it would have without them). With
+against the new map in order, as frames fed flat out (keyframes among them: a slow attempt keeps many). With
 ``in_order`` each frame instead waits for the previous frame's attempt, so that every frame is tried, in order,
 as in line (the attempt of a frame runs while the next frame's features are extracted).
 
@@ -53,8 +53,7 @@ class Started:
     between: tuple[InitFrame, ...]
     """The frames between the two initial frames, in order (their poses are filled in from both)."""
     kept: tuple[FrameInput, ...]
-    """The frames kept since the second initial frame (attempts beside tracking), to track in order, poses
-    only."""
+    """The frames kept since the second initial frame (attempts beside tracking), to track in order."""
     current_is_second: bool
     """The frame just offered is the second initial frame (its attempt ran in line), not one to track."""
 

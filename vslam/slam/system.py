@@ -148,8 +148,9 @@ class Slam:
         self.start = MonocularStart(self.tracker, self.backend, cfg, init_in_order)
         """The frames and attempts of a monocular initialization."""
         self._init_backlog: tuple[int, int, tuple[InitFrame, ...]] | None = None
-        """Live camera: the initial keyframes ``(first id, second id, frames between them)`` whose indexing and
-        in-between poses wait for the first wait between frames (:meth:`_clear_init_backlog`)."""
+        """Attempts beside tracking: the initial keyframes ``(first id, second id, frames between them)`` whose
+        indexing and in-between poses wait for the first wait between frames, or else the next frame's map work
+        (:meth:`_clear_init_backlog`)."""
         self._lost_since: float | None = None
         """Timestamp of the first frame of the current run of lost frames."""
         self.localize = localize
@@ -276,6 +277,7 @@ class Slam:
         t0 = time.perf_counter()
         if self.tracker.state != TrackingState.NOT_INITIALIZED:
             with clock.stage("back-end results"):
+                self._clear_init_backlog()  # unless a wait between frames did it (a live camera's)
                 self._apply_backend(wait=False)
         t1 = time.perf_counter()
         with clock.stage("extraction"):
@@ -317,8 +319,8 @@ class Slam:
         with clock.stage("stereo matching"):
             return stereo.with_stereo(features, left_levels, right_features, right_levels, self.camera, self.config)
 
-    def _track_frame(self, frame: FrameInput, clock: StageClock, keyframe_ok: bool = True) -> _Step:
-        """Track a frame against the map (and, with ``keyframe_ok``, make it a keyframe when it should be one)."""
+    def _track_frame(self, frame: FrameInput, clock: StageClock) -> _Step:
+        """Track a frame against the map (and make it a keyframe when it should be one)."""
         self._waited_s = 0.0
         tracked = self.tracker.track(self.map, frame.index, frame.features, self._wait_for_map, clock)
         map_s = self._waited_s
@@ -327,9 +329,8 @@ class Slam:
             return self._after_lost(frame) or _Step(None, 0, False, map_s)
         self._lost_since = None
         t0 = time.perf_counter()
-        with clock.stage("keyframe" if tracked.wants_keyframe and keyframe_ok else "bookkeeping"):
-            keyframe = self._after_tracking(frame.index, frame.timestamp, frame.features, frame.colors, tracked,
-                                            keyframe_ok)
+        with clock.stage("keyframe" if tracked.wants_keyframe else "bookkeeping"):
+            keyframe = self._after_tracking(frame.index, frame.timestamp, frame.features, frame.colors, tracked)
         return _Step(tracked.result.cam_from_world, tracked.result.n_inliers, keyframe,
                      map_s + time.perf_counter() - t0)
 
@@ -349,13 +350,17 @@ class Slam:
 
     def _begin_map(self, started: Started) -> tuple[np.ndarray, int]:
         """Write a successful attempt's initial map, then track the frames kept meanwhile (attempts beside
-        tracking: past frames, tracked in a burst, get poses; no keyframe is made from them). Returns ``(pose,
-        landmarks)`` of the second initial keyframe."""
+        tracking), in order, as frames fed flat out: each may become a keyframe, and the back end's results are
+        applied between them. (Tracked for their poses alone, the kept frames of a slow attempt left the newest
+        frame far from the two initial keyframes: on the sample an attempt of 0.55 s kept 24 frames, and tracking
+        was lost 24 frames after the map began, docs/profile.md.) Returns ``(pose, landmarks)`` of the second
+        initial keyframe."""
         made = self._write_initial_map(started.initial, started.colors, started.between)
         for f in started.kept:
             if self.tracker.state == TrackingState.NOT_INITIALIZED:
                 break
-            self._track_frame(f, StageClock(), keyframe_ok=False)
+            self._apply_backend(wait=False)
+            self._track_frame(f, StageClock())
         return made
 
     def wait_ready(self, timeout_s: float = 60.0) -> bool:
@@ -575,13 +580,12 @@ class Slam:
                              (done.features, done.result.point_ids))
 
     def _after_tracking(self, index: int, timestamp: float, features: Features, colors: np.ndarray,
-                        tracked: Tracked, keyframe_ok: bool = True) -> bool:
+                        tracked: Tracked) -> bool:
         m = self.map
         r = tracked.result
         if not self.localize:
             m.count_tracking(tracked.visible, r.point_ids[r.point_ids >= 0])
-        if (keyframe_ok and tracked.wants_keyframe and not self.localize
-                and self.mapper.mapping_pending < self.config.mapping_queue):
+        if tracked.wants_keyframe and not self.localize and self.mapper.mapping_pending < self.config.mapping_queue:
             kf = m.insert_keyframe(index, timestamp, features, r.cam_from_world, r.point_ids, colors)
             if self.config.has_depth:  # close keypoints make landmarks at once (tracked from the next frame)
                 self.mapper.add_recent(rgbd.add_depth_landmarks(m, kf.id, self.camera, self.config))
