@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from vslam.slam.geometry import optimize_pose, project, triangulate
+from vslam.slam.geometry import camera_center, optimize_pose, project, triangulate, triangulate_checked
 from vslam.slam.map import Map
 from vslam.slam.matching import (
     PixelGrid,
@@ -33,6 +33,29 @@ def test_triangulate_exact() -> None:
     uv1, _ = project(K, np.eye(4), pts)
     uv2, _ = project(K, pose2, pts)
     np.testing.assert_allclose(triangulate(K, np.eye(4), pose2, uv1, uv2), pts, atol=1e-8)
+
+
+def test_triangulation_with_a_second_camera_per_pair_is_exact_and_agrees_with_one_camera_at_a_time() -> None:
+    """Pairs of several second cameras at once (one ``(N, 4, 4)`` pose per pair): the exact points, and the
+    same points, checks and parallax as each camera's pairs triangulated on their own."""
+    rng = np.random.default_rng(7)
+    pts = rng.uniform([-2, -1.5, 3], [2, 1.5, 8], (240, 3))
+    cams = [make_pose(so3_exp(rng.normal(0, 0.1, 3)), rng.normal(0, 0.3, 3)) for _ in range(3)]
+    which = rng.integers(0, 3, len(pts))
+    poses = np.stack(cams)[which]
+    uv1, _ = project(K, np.eye(4), pts)
+    uv2, _ = project(K, poses, pts)
+    uv2[:10] += 5.0  # pairs off their epipolar lines: some fail the reprojection test
+    np.testing.assert_allclose(camera_center(poses), [camera_center(c) for c in poses], atol=1e-12)
+    np.testing.assert_allclose(triangulate(K, np.eye(4), poses[10:], uv1[10:], uv2[10:]), pts[10:], atol=1e-8)
+    s1, s2 = np.ones(len(pts)), np.full(len(pts), 1.44)
+    batched = triangulate_checked(K, np.eye(4), poses, uv1, uv2, s1, s2, 0.9998)
+    for k, cam in enumerate(cams):
+        at = np.flatnonzero(which == k)
+        alone = triangulate_checked(K, np.eye(4), cam, uv1[at], uv2[at], s1[at], s2[at], 0.9998)
+        for got, want in zip(batched, alone, strict=True):
+            np.testing.assert_allclose(got[at], want, atol=1e-9)
+    assert batched[1][10:].all() and not batched[1][:10].all()
 
 
 def test_triangulate_noisy_pixels_and_parallel_rays() -> None:

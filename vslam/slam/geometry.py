@@ -23,8 +23,12 @@ below what a pixel measures)."""
 
 
 def project(K: np.ndarray, cam_from_world: np.ndarray, points_w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:  # noqa: N803
-    """Pixels ``(N, 2)`` and depths ``(N,)`` of world points ``(N, 3)`` seen by a camera."""
-    pc = points_w @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
+    """Pixels ``(N, 2)`` and depths ``(N,)`` of world points ``(N, 3)`` seen by a camera ``(4, 4)``, or each by
+    its own camera ``(N, 4, 4)``."""
+    if cam_from_world.ndim == 3:
+        pc = np.einsum("nij,nj->ni", cam_from_world[:, :3, :3], points_w) + cam_from_world[:, :3, 3]
+    else:
+        pc = points_w @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
     z = pc[:, 2]
     with np.errstate(divide="ignore", invalid="ignore"):
         u = K[0, 0] * pc[:, 0] / z + K[0, 2]
@@ -40,7 +44,7 @@ def triangulate(
     uv2: np.ndarray,
 ) -> np.ndarray:
     """Linear (DLT) triangulation of pixel pairs ``(N, 2)``; returns world points ``(N, 3)`` (inf or NaN where
-    the two rays are parallel).
+    the two rays are parallel). ``cam2_from_world`` is one pose ``(4, 4)``, or one per pair ``(N, 4, 4)``.
 
     Each pair gives the four equations ``x P_3 - P_1 = 0``, ``y P_3 - P_2 = 0`` of both cameras (``P`` the 3 x 4
     ``cam_from_world`` rows, ``(x, y)`` normalized coordinates) in the homogeneous point ``h``; the DLT point is
@@ -54,10 +58,10 @@ def triangulate(
     kinv = np.linalg.inv(K)
     x1 = (uv1 @ kinv[:2, :2].T + kinv[:2, 2]).T
     x2 = (uv2 @ kinv[:2, :2].T + kinv[:2, 2]).T
-    p1, p2 = cam1_from_world[:3], cam2_from_world[:3]
+    p1 = cam1_from_world[:3, :, None]  # (3, 4, 1): row, column, (broadcast over pairs)
+    p2 = cam2_from_world[:3, :, None] if cam2_from_world.ndim == 2 else cam2_from_world[:, :3].transpose(1, 2, 0)
     # the equations' coefficients (4 equations, 4 unknowns, N pairs): a[k, i] (N,)
-    a = np.stack([p1[2][:, None] * x1[0] - p1[0][:, None], p1[2][:, None] * x1[1] - p1[1][:, None],
-                  p2[2][:, None] * x2[0] - p2[0][:, None], p2[2][:, None] * x2[1] - p2[1][:, None]])
+    a = np.stack([p1[2] * x1[0] - p1[0], p1[2] * x1[1] - p1[1], p2[2] * x2[0] - p2[0], p2[2] * x2[1] - p2[1]])
     a0, a1, a2, a3 = a[:, 0], a[:, 1], a[:, 2], a[:, 3]
     m00, m01, m02 = (a0 * a0).sum(0), (a0 * a1).sum(0), (a0 * a2).sum(0)
     m11, m12, m22 = (a1 * a1).sum(0), (a1 * a2).sum(0), (a2 * a2).sum(0)
@@ -89,7 +93,8 @@ def triangulate_checked(
     sigma2_2: np.ndarray,
     max_cos_parallax: float,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Triangulate matches ``uv1``, ``uv2`` ``(N, 2)`` of two cameras (``cam_from_world`` poses) and check them.
+    """Triangulate matches ``uv1``, ``uv2`` ``(N, 2)`` of two cameras (``cam_from_world`` poses; ``pose2`` may
+    be one per pair, ``(N, 4, 4)``) and check them.
 
     Returns ``(points (N, 3) in the world frame, zeros where triangulation failed; good (N,): finite, in front of
     both cameras, reprojection chi-square under ``CHI2_2DOF`` in both images for variances ``sigma2_1``,
@@ -108,7 +113,8 @@ def triangulate_checked(
 
 
 def parallax_cos(center1: np.ndarray, center2: np.ndarray, points_w: np.ndarray) -> np.ndarray:
-    """Cosine ``(N,)`` of the angle at each point between the rays to two camera centres ``(3,)``."""
+    """Cosine ``(N,)`` of the angle at each point between the rays to two camera centres (``(3,)`` each, or one
+    per point, ``(N, 3)``)."""
     r1 = points_w - center1
     r2 = points_w - center2
     n = np.linalg.norm(r1, axis=1) * np.linalg.norm(r2, axis=1)
@@ -116,7 +122,9 @@ def parallax_cos(center1: np.ndarray, center2: np.ndarray, points_w: np.ndarray)
 
 
 def camera_center(cam_from_world: np.ndarray) -> np.ndarray:
-    """Camera centre ``(3,)`` in the world frame."""
+    """Camera centre ``(3,)`` in the world frame of a pose ``(4, 4)``; centres ``(N, 3)`` of poses ``(N, 4, 4)``."""
+    if cam_from_world.ndim == 3:
+        return -np.einsum("nji,nj->ni", cam_from_world[:, :3, :3], cam_from_world[:, :3, 3])
     return -cam_from_world[:3, :3].T @ cam_from_world[:3, 3]
 
 

@@ -241,74 +241,115 @@ def _triangulate(work: _Work) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.nd
     keypoints (Q,), partner ids (Q,), partner keypoints (Q,), replaced landmark ids (R,))``.
 
     Every keypoint is a candidate, whether it holds a landmark or not, unless its landmark's rays span more than
-    the pair could give it (:func:`_may_gain`). Every partner's candidate pairs are triangulated and checked, and
-    each keypoint of the keyframe takes the pair with the most parallax; a pair at a keypoint that holds a
+    the pair could give it (:class:`_GainBound`). Every partner's candidate pairs are triangulated and checked,
+    and each keypoint of the keyframe takes the pair with the most parallax; a pair at a keypoint that holds a
     landmark must have more parallax than that landmark's rays span (:attr:`LandmarkTable.ray_spans`), and the
     landmark is then replaced (:attr:`MappingResult.replaced`): its position rests on less parallax than the new
     one. (The angle the two centres make at the old position is no test: a landmark placed too far away makes a
     small one there.) Forward motion triangulates its distant points first from nearby keyframes, with little
     parallax and a poor depth; they would hold their keypoints for good, and carry that depth's error into the
-    map's scale (KITTI 07's first turn, ``docs/profile.md``)."""
+    map's scale (KITTI 07's first turn, ``docs/profile.md``).
+
+    The candidate pairs are found partner by partner (:func:`_partner_pairs`); the matching, triangulation and
+    checks then run once over all partners' pairs (each partner's pairs keep to themselves: a mutual best match
+    is one within a partner)."""
     cfg = work.cfg
-    K = work.K  # noqa: N806
-    kinv = np.linalg.inv(K)
     kf = work.job.kf
     f1 = work.features(kf.id)
     own = work.point_ids[kf.id]
-    sig1 = scale_sigma2(cfg, f1.octaves)
     c1 = camera_center(kf.cam_from_world)
-    nodes1 = work.nodes.get(kf.id)
     spans = work.job.landmarks.ray_spans  # rows of the table: the new landmarks are never taken over
-    found: list[_PairCandidates] = []
+    own_bound = _GainBound(work, own, spans, c1)
+    x1 = np.c_[f1.undistorted, np.ones(len(f1))]
+    partners, pairs = [], []
     for nid in work.job.partners:
-        other = work.views[nid]
-        theirs = work.point_ids[nid]
-        c2 = camera_center(other.cam_from_world)
-        open1 = np.flatnonzero(_may_gain(work, own, spans, c1, c1, c2))
-        open2 = np.flatnonzero(_may_gain(work, theirs, spans, c2, c1, c2))
-        if len(open1) == 0 or len(open2) < 2:
-            continue
-        ids = theirs[theirs >= 0]
-        if len(ids):
-            depths = project(K, other.cam_from_world, work.positions[work.rows(ids)])[1]
-            if np.linalg.norm(c2 - c1) / max(float(np.median(depths)), 1e-9) < 0.01:
-                continue
-        f2 = work.features(nid)
-        # fundamental matrix mapping kf pixels to epipolar lines in the other keyframe
-        rel = other.cam_from_world @ np.linalg.inv(kf.cam_from_world)
-        fmat = kinv.T @ (skew(rel[:3, 3]) @ rel[:3, :3]) @ kinv
-        x1 = np.c_[f1.undistorted[open1], np.ones(len(open1))]
-        x2 = np.c_[f2.undistorted[open2], np.ones(len(open2))]
-        lines = x1 @ fmat.T  # (n1, 3) lines in image 2, scaled so that line . x2 is a distance in pixels
-        lines /= np.maximum(np.hypot(lines[:, 0], lines[:, 1]), 1e-12)[:, None]
-        band = np.sqrt(CHI2_1DOF * scale_sigma2(cfg, f2.octaves[open2]))
-        if nodes1 is None:
-            qa, qb = _near_epipolar_lines(lines, x2, band)
-        else:  # candidates: keypoints of the same vocabulary node, then near the epipolar line
-            qa, qb = same_node_pairs(nodes1[open1], work.nodes[nid][open2])
-            la, lb, lc = lines.T.astype(np.float32)
-            xb, yb = x2[:, 0].astype(np.float32), x2[:, 1].astype(np.float32)
-            near = np.abs(la[qa] * xb[qb] + lb[qa] * yb[qb] + lc[qa]) < band.astype(np.float32)[qb]
-            qa, qb = qa[near], qb[near]
-        dist = hamming_pairs(f1.descriptors[open1], f2.descriptors[open2], qa, qb)
-        a, b = mutual_best_pairs(qa, qb, dist, cfg.match_threshold_low, 0.6)
-        i1, i2 = open1[a], open2[b]
-        if len(i1) == 0:
-            continue
-        pts, good, cos_par = triangulate_checked(K, kf.cam_from_world, other.cam_from_world, f1.undistorted[i1],
-                                                 f2.undistorted[i2], sig1[i1], scale_sigma2(cfg, f2.octaves[i2]),
-                                                 0.9998)
-        dist1 = np.linalg.norm(pts - c1, axis=1)
-        dist2 = np.linalg.norm(pts - c2, axis=1)
-        ratio_dist = dist2 / np.maximum(dist1, 1e-12)
-        ratio_oct = cfg.scale_factor ** (f1.octaves[i1] - f2.octaves[i2]).astype(float)
-        good &= (ratio_dist * 1.5 > ratio_oct) & (ratio_dist < ratio_oct * 1.5)
-        parallax = np.arccos(np.clip(cos_par, -1.0, 1.0))
-        good &= _beats(work, own[i1], spans, parallax) & _beats(work, theirs[i2], spans, parallax)
-        if good.any():
-            found.append(_PairCandidates(nid, c2, i1[good], i2[good], pts[good], parallax[good], dist1[good],
-                                         dist2[good]))
+        found = _partner_pairs(work, nid, own_bound, x1, spans, c1)
+        if found is not None:
+            partners.append(nid)
+            pairs.append(found)
+    if not pairs:
+        return _take_best(work, [], c1)
+    # one query / point id space over the partners: g * n1 + keypoint, g * n2 + keypoint (g: partner's index)
+    n1 = len(f1)
+    n2 = max(len(work.features(nid)) for nid in partners)
+    group = np.repeat(np.arange(len(pairs)), [len(ka) for ka, _, _ in pairs])
+    ka = np.concatenate([ka for ka, _, _ in pairs])
+    kb = np.concatenate([kb for _, kb, _ in pairs])
+    dist = np.concatenate([d for _, _, d in pairs])
+    q, p = mutual_best_pairs(group * n1 + ka, group * n2 + kb, dist, cfg.match_threshold_low, 0.6)
+    if len(q) == 0:
+        return _take_best(work, [], c1)
+    g, i1 = np.divmod(q, n1)  # by partner, then keyframe keypoint
+    i2 = p - g * n2
+    views = [work.views[nid] for nid in partners]
+    poses = np.stack([v.cam_from_world for v in views])[g]
+    f2s = [work.features(nid) for nid in partners]
+    start = np.cumsum([0] + [len(f) for f in f2s])[:-1]
+    at2 = start[g] + i2  # rows of the partners' keypoints stacked
+    und2 = np.concatenate([f.undistorted for f in f2s])[at2]
+    oct2 = np.concatenate([f.octaves for f in f2s])[at2]
+    theirs = np.concatenate([work.point_ids[nid] for nid in partners])[at2]
+    pts, good, cos_par = triangulate_checked(work.K, kf.cam_from_world, poses, f1.undistorted[i1], und2,
+                                             scale_sigma2(cfg, f1.octaves[i1]), scale_sigma2(cfg, oct2), 0.9998)
+    centers = np.stack([camera_center(v.cam_from_world) for v in views])
+    dist1 = np.linalg.norm(pts - c1, axis=1)
+    dist2 = np.linalg.norm(pts - centers[g], axis=1)
+    ratio_dist = dist2 / np.maximum(dist1, 1e-12)
+    ratio_oct = cfg.scale_factor ** (f1.octaves[i1] - oct2).astype(float)
+    good &= (ratio_dist * 1.5 > ratio_oct) & (ratio_dist < ratio_oct * 1.5)
+    parallax = np.arccos(np.clip(cos_par, -1.0, 1.0))
+    good &= _beats(work, own[i1], spans, parallax) & _beats(work, theirs, spans, parallax)
+    found = []
+    for k, nid in enumerate(partners):
+        sel = np.flatnonzero(good & (g == k))
+        if len(sel):
+            found.append(_PairCandidates(nid, centers[k], i1[sel], i2[sel], pts[sel], parallax[sel], dist1[sel],
+                                         dist2[sel]))
     return _take_best(work, found, c1)
+
+
+def _partner_pairs(work: _Work, nid: int, own_bound: _GainBound, x1: np.ndarray, spans: np.ndarray,
+                   c1: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """The candidate pairs of the keyframe with partner ``nid``: ``(keyframe keypoints (C,), partner keypoints
+    (C,), Hamming distances (C,))``, keypoints near each other's epipolar lines (of the same vocabulary node when
+    there is a vocabulary, else any); ``None`` when the partner has too few candidates or is too close to the
+    keyframe for its scene (a baseline under 1 % of the partner's median depth). ``x1`` ``(N1, 3)`` the
+    keyframe's homogeneous undistorted pixels."""
+    cfg = work.cfg
+    K = work.K  # noqa: N806
+    kf = work.job.kf
+    other = work.views[nid]
+    theirs = work.point_ids[nid]
+    c2 = camera_center(other.cam_from_world)
+    open1 = np.flatnonzero(own_bound.candidates(c1, c2))
+    open2 = np.flatnonzero(_GainBound(work, theirs, spans, c2).candidates(c1, c2))
+    if len(open1) == 0 or len(open2) < 2:
+        return None
+    ids = theirs[theirs >= 0]
+    if len(ids):
+        depths = project(K, other.cam_from_world, work.positions[work.rows(ids)])[1]
+        if np.linalg.norm(c2 - c1) / max(float(np.median(depths)), 1e-9) < 0.01:
+            return None
+    f2 = work.features(nid)
+    # fundamental matrix mapping kf pixels to epipolar lines in the other keyframe
+    kinv = np.linalg.inv(K)
+    rel = other.cam_from_world @ np.linalg.inv(kf.cam_from_world)
+    fmat = kinv.T @ (skew(rel[:3, 3]) @ rel[:3, :3]) @ kinv
+    x2 = np.c_[f2.undistorted[open2], np.ones(len(open2))]
+    lines = x1[open1] @ fmat.T  # (n1, 3) lines in image 2, scaled so that line . x2 is a distance in pixels
+    lines /= np.maximum(np.hypot(lines[:, 0], lines[:, 1]), 1e-12)[:, None]
+    band = np.sqrt(CHI2_1DOF * scale_sigma2(cfg, f2.octaves[open2]))
+    nodes1 = work.nodes.get(kf.id)
+    if nodes1 is None:
+        qa, qb = _near_epipolar_lines(lines, x2, band)
+    else:  # candidates: keypoints of the same vocabulary node, then near the epipolar line
+        qa, qb = same_node_pairs(nodes1[open1], work.nodes[nid][open2])
+        la, lb, lc = lines.T.astype(np.float32)
+        xb, yb = x2[:, 0].astype(np.float32), x2[:, 1].astype(np.float32)
+        near = np.abs(la[qa] * xb[qb] + lb[qa] * yb[qb] + lc[qa]) < band.astype(np.float32)[qb]
+        qa, qb = qa[near], qb[near]
+    ka, kb = open1[qa], open2[qb]
+    return ka, kb, hamming_pairs(work.features(kf.id).descriptors, f2.descriptors, ka, kb)
 
 
 @dataclass(frozen=True)
@@ -373,23 +414,31 @@ def _take_best(work: _Work, found: list[_PairCandidates], c1: np.ndarray) -> tup
             np.concatenate(out_kp2), gone)
 
 
-def _may_gain(work: _Work, point_ids: np.ndarray, spans: np.ndarray, seen_from: np.ndarray, c1: np.ndarray,
-              c2: np.ndarray) -> np.ndarray:
-    """``(N,)`` whether each keypoint of a view (centre ``seen_from``, landmark ids ``point_ids``) is a candidate
-    for the pair of centres ``c1``, ``c2``: free, or holding a landmark whose rays span less than the parallax the
-    pair would give it at the nearest distance its descriptor is valid from (``min_distance``) along the view's
-    ray: the most the pair can give it, whatever its true depth. With depth (RGB-D, stereo) a landmark's position
-    does not rest on parallax alone, and only free keypoints are candidates."""
-    candidate = point_ids < 0
-    occupied = np.flatnonzero(~candidate)
-    if len(occupied) and not work.cfg.has_depth:
-        rows = work.rows(point_ids[occupied])
+class _GainBound:
+    """Which keypoints of a view (centre ``seen_from``, landmark ids ``point_ids`` ``(N,)``) are triangulation
+    candidates for a pair of centres: free, or holding a landmark whose rays span less than the parallax the pair
+    would give it at the nearest distance its descriptor is valid from (``min_distance``) along the view's ray:
+    the most the pair can give it, whatever its true depth. With depth (RGB-D, stereo) a landmark's position does
+    not rest on parallax alone, and only free keypoints are candidates. The nearest points are found once per
+    view (the keyframe's serve every partner)."""
+
+    def __init__(self, work: _Work, point_ids: np.ndarray, spans: np.ndarray, seen_from: np.ndarray) -> None:
+        self.free = point_ids < 0
+        self.occupied = np.zeros(0, np.int64) if work.cfg.has_depth else np.flatnonzero(~self.free)
+        rows = work.rows(point_ids[self.occupied])
         ray = work.positions[rows] - seen_from
         ray /= np.maximum(np.linalg.norm(ray, axis=1), 1e-12)[:, None]
-        nearest = seen_from + ray * work.min_distance[rows][:, None]
-        most = np.arccos(np.clip(parallax_cos(c1, c2, nearest), -1.0, 1.0))
-        candidate[occupied] = spans[rows] < most
-    return candidate
+        self.nearest = seen_from + ray * work.min_distance[rows][:, None]
+        """``(O,)`` the nearest valid points of the occupied keypoints' landmarks along the view's rays."""
+        self.spans = spans[rows]
+
+    def candidates(self, c1: np.ndarray, c2: np.ndarray) -> np.ndarray:
+        """``(N,)`` whether each keypoint is a candidate for the pair of centres ``c1``, ``c2`` ``(3,)``."""
+        candidate = self.free.copy()
+        if len(self.occupied):
+            most = np.arccos(np.clip(parallax_cos(c1, c2, self.nearest), -1.0, 1.0))
+            candidate[self.occupied] = self.spans < most
+        return candidate
 
 
 def _beats(work: _Work, point_ids: np.ndarray, spans: np.ndarray, parallax: np.ndarray) -> np.ndarray:
