@@ -17,6 +17,8 @@ import pytest
 
 import vslam
 import vslam.sources
+from vslam.slam import backend as backend_module
+from vslam.slam.initializer import InitJob, InitOutcome
 from vslam.trajectory import Trajectory
 from vslam.trajectory.evaluate import EvalOptions, evaluate
 from vslam.transforms import invert_pose
@@ -149,6 +151,52 @@ def test_idle_time_between_frames_applies_the_back_ends_results() -> None:
     assert len(slam.map.keyframes) >= 5
     assert all(k in slam.map.database for k in slam.map.keyframes)  # every keyframe's chores ran
     indices, stamps, cam_from_world = slam.trajectory()
+    assert sequence.groundtruth is not None
+    ev = evaluate(sequence.groundtruth, Trajectory(stamps, invert_pose(cam_from_world)), EvalOptions(align="sim3"))
+    assert ev.ate.stats.rmse <= MAX_ATE_M, ev.ate.stats.rmse
+
+
+@pytest.mark.slow
+def test_the_frames_kept_during_a_slow_attempt_are_tracked_with_keyframes_among_them(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """The frames that come while an initialization attempt runs beside tracking are kept; an attempt slowed by
+    0.25 s (worker in a thread: the delay is injected into the attempt it runs) keeps several of the frames fed
+    at the camera's rate. Once one succeeds they are tracked in order as any frame, keyframes made among them,
+    and tracking holds over the sample's first 70 frames, with every frame after the initial pair posed and the
+    map as accurate. (Tracked for their poses alone, 24 kept frames had left the newest frame with too few
+    matches: tracking was lost.)"""
+    original = backend_module.attempt_initialization
+
+    def slow(job: InitJob) -> InitOutcome:
+        time.sleep(0.25)
+        return original(job)
+
+    monkeypatch.setattr(backend_module, "attempt_initialization", slow)
+    sequence = vslam.sources.open_sequence(SAMPLE)
+    frames = list(sequence)[:70]
+    camera = sequence.camera
+    slam = vslam.Slam(camera, vslam.SlamConfig.for_image(camera.width, camera.height, seed=0), backend="thread")
+    noticed_at = None  # the frame during whose call the map began
+    try:
+        assert slam.wait_ready()
+        start = time.monotonic()
+        for i, f in enumerate(frames):
+            while (left := start + f.timestamp - frames[0].timestamp - time.monotonic()) > 0:
+                time.sleep(left)
+            slam.track(f.image, f.timestamp)
+            if noticed_at is None and slam.initialized_at_frame is not None:
+                noticed_at = i
+        slam.finish()
+    finally:
+        slam.close()
+    second = slam.initialized_at_frame
+    assert second is not None and noticed_at is not None
+    assert noticed_at - second >= 5, (second, noticed_at)  # the slow attempt kept frames
+    made = {kf.frame_index for kf in slam.map.keyframes.values()}
+    assert any(second < i < noticed_at for i in made), (second, noticed_at, sorted(made))
+    assert slam.tracker.lost_events == 0
+    indices, stamps, cam_from_world = slam.trajectory()
+    assert set(range(second, len(frames))) <= set(indices.tolist())
     assert sequence.groundtruth is not None
     ev = evaluate(sequence.groundtruth, Trajectory(stamps, invert_pose(cam_from_world)), EvalOptions(align="sim3"))
     assert ev.ate.stats.rmse <= MAX_ATE_M, ev.ate.stats.rmse
