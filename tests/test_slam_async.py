@@ -72,7 +72,8 @@ def _live_sample(n: int) -> tuple[vslam.sources.Sequence, list[vslam.sources.Fra
     """The sample, its first ``n`` frames, and a live-camera ``Slam`` on it with the back end in a process."""
     sequence = vslam.sources.open_sequence(SAMPLE)
     camera = sequence.camera
-    slam = vslam.Slam(camera, vslam.SlamConfig.for_image(camera.width, camera.height, seed=0), backend="process")
+    slam = vslam.Slam(camera, vslam.SlamConfig.for_image(camera.width, camera.height, seed=0), backend="process",
+                      live=True)
     return sequence, list(sequence)[:n], slam
 
 
@@ -175,7 +176,8 @@ def test_the_frames_kept_during_a_slow_attempt_are_tracked_with_keyframes_among_
     sequence = vslam.sources.open_sequence(SAMPLE)
     frames = list(sequence)[:70]
     camera = sequence.camera
-    slam = vslam.Slam(camera, vslam.SlamConfig.for_image(camera.width, camera.height, seed=0), backend="thread")
+    slam = vslam.Slam(camera, vslam.SlamConfig.for_image(camera.width, camera.height, seed=0), backend="thread",
+                      live=True)
     noticed_at = None  # the frame during whose call the map began
     try:
         assert slam.wait_ready()

@@ -358,7 +358,7 @@ def run_config(config: RunConfig, viewer: LiveViewer | None = None) -> RunResult
     feed_end: float | None = None
     finish_s: float | None = None
     slam = Slam(camera, slam_config, asynchronous=config.asynchronous, backend=config.backend,
-                initial_map=_initial_map(config, camera), localize=config.localize)
+                initial_map=_initial_map(config, camera), localize=config.localize, live=config.realtime)
     feed.idle = slam.idle  # a paced feed's waits for the camera apply the back end's results
     if not slam.wait_ready():  # the worker's start (about 0.5 s), before the first frame rather than during them
         log.warning("the back-end worker has not started after 60 s: initialization attempts run in line")

@@ -6,9 +6,11 @@ costs several frames' extraction (40-190 ms on 1241 x 376 frames, against 20-30 
 file fed flat out on every attempt (the highway of the stress suite: a track p95 of 3-5x its median,
 ``docs/profile.md``) and drop a live camera's frames. While an attempt runs, the frames that come are kept, not
 tried; when it has failed, the next attempt takes the newest frame; when it succeeds, the kept frames are tracked
-against the new map in order, as frames fed flat out (keyframes among them: a slow attempt keeps many). With
-``in_order`` each frame instead waits for the previous frame's attempt, so that every frame is tried, in order,
-as in line (the attempt of a frame runs while the next frame's features are extracted).
+against the new map in order, as frames fed flat out (keyframes among them: a slow attempt keeps many). Fed from a
+file (not ``live``), a frame waits for the running attempt once :data:`MAX_KEPT` frames have been kept: tried
+frames farther apart lose the reference's points from their matching windows. With ``in_order`` each frame
+instead waits for the previous frame's attempt, so that every frame is tried, in order, as in line (the attempt of
+a frame runs while the next frame's features are extracted).
 
 :class:`MonocularStart` keeps the frames and the attempts; the map's owner writes the initial map that a
 :class:`Started` carries, and tracks the frames it names.
@@ -58,14 +60,24 @@ class Started:
     """The frame just offered is the second initial frame (its attempt ran in line), not one to track."""
 
 
+MAX_KEPT = 5
+"""Frames kept during an attempt, fed from a file, before the next one waits for it. KITTI 07 flat out: attempts
+of 150-250 ms against 25 ms of extraction let 6-10 frames pass untried, and where an attempt failed the next one
+came 10 frames after it with 47-112 matches instead of 800, the reference was taken again, and the map began at
+frame 24-31 instead of 6-9 (3 of 14 runs; ``docs/profile.md``)."""
+
+
 class MonocularStart:
     """The frames of a monocular initialization and its attempts; see the module docstring."""
 
-    def __init__(self, tracker: Tracker, backend: Backend, config: SlamConfig, in_order: bool = False) -> None:
+    def __init__(self, tracker: Tracker, backend: Backend, config: SlamConfig, in_order: bool = False,
+                 live: bool = False) -> None:
         self.tracker = tracker
         self.backend = backend
         self.in_order = in_order
         """Each frame waits for the previous frame's attempt (every frame tried, as in line)."""
+        self.live = live
+        """The frames come from a live camera: none waits for an attempt (:data:`MAX_KEPT` does not apply)."""
         self.frames: deque[InitFrame] = deque(maxlen=config.init_max_frames_apart + 2)
         """The latest frames, the ones between the initial frames among them."""
         self.kept: list[FrameInput] = []
@@ -93,7 +105,8 @@ class MonocularStart:
 
     def _offer_beside(self, frame: FrameInput) -> Started | None:
         self.frames.append((frame.index, frame.timestamp, frame.features))
-        started = self._first_success(self.backend.poll())
+        wait = not self.live and len(self.kept) >= MAX_KEPT
+        started = self._first_success(self.backend.drain() if wait else self.backend.poll())
         if started is not None:
             return started
         if any(isinstance(job, InitJob) for job in self.backend.pending):

@@ -95,14 +95,15 @@ class Slam:
 
     def __init__(self, camera: Camera, config: SlamConfig | None = None, asynchronous: bool = False,
                  backend: str | None = None, initial_map: Map | None = None, localize: bool = False,
-                 init_in_order: bool = False) -> None:
+                 init_in_order: bool = False, live: bool = False) -> None:
         """``backend``: ``inline``, ``thread`` or ``process`` (default: ``process`` when ``asynchronous``).
         ``initial_map``: a map made before (e.g. :meth:`vslam.mapio.SavedMap.to_map`): the first frame
         relocalizes in it, and mapping continues into it; with ``localize`` the map is only tracked against
         (localization mode: no keyframe is added, nothing of the map changes, a lost frame relocalizes).
         ``init_in_order``: each frame waits for the previous frame's monocular initialization attempt in the
-        worker, so that every frame is tried, in order, as in line; by default an attempt never holds up a frame
-        (:mod:`vslam.slam.monocular_start`)."""
+        worker, so that every frame is tried, in order, as in line; by default an attempt holds up a frame only
+        once several have come during it, and with ``live`` (a live camera, or frames paced as one: ``vslam run
+        --realtime``) never (:mod:`vslam.slam.monocular_start`)."""
         self.camera = camera
         self.config = config or SlamConfig.for_image(camera.width, camera.height)
         cfg = self.config
@@ -145,7 +146,7 @@ class Slam:
         """:meth:`settle`'s time before the next frame: map work of that frame."""
         self.idle_map_s = 0.0
         """Time spent applying back-end results between frames (:meth:`idle`), seconds."""
-        self.start = MonocularStart(self.tracker, self.backend, cfg, init_in_order)
+        self.start = MonocularStart(self.tracker, self.backend, cfg, init_in_order, live)
         """The frames and attempts of a monocular initialization."""
         self._init_backlog: tuple[int, int, tuple[InitFrame, ...]] | None = None
         """Attempts beside tracking: the initial keyframes ``(first id, second id, frames between them)`` whose

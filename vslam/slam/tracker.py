@@ -96,6 +96,10 @@ class Tracker:
         self._init_ref: tuple[int, float, Features] | None = None
         self._init_centres = np.zeros((0, 2))
         """``(N, 2)`` where each keypoint of the initialization reference was last matched, undistorted pixels."""
+        self._init_centres_at = np.zeros(0, np.int64)
+        """``(N,)`` index of the frame each of those was matched in (the reference's own, until matched)."""
+        self._init_tried = -1
+        """Index of the frame last tried against the reference."""
         self._last: _LastFrame | None = None
         self._velocity: np.ndarray | None = None
         self._weak = 0
@@ -115,12 +119,23 @@ class Tracker:
         reference (the first frame, or a reference with too few features).
 
         The matching window of each reference keypoint follows it: it is centred where the keypoint was matched
-        in the last frame that matched it, so a motion larger than the window over several frames is followed."""
+        in the last frame that matched it, so a motion larger than the window over several frames is followed.
+        When the frames between are not tried (attempts beside tracking keep the frames that come during one), the
+        centre is carried on at the keypoint's image velocity since the reference: over the 3-10 frames an
+        attempt takes on KITTI 07 the windows lost the outer points (matches 1447 -> 112 -> 79), and the
+        reference was taken again and again (initialized at frame 25-31 instead of 6-9)."""
         if self._init_ref is None or len(self._init_ref[2]) < self.config.init_min_matches:
             self._new_init_ref(index, timestamp, features)
             return None
-        return InitJob(self._init_ref, (index, timestamp, features), self._init_centres.copy(), self.camera,
-                       self.config)
+        centres = self._init_centres.copy()
+        ref_index = self._init_ref[0]
+        if index - self._init_tried > 1:
+            moved = np.flatnonzero(self._init_centres_at > ref_index)
+            step = (index - ref_index) / (self._init_centres_at[moved] - ref_index)
+            ref_px = self._init_ref[2].undistorted[moved]
+            centres[moved] = ref_px + (centres[moved] - ref_px) * step[:, None]
+        self._init_tried = index
+        return InitJob(self._init_ref, (index, timestamp, features), centres, self.camera, self.config)
 
     def init_outcome(self, job: InitJob, outcome: InitOutcome) -> InitialMap | None:
         """Take the outcome of an attempt: the initial map, or None after choosing the next reference (the tried
@@ -136,11 +151,13 @@ class Tracker:
             self._new_init_ref(index, timestamp, features)
         else:
             self._init_centres[i1] = features.undistorted[i2]
+            self._init_centres_at[i1] = index
         return None
 
     def _new_init_ref(self, index: int, timestamp: float, features: Features) -> None:
         self._init_ref = (index, timestamp, features)
         self._init_centres = features.undistorted.copy()
+        self._init_centres_at = np.full(len(features), index, np.int64)
 
     def initialized(self, index: int, ref_index: int, features: Features, kf1_id: int,
                     cam_from_world: np.ndarray, point_ids: np.ndarray) -> None:
