@@ -84,4 +84,4 @@ def track_between(stages: FrameTracker, the_map: Map, first: KeyFrame, second: K
     for i in sorted(set(range(len(frames))) - set(done)):
         log.debug("frame %d before initialization: too few inliers, left untracked", frames[i][0])
     log.info("tracked %d of the %d frames between the initial keyframes", len(done), len(frames))
-    return [Backfilled(*frames[i][:2], frames[i][2], done[i]) for i in sorted(done)]
+    return [Backfilled(*frames[i], done[i]) for i in sorted(done)]

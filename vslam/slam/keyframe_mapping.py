@@ -268,22 +268,21 @@ def _triangulate(work: _Work) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.nd
             partners.append(nid)
             pairs.append(found)
     if not pairs:
-        return _take_best(work, [], c1)
+        return _take_best(work, None, c1)
     # one query / point id space over the partners: g * n1 + keypoint, g * n2 + keypoint (g: partner's index)
-    n1 = len(f1)
-    n2 = max(len(work.features(nid)) for nid in partners)
+    f2s = [work.features(nid) for nid in partners]
+    n1, n2 = len(f1), max(len(f) for f in f2s)
     group = np.repeat(np.arange(len(pairs)), [len(ka) for ka, _, _ in pairs])
     ka = np.concatenate([ka for ka, _, _ in pairs])
     kb = np.concatenate([kb for _, kb, _ in pairs])
     dist = np.concatenate([d for _, _, d in pairs])
     q, p = mutual_best_pairs(group * n1 + ka, group * n2 + kb, dist, cfg.match_threshold_low, 0.6)
     if len(q) == 0:
-        return _take_best(work, [], c1)
+        return _take_best(work, None, c1)
     g, i1 = np.divmod(q, n1)  # by partner, then keyframe keypoint
     i2 = p - g * n2
     views = [work.views[nid] for nid in partners]
     poses = np.stack([v.cam_from_world for v in views])[g]
-    f2s = [work.features(nid) for nid in partners]
     start = np.cumsum([0] + [len(f) for f in f2s])[:-1]
     at2 = start[g] + i2  # rows of the partners' keypoints stacked
     und2 = np.concatenate([f.undistorted for f in f2s])[at2]
@@ -299,12 +298,9 @@ def _triangulate(work: _Work) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.nd
     good &= (ratio_dist * 1.5 > ratio_oct) & (ratio_dist < ratio_oct * 1.5)
     parallax = np.arccos(np.clip(cos_par, -1.0, 1.0))
     good &= _beats(work, own[i1], spans, parallax) & _beats(work, theirs, spans, parallax)
-    found = []
-    for k, nid in enumerate(partners):
-        sel = np.flatnonzero(good & (g == k))
-        if len(sel):
-            found.append(_PairCandidates(nid, centers[k], i1[sel], i2[sel], pts[sel], parallax[sel], dist1[sel],
-                                         dist2[sel]))
+    k = np.flatnonzero(good)
+    found = _PairCandidates(np.array(partners, np.int64), centers, g[k], i1[k], i2[k], theirs[k], pts[k],
+                            parallax[k], dist1[k], dist2[k])
     return _take_best(work, found, c1)
 
 
@@ -354,20 +350,24 @@ def _partner_pairs(work: _Work, nid: int, own_bound: _GainBound, x1: np.ndarray,
 
 @dataclass(frozen=True)
 class _PairCandidates:
-    """The checked triangulations of one partner: keypoints ``(C,)`` in the keyframe and the partner, points
-    ``(C, 3)``, parallax angles ``(C,)`` radians, distances ``(C,)`` to both centres."""
+    """The checked triangulations of the keyframe with its partners, by partner, then keyframe keypoint: partner
+    index ``(C,)`` into ``partners`` ``(G,)`` (their centres ``(G, 3)``), keypoints ``(C,)`` in the keyframe and
+    the partner, the landmark the partner's keypoint holds ``(C,)`` (-1: none), points ``(C, 3)``, parallax
+    angles ``(C,)`` radians, distances ``(C,)`` to both centres."""
 
-    nid: int
-    center: np.ndarray
+    partners: np.ndarray
+    centers: np.ndarray
+    group: np.ndarray
     i1: np.ndarray
     i2: np.ndarray
+    theirs: np.ndarray
     points: np.ndarray
     parallax: np.ndarray
     d1: np.ndarray
     d2: np.ndarray
 
 
-def _take_best(work: _Work, found: list[_PairCandidates], c1: np.ndarray) -> tuple[np.ndarray, ...]:
+def _take_best(work: _Work, found: _PairCandidates | None, c1: np.ndarray) -> tuple[np.ndarray, ...]:
     """Each keyframe keypoint's candidate with the most parallax (ties: the earlier partner) becomes a landmark;
     the landmarks at the keypoints taken over are replaced (dead in the work, their keypoints freed for fusion)."""
     cfg = work.cfg
@@ -375,43 +375,29 @@ def _take_best(work: _Work, found: list[_PairCandidates], c1: np.ndarray) -> tup
     f1 = work.features(kf_id)
     own = work.point_ids[kf_id]
     e = np.zeros(0, np.int64)
-    if not found:
+    if found is None or len(found.i1) == 0:
         return np.zeros((0, 3)), np.zeros((0, 32), np.uint8), e, e, e, e
-    kp = np.concatenate([c.i1 for c in found])
-    parallax = np.concatenate([c.parallax for c in found])
-    order = np.lexsort((-parallax, kp))  # stable: by keypoint, then most parallax, then partner order
+    order = np.lexsort((-found.parallax, found.i1))  # stable: by keypoint, then most parallax, then partner order
     first = np.ones(len(order), dtype=bool)
-    first[1:] = kp[order[1:]] != kp[order[:-1]]
-    chosen = np.zeros(len(kp), dtype=bool)
-    chosen[order[first]] = True
-    out_pos, out_desc, out_kp1, out_nid, out_kp2, replaced = [], [], [], [], [], []
-    at = 0
-    for c in found:
-        sel = chosen[at:at + len(c.i1)]
-        at += len(c.i1)
-        if not sel.any():
-            continue
-        theirs = work.point_ids[c.nid]
-        i1, i2, pts, d1, d2 = c.i1[sel], c.i2[sel], c.points[sel], c.d1[sel], c.d2[sel]
-        replaced += [own[i1][own[i1] >= 0], theirs[i2][theirs[i2] >= 0]]
-        normal = (pts - c1) / np.maximum(d1, 1e-12)[:, None] + (pts - c.center) / np.maximum(d2, 1e-12)[:, None]
-        normal /= np.maximum(np.linalg.norm(normal, axis=1), 1e-12)[:, None]
-        max_d = d1 * cfg.scale_factor ** f1.octaves[i1].astype(float)
-        ids = work.append(pts, f1.descriptors[i1], normal, max_d / cfg.scale_factor ** (cfg.n_levels - 1), max_d)
-        own[i1] = ids
-        theirs[i2] = ids
-        out_pos.append(pts)
-        out_desc.append(f1.descriptors[i1])
-        out_kp1.append(i1)
-        out_nid.append(np.full(len(i1), c.nid, dtype=np.int64))
-        out_kp2.append(i2)
-    gone = np.unique(np.concatenate(replaced))
+    first[1:] = found.i1[order[1:]] != found.i1[order[:-1]]
+    sel = np.sort(order[first])  # in the candidates' order: by partner, then keypoint
+    g, i1, i2, pts, d1, d2 = (a[sel] for a in (found.group, found.i1, found.i2, found.points, found.d1, found.d2))
+    held = np.concatenate([own[i1], found.theirs[sel]])
+    gone = np.unique(held[held >= 0])
+    normal = (pts - c1) / np.maximum(d1, 1e-12)[:, None] + \
+        (pts - found.centers[g]) / np.maximum(d2, 1e-12)[:, None]
+    normal /= np.maximum(np.linalg.norm(normal, axis=1), 1e-12)[:, None]
+    max_d = d1 * cfg.scale_factor ** f1.octaves[i1].astype(float)
+    ids = work.append(pts, f1.descriptors[i1], normal, max_d / cfg.scale_factor ** (cfg.n_levels - 1), max_d)
+    own[i1] = ids
+    for k, nid in enumerate(found.partners.tolist()):
+        at = g == k
+        work.point_ids[nid][i2[at]] = ids[at]
     if len(gone):
         work.alive[work.rows(gone)] = False
         for pids in work.point_ids.values():
             pids[np.isin(pids, gone)] = -1
-    return (np.concatenate(out_pos), np.concatenate(out_desc), np.concatenate(out_kp1), np.concatenate(out_nid),
-            np.concatenate(out_kp2), gone)
+    return pts, f1.descriptors[i1], i1, found.partners[g], i2, gone
 
 
 class _GainBound:
