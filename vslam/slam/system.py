@@ -14,10 +14,11 @@ import contextlib
 import logging
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 from threadpoolctl import ThreadpoolController
 
@@ -210,7 +211,7 @@ class Slam:
             if other is not None and other.shape[:2] != image.shape[:2]:
                 raise ValueError(f"{name} image is {other.shape[1]}x{other.shape[0]}, the image "
                                  f"{image.shape[1]}x{image.shape[0]}")
-        with self._one_blas_thread():
+        with self._one_blas_thread(), self._one_opencv_thread():
             return self._track(image, timestamp, depth if self.config.sensor == "rgbd" else None,
                                right if self.config.sensor == "stereo" else None)
 
@@ -269,6 +270,22 @@ class Slam:
         """BLAS on one thread while the system works: its products are small and the second core belongs to the
         back end; a multi-threaded BLAS is many times slower here (docs/benchmarks_bundle.md)."""
         return self._blas.limit(limits=1, user_api="blas")
+
+    @contextlib.contextmanager
+    def _one_opencv_thread(self) -> Iterator[None]:
+        """OpenCV on one thread while a frame is tracked beside the back end (restored after it). Split over both
+        cores, an image operation waits for its half on the core the worker keeps busy: flat-out teddy frames took
+        5-10 % longer, and paced teddy dropped 28-38 frames against 17-25 (docs/profile.md). In line the second core
+        is free, and OpenCV keeps its threads."""
+        before = cv2.getNumThreads()
+        if self.backend.kind == "inline" or before == 1:
+            yield
+            return
+        cv2.setNumThreads(1)
+        try:
+            yield
+        finally:
+            cv2.setNumThreads(before)
 
     def _track(self, image: np.ndarray, timestamp: float, depth: np.ndarray | None = None,
                right: np.ndarray | None = None) -> FrameResult:
