@@ -301,3 +301,34 @@ def test_ray_spans_are_the_largest_angle_between_each_landmarks_rays(counts: lis
         at += c
         expected = max((np.arccos(np.clip(a @ b, -1, 1)) for a in u for b in u), default=0.0)
         assert spans[i] == pytest.approx(expected, abs=1e-6)  # arccos near 1: sqrt(eps)
+
+
+def test_descriptors_left_for_later_are_those_of_an_update_at_once() -> None:
+    """Keyframes inserted with their landmarks' descriptors left for later (as beside tracking) keep the old
+    descriptors until :meth:`Map.refresh_descriptors`, which then gives what an update at once gives; the other
+    attributes are updated at once either way. A landmark removed meanwhile is skipped."""
+    maps = []
+    for later in (False, True):
+        rng = np.random.default_rng(5)
+        m = Map(1.2, 8)
+        ids = m.add_landmarks(rng.normal(0, 1, (N_KP, 3)) + [0, 0, 6],
+                              rng.integers(0, 256, (N_KP, 32), dtype=np.uint8), 0)
+        first = m.descriptors[ids].copy()
+        for k in range(4):
+            pose = make_pose(so3_exp(rng.normal(0, 0.05, 3)), rng.normal(0, 0.2, 3))
+            m.insert_keyframe(k, float(k), _features(rng), pose, ids, descriptors_later=later)
+        assert m.stale_descriptors == later
+        if later:  # four observations each: the representative is some keyframe's, not the landmark's first
+            np.testing.assert_array_equal(m.descriptors[ids], first)
+            m.remove_landmark(int(ids[0]))
+            m.refresh_descriptors()
+            assert not m.stale_descriptors
+        else:
+            m.remove_landmark(int(ids[0]))
+            assert not (m.descriptors[ids] == first).all(axis=1).any()
+        maps.append(m)
+    at_once, refreshed = maps
+    live = at_once.live_ids()
+    np.testing.assert_array_equal(refreshed.live_ids(), live)
+    for name in ("descriptors", "normals", "min_distance", "max_distance"):
+        np.testing.assert_array_equal(getattr(refreshed, name)[live], getattr(at_once, name)[live])

@@ -118,7 +118,7 @@ class LocalMapper:
         while True:
             done = self.backend.drain() if wait else self.backend.poll(limit=None if inline else 1)
             if not done:
-                if self._chores and (wait or not applied):
+                if (self._chores or self.map.stale_descriptors) and (wait or not applied):
                     self.run_chores()
                     if wait:
                         continue  # the chores may have queued loop checks
@@ -192,8 +192,10 @@ class LocalMapper:
             log.debug("keyframe %d: %d landmarks touched by mapping", kf.id, len(touched))
 
     def run_chores(self) -> None:
-        """Run the chores of the keyframes mapped so far, oldest first (:class:`_Chore`)."""
+        """Run the chores of the keyframes mapped so far, oldest first (:class:`_Chore`), after the landmark
+        descriptors left for later (:meth:`Map.refresh_descriptors`)."""
         m = self.map
+        m.refresh_descriptors()
         chores, self._chores = self._chores, []
         for c in chores:
             kf = m.keyframes.get(c.kf_id)
@@ -244,9 +246,16 @@ class LocalMapper:
                 at = np.flatnonzero(partner_of == nid)
                 m.add_observations(nid, ids[at], partner_kps[at])
             self._recent = np.concatenate([self._recent, ids])
-        ids = np.union1d(new_ids[new_ids >= 0], self._apply_ops(result.ops, new_ids, update=False))
-        m.update_landmarks(ids)
-        return ids
+        created = new_ids[new_ids >= 0]
+        fused = self._apply_ops(result.ops, new_ids, update=False)
+        if self.backend.kind == "inline":
+            ids = np.union1d(created, fused)
+            m.update_landmarks(ids)
+            return ids
+        # beside tracking, the fused landmarks' descriptors wait for the chores (a new one's is its keyframe's)
+        m.update_landmarks(created)
+        m.update_landmarks(np.setdiff1d(fused, created), descriptors=False)
+        return np.union1d(created, fused)
 
     def fuse(self, ops: np.ndarray) -> np.ndarray:
         """Apply fusion operations ``(F, 4)`` of existing landmarks (a loop's, a merge's) that still make sense in

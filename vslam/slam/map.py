@@ -70,6 +70,28 @@ class KeyFrame:
         return [k for _, k in items[:n]]
 
 
+@dataclass(frozen=True)
+class _Observed:
+    """Every observation of some landmarks, grouped by landmark (:meth:`Map.update_landmarks`)."""
+
+    ids: np.ndarray
+    """``(P,)`` the landmarks (live, each observed)."""
+    rows: np.ndarray
+    """``(M,)`` each observation's landmark, as a row of ``ids``."""
+    kf_ids: np.ndarray
+    """``(M,)`` each observation's keyframe id."""
+    kf_pos: np.ndarray
+    """``(M,)`` each observation's keyframe, as a position in ``frames``."""
+    at: np.ndarray
+    """``(M,)`` each observation's keypoint in the features of ``frames`` laid end to end."""
+    counts: np.ndarray
+    """``(P,)`` observations of each landmark."""
+    starts: np.ndarray
+    """``(P,)`` each landmark's first observation (its rows are ``starts[i]`` to ``starts[i] + counts[i] - 1``)."""
+    frames: list[KeyFrame]
+    """The observing keyframes, in increasing id."""
+
+
 class Map:
     """Keyframes and landmarks, with one writer (see the module docstring)."""
 
@@ -100,6 +122,8 @@ class Map:
         self.loop_edges: set[tuple[int, int]] = set()
         """Loop-closure edges ``(a, b)``, ``a < b``, between keyframe ids (read only outside this class)."""
         self._next_kf = first_keyframe_id
+        self._stale_descriptors: list[np.ndarray] = []
+        """Landmark id arrays whose representative descriptors wait for :meth:`refresh_descriptors`."""
 
     # ------------------------------------------------------------ properties
     @property
@@ -153,12 +177,13 @@ class Map:
 
     # ------------------------------------------------------------- keyframes
     def insert_keyframe(self, frame_index: int, timestamp: float, features: Features, cam_from_world: np.ndarray,
-                        point_ids: np.ndarray, colors: np.ndarray | None = None) -> KeyFrame:
+                        point_ids: np.ndarray, colors: np.ndarray | None = None,
+                        descriptors_later: bool = False) -> KeyFrame:
         """Insert a keyframe with the landmark matched at each keypoint (``point_ids`` ``(N,)``, -1 for none).
 
-        Observations of the live matched landmarks are added, their normals and descriptors updated, and the
-        keyframe joins the spanning tree under its strongest covisible keyframe (the previous keyframe when it
-        shares nothing).
+        Observations of the live matched landmarks are added, their normals and descriptors updated (with
+        ``descriptors_later`` the descriptors by a later :meth:`refresh_descriptors`), and the keyframe joins the
+        spanning tree under its strongest covisible keyframe (the previous keyframe when it shares nothing).
         """
         n = len(features)
         kf = KeyFrame(self._next_kf, frame_index, timestamp, features, np.array(cam_from_world, dtype=float),
@@ -177,7 +202,7 @@ class Map:
         self.tree.attach(kf.id, best[0] if best else previous)
         ids = kf.point_ids[kf.point_ids >= 0]
         if len(ids):
-            self.update_landmarks(np.unique(ids))
+            self.update_landmarks(np.unique(ids), descriptors=not descriptors_later)
         self.version += 1
         return kf
 
@@ -357,16 +382,69 @@ class Map:
         return out
 
     def update_landmarks(self, ids: np.ndarray, descriptors: bool = True) -> None:
-        """Recompute ray span, normal, distance range and (with ``descriptors``) representative descriptor of live
-        landmarks ``ids`` ``(P,)``.
+        """Recompute ray span, normal, distance range and representative descriptor of live landmarks ``ids``
+        ``(P,)``; without ``descriptors`` the descriptors are left to :meth:`refresh_descriptors` (a landmark's
+        descriptor stays one of its observations' meanwhile).
 
         The representative descriptor is the observation with the smallest median Hamming distance to the
         others; the distance range comes from the first keyframe's observation and its pyramid level.
         """
+        if not descriptors and len(ids):
+            self._stale_descriptors.append(np.array(ids, dtype=np.int64))
+        seen = self._observed(ids)
+        if seen is None:
+            return
+        ids, row_a, kf_a = seen.ids, seen.rows, seen.kf_ids
+        centers = np.array([camera_center(f.cam_from_world) for f in seen.frames])
+        octaves = np.concatenate([f.features.octaves for f in seen.frames])[seen.at].astype(np.int64)
+        rays = self.points.positions[ids[row_a]] - centers[seen.kf_pos]
+        dists = np.sqrt((rays**2).sum(1))
+        unit = rays / np.maximum(dists, 1e-12)[:, None]
+        self.points.ray_span[ids] = ray_spans(unit, seen.starts, seen.counts)
+        normal = np.zeros((len(ids), 3))
+        np.add.at(normal, row_a, unit)
+        normal /= np.maximum(seen.counts, 1)[:, None]
+        norm = np.sqrt((normal**2).sum(1))
+        self.points.normals[ids] = normal / np.maximum(norm, 1e-12)[:, None]
+        # distance range from the creating keyframe's observation, else the first listed one
+        is_first = kf_a == self.points.first_kf[ids[row_a]]
+        ref = seen.starts.copy()
+        first_hit = np.flatnonzero(is_first)
+        ref[row_a[first_hit[::-1]]] = first_hit[::-1]  # the earliest hit of each row wins
+        level = octaves[ref]
+        self.points.max_distance[ids] = dists[ref] * self.scale_factor**level
+        self.points.min_distance[ids] = self.points.max_distance[ids] / self.scale_factor ** (self.n_levels - 1)
+        if descriptors:
+            self._set_descriptors(seen)
+        self.version += 1
+
+    @property
+    def stale_descriptors(self) -> bool:
+        """Whether some landmarks' representative descriptors wait for :meth:`refresh_descriptors`."""
+        return bool(self._stale_descriptors)
+
+    def refresh_descriptors(self) -> None:
+        """Recompute the representative descriptors that :meth:`update_landmarks` left for later (of the
+        landmarks still live)."""
+        if not self._stale_descriptors:
+            return
+        ids = np.unique(np.concatenate(self._stale_descriptors))
+        self._stale_descriptors = []
+        seen = self._observed(ids)
+        if seen is not None:
+            self._set_descriptors(seen)
+            self.version += 1
+
+    def _set_descriptors(self, seen: _Observed) -> None:
+        descs = np.concatenate([f.features.descriptors for f in seen.frames])[seen.at]
+        self.points.descriptors[seen.ids] = representative_descriptors(descs, seen.starts, seen.counts)
+
+    def _observed(self, ids: np.ndarray) -> _Observed | None:
+        """The observations of the live landmarks of ``ids`` that have any (None: no such landmark)."""
         ids = np.asarray(ids, dtype=np.int64)
         ids = ids[self.points.alive[ids]] if len(ids) else ids
         if len(ids) == 0:
-            return
+            return None
         row_a, kf_a, kp_a = self.observation_arrays(ids)
         counts = np.bincount(row_a, minlength=len(ids))
         if not counts.all():  # a landmark whose keypoints were all taken over: nothing to compute from
@@ -374,36 +452,13 @@ class Map:
             row_a, kf_a, kp_a = self.observation_arrays(ids)
             counts = counts[counts > 0]
         if len(ids) == 0:
-            return
+            return None
         uniq, kf_pos = np.unique(kf_a, return_inverse=True)
         frames = [self.keyframes[int(k)] for k in uniq]
-        centers = np.array([camera_center(f.cam_from_world) for f in frames])
         # one gather from the keyframes' features laid end to end (a loop over keyframes costs more)
         offset = np.cumsum([0] + [len(f.features) for f in frames[:-1]])
-        at = offset[kf_pos] + kp_a
-        octaves = np.concatenate([f.features.octaves for f in frames])[at].astype(np.int64)
-        rays = self.points.positions[ids[row_a]] - centers[kf_pos]
-        dists = np.sqrt((rays**2).sum(1))
-        unit = rays / np.maximum(dists, 1e-12)[:, None]
-        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])  # each landmark's rows in the arrays above
-        self.points.ray_span[ids] = ray_spans(unit, starts, counts)
-        normal = np.zeros((len(ids), 3))
-        np.add.at(normal, row_a, unit)
-        normal /= np.maximum(counts, 1)[:, None]
-        norm = np.sqrt((normal**2).sum(1))
-        self.points.normals[ids] = normal / np.maximum(norm, 1e-12)[:, None]
-        # distance range from the creating keyframe's observation, else the first listed one
-        is_first = kf_a == self.points.first_kf[ids[row_a]]
-        ref = starts.copy()
-        first_hit = np.flatnonzero(is_first)
-        ref[row_a[first_hit[::-1]]] = first_hit[::-1]  # the earliest hit of each row wins
-        level = octaves[ref]
-        self.points.max_distance[ids] = dists[ref] * self.scale_factor**level
-        self.points.min_distance[ids] = self.points.max_distance[ids] / self.scale_factor ** (self.n_levels - 1)
-        if descriptors:
-            descs = np.concatenate([f.features.descriptors for f in frames])[at]
-            self.points.descriptors[ids] = representative_descriptors(descs, starts, counts)
-        self.version += 1
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])  # each landmark's rows in the arrays
+        return _Observed(ids, row_a, kf_a, kf_pos, offset[kf_pos] + kp_a, counts, starts, frames)
 
     def add_loop_edge(self, a: int, b: int) -> None:
         """Record a loop closure between keyframes ``a`` and ``b``."""

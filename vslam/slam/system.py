@@ -223,7 +223,7 @@ class Slam:
         The applying may run past ``timeout_s``; its time is summed in :attr:`idle_map_s`."""
         if self._finished or self.tracker.state == TrackingState.NOT_INITIALIZED or self.backend.kind == "inline":
             return False
-        if self._init_backlog is not None or self.mapper.chores_pending:
+        if self._init_backlog is not None or self.mapper.chores_pending or self.map.stale_descriptors:
             self.idle_map_s += self._timed_map_work(self._run_chores)
             return True
         if not self.backend.pending:
@@ -604,7 +604,8 @@ class Slam:
         if not self.localize:
             m.count_tracking(tracked.visible, r.point_ids[r.point_ids >= 0])
         if tracked.wants_keyframe and not self.localize and self.mapper.mapping_pending < self.config.mapping_queue:
-            kf = m.insert_keyframe(index, timestamp, features, r.cam_from_world, r.point_ids, colors)
+            kf = m.insert_keyframe(index, timestamp, features, r.cam_from_world, r.point_ids, colors,
+                                   descriptors_later=self.backend.kind != "inline")  # to the mapper's chores
             if self.config.has_depth:  # close keypoints make landmarks at once (tracked from the next frame)
                 self.mapper.add_recent(rgbd.add_depth_landmarks(m, kf.id, self.camera, self.config))
             self._last_record = self.records.add(index, timestamp, kf.id, np.eye(4))
