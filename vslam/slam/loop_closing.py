@@ -296,9 +296,13 @@ class _Verifier:
                               f"among {len(kc)} matches")
             return None
         s12, mask = found
+        found_scale, found_inliers = float(np.cbrt(np.linalg.det(s12[:3, :3]))), int(mask.sum())
         kc, kl = self.guided(cur, cand, s12, kc[mask], kl[mask])
         s12, mask = refine_sim3(s12, self.matches(cur, cand, kc, kl), self.k, with_scale=not metric)
         inliers = int(mask.sum())
+        self.notes.append(f"candidate {cand.id}: RANSAC scale {found_scale:.3f} with {found_inliers} inliers, "
+                          f"{len(kc)} guided matches, refined scale "
+                          f"{float(np.cbrt(np.linalg.det(s12[:3, :3]))):.3f} with {inliers} inliers")
         if inliers < MIN_SIM3_INLIERS:
             self.notes.append(f"candidate {cand.id}: {inliers} inliers after refinement (< {MIN_SIM3_INLIERS})")
             return None
