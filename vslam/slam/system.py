@@ -273,12 +273,13 @@ class Slam:
 
     @contextlib.contextmanager
     def _one_opencv_thread(self) -> Iterator[None]:
-        """OpenCV on one thread while a frame is tracked beside the back end (restored after it). Split over both
-        cores, an image operation waits for its half on the core the worker keeps busy: flat-out teddy frames took
-        5-10 % longer, and paced teddy dropped 28-38 frames against 17-25 (docs/profile.md). In line the second core
-        is free, and OpenCV keeps its threads."""
+        """OpenCV on one thread while a frame is tracked beside the back-end process (restored after it). Split
+        over both cores, an image operation waits for its half on the core the worker keeps busy: flat-out teddy
+        frames took 5-10 % longer, and paced teddy dropped 28-38 frames against 17-25 (docs/profile.md). In line
+        the second core is free; with the back end on a thread of this process, whose OpenCV calls share the
+        setting, it is left alone."""
         before = cv2.getNumThreads()
-        if self.backend.kind == "inline" or before == 1:
+        if self.backend.kind != "process" or before == 1:
             yield
             return
         cv2.setNumThreads(1)
