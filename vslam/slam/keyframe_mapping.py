@@ -415,7 +415,7 @@ class _GainBound:
         ray = work.positions[rows] - seen_from
         ray /= np.maximum(np.linalg.norm(ray, axis=1), 1e-12)[:, None]
         self.nearest = seen_from + ray * work.min_distance[rows][:, None]
-        """``(O,)`` the nearest valid points of the occupied keypoints' landmarks along the view's rays."""
+        """``(O, 3)`` the nearest valid points of the occupied keypoints' landmarks along the view's rays."""
         self.spans = spans[rows]
 
     def candidates(self, c1: np.ndarray, c2: np.ndarray) -> np.ndarray:

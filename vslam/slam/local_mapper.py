@@ -104,6 +104,13 @@ class LocalMapper:
         self._recent = np.concatenate([self._recent, np.asarray(ids, dtype=np.int64)])
 
     @property
+    def descriptors_later(self) -> bool:
+        """Whether the descriptors of existing landmarks that gain or lose observations wait for the chores
+        (:meth:`Map.refresh_descriptors`): beside tracking, where the chores run on a later frame; in line they
+        are updated at once."""
+        return self.backend.kind != "inline"
+
+    @property
     def chores_pending(self) -> int:
         """Mapped keyframes whose chores (:class:`_Chore`) have not run yet."""
         return len(self._chores)
@@ -247,14 +254,9 @@ class LocalMapper:
                 m.add_observations(nid, ids[at], partner_kps[at])
             self._recent = np.concatenate([self._recent, ids])
         created = new_ids[new_ids >= 0]
-        fused = self._apply_ops(result.ops, new_ids, update=False)
-        if self.backend.kind == "inline":
-            ids = np.union1d(created, fused)
-            m.update_landmarks(ids)
-            return ids
-        # beside tracking, the fused landmarks' descriptors wait for the chores (a new one's is its keyframe's)
+        fused = np.setdiff1d(self._apply_ops(result.ops, new_ids, update=False), created)
         m.update_landmarks(created)
-        m.update_landmarks(np.setdiff1d(fused, created), descriptors=False)
+        m.update_landmarks(fused, descriptors=not self.descriptors_later)
         return np.union1d(created, fused)
 
     def fuse(self, ops: np.ndarray) -> np.ndarray:

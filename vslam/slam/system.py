@@ -606,7 +606,7 @@ class Slam:
             m.count_tracking(tracked.visible, r.point_ids[r.point_ids >= 0])
         if tracked.wants_keyframe and not self.localize and self.mapper.mapping_pending < self.config.mapping_queue:
             kf = m.insert_keyframe(index, timestamp, features, r.cam_from_world, r.point_ids, colors,
-                                   descriptors_later=self.backend.kind != "inline")  # to the mapper's chores
+                                   descriptors_later=self.mapper.descriptors_later)
             if self.config.has_depth:  # close keypoints make landmarks at once (tracked from the next frame)
                 self.mapper.add_recent(rgbd.add_depth_landmarks(m, kf.id, self.camera, self.config))
             self._last_record = self.records.add(index, timestamp, kf.id, np.eye(4))
