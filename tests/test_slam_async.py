@@ -222,7 +222,7 @@ def test_settle_waits_for_the_keyframe_in_mapping_when_the_frame_has_time() -> N
                 slam.settle(-1.0)  # the next frame is already due: only results already there are taken
                 if slam.mapper.mapping_pending:
                     slam.settle(30.0)
-                    assert not slam.mapper.mapping_pending
+                    assert not slam.mapper.mapping_pending, (f.index, slam.tracker.state, slam.backend.pending)
                     settled += 1
             slam.track(f.image, f.timestamp)
         slam.finish()

@@ -46,7 +46,7 @@ SLOW_FRAME_S = 0.1
 """A frame that keeps the tracking thread longer than this is logged (``-v``) with where its time went."""
 
 SETTLE_HISTORY = 20
-"""Frames whose tracking-thread times :meth:`Slam.settle` looks at (and needs half of before it waits)."""
+"""Frames whose tracking-thread times :meth:`Slam.settle` looks at (fewer at the start of a run: those there are)."""
 SETTLE_MARGIN_S = 0.005
 """Time :meth:`Slam.settle` leaves free beyond what the next frame is expected to take, seconds."""
 
@@ -235,14 +235,16 @@ class Slam:
     def settle(self, seconds_to_next: float) -> None:
         """Before tracking a live camera's frame, with ``seconds_to_next`` until the next frame arrives: when a
         keyframe is being mapped and the frame can afford it (the time left beyond what the last frames took,
-        their 90th percentile plus :data:`SETTLE_MARGIN_S`), wait that long at most for the mapping result and
-        apply it, so that the frame is tracked against the keyframe's new landmarks, as the next frame would be
-        in line (``--sync``). Tracked without them, the frame still finds the old landmarks it shares with the
-        keyframe, asks for no keyframe, and the map gets fewer keyframes than the camera's motion calls for
-        (KITTI 07 at 10 Hz, docs/profile.md). A camera whose frames leave no time to spare never waits. The time
-        counts as the frame's map work (its ``map_ms``, stage "waiting for the mapper before the frame")."""
+        their 90th percentile plus :data:`SETTLE_MARGIN_S`; early in a run, where the kept frames of a slow
+        initialization attempt can make a keyframe by the tenth frame, the frames there are), wait that long at
+        most for the mapping result and apply it, so that the frame is tracked against the keyframe's new
+        landmarks, as the next frame would be in line (``--sync``). Tracked without them, the frame still finds
+        the old landmarks it shares with the keyframe, asks for no keyframe, and the map gets fewer keyframes
+        than the camera's motion calls for (KITTI 07 at 10 Hz, docs/profile.md). A camera whose frames leave no
+        time to spare never waits. The time counts as the frame's map work (its ``map_ms``, stage "waiting for
+        the mapper before the frame")."""
         if self._finished or self.backend.kind == "inline" or not self.mapper.mapping_pending \
-                or self.tracker.state == TrackingState.NOT_INITIALIZED or len(self._frame_s) < SETTLE_HISTORY // 2:
+                or self.tracker.state == TrackingState.NOT_INITIALIZED or not self._frame_s:
             return
         deadline = time.perf_counter() + seconds_to_next - float(np.percentile(self._frame_s, 90)) - SETTLE_MARGIN_S
 
