@@ -10,6 +10,7 @@ different frames from run to run; what is asserted is that tracking holds and th
 
 from __future__ import annotations
 
+import os
 import time
 from pathlib import Path
 
@@ -280,6 +281,24 @@ def test_a_dead_worker_process_is_reported_by_poll_and_by_wait_any() -> None:
             backend.wait_any(0.2)
         with pytest.raises(RuntimeError, match="died"):
             backend.poll(wait=True)
+    finally:
+        backend.close()
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_getaffinity"), reason="no CPU affinity on this platform")
+def test_the_worker_process_may_run_on_every_cpu_of_its_owner() -> None:
+    """The back-end worker is not pinned to one CPU: runs sharing a machine would all pin theirs to the same
+    one, and their mapping then falls behind (docs/profile.md). Its threads keep the owner's CPUs."""
+    from vslam.slam.backend import Backend
+
+    backend = Backend("process")
+    try:
+        assert backend.wait_ready(60.0)
+        pid = backend._worker.pid
+        assert pid is not None
+        threads = [int(t) for t in os.listdir(f"/proc/{pid}/task")] if os.path.isdir(f"/proc/{pid}/task") else [pid]
+        for tid in threads:
+            assert os.sched_getaffinity(tid) == os.sched_getaffinity(0)
     finally:
         backend.close()
 

@@ -5,7 +5,8 @@ Problems: synthetic ones sized like a TUM teddy local BA (18 keyframes, 2 fixed,
 and like a KITTI one (40 keyframes, 20 fixed, 5000 points, ~30000 observations), with 1 px noise times the level's
 standard deviation, 2 % gross outliers and perturbed initial values; optionally real problems, a pickled list of
 ``BundleProblem`` (``--problems FILE``). Each solver runs ``--runs`` times per problem, interleaved (the order
-alternates), in one thread pinned to one CPU, as in the back-end worker (``vslam.slam.worker``).
+alternates), in one thread (as in the back-end worker, ``vslam.slam.worker``), pinned to one CPU for steadier
+times.
 
 Usage::
 
@@ -177,7 +178,7 @@ def main(argv: list[str] | None = None) -> int:
         f"Commit {git_commit(ROOT)}; {datetime.date.today().isoformat()}; {platform.platform()}, {os.cpu_count()} CPUs "
         f"(load average {os.getloadavg()[0]:.1f} at the end: the machine is shared, the solvers ran interleaved), "
         f"Python {platform.python_version()}, numpy {np.__version__}, gtsam {importlib.metadata.version('gtsam')}.",
-        f"Command: `{command}`. One thread, pinned to one CPU (as the back-end worker); median of {args.runs} runs "
+        f"Command: `{command}`. One thread (as the back-end worker), pinned to one CPU; median of {args.runs} runs "
         "per solver and problem. Errors are gtsam's graph error (sum of the Huber losses); pose differences between "
         "the two solvers' results (`cam_from_world` entries, camera centres, rotation angle).",
         "",

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import contextlib
 import os
 import signal
 import sys
@@ -55,33 +54,20 @@ def serve(jobs: Any, results: Any, in_process: bool, mappings: Any, vocabulary: 
 
 def _prepare_process() -> None:
     """A freshly spawned worker: Ctrl-C belongs to the main process (which finishes the run and writes the
-    outputs); one thread for the maths libraries; pinned to the last CPU it may use, so that gtsam's thread pool
-    (sized from the affinity when it loads, with the gtsam solver) leaves the other cores to tracking.
+    outputs); one thread for the maths libraries, so that the worker takes one core and leaves the others to
+    tracking. The worker is not pinned to a CPU: runs that share a machine (a batch, the tests' workers) would
+    all pin theirs to the same one, and their mapping then fell behind their tracking (two flat-out runs of the
+    stress room at once: 11 of 16 runs lost their map's scale pinned, none of 16 unpinned; docs/profile.md).
 
     Spawning re-imports the main module of the owner's process first: a script that imports numpy or OpenCV at
-    its top has started their thread pools here before this runs. Every thread already started is therefore
-    pinned too (``sched_setaffinity`` moves only the thread it names), and the pools of the libraries already
-    loaded are cut to one thread; otherwise their spinning threads share the tracking core (tracking took twice
-    as long, measured on teddy from a script that imports cv2)."""
+    its top has started their thread pools here before this runs. Their pools are therefore cut to one thread
+    here too; otherwise their spinning threads share the tracking core (tracking took twice as long, measured on
+    teddy from a script that imports cv2)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ[name] = "1"
-    if hasattr(os, "sched_getaffinity"):
-        cpus = sorted(os.sched_getaffinity(0))
-        if len(cpus) > 1:
-            for tid in _thread_ids():
-                with contextlib.suppress(OSError):  # a thread that ended meanwhile
-                    os.sched_setaffinity(tid, {cpus[-1]})
     from threadpoolctl import threadpool_limits
 
     threadpool_limits(limits=1)  # kept for the process's life
     if "cv2" in sys.modules:
         sys.modules["cv2"].setNumThreads(1)
-
-
-def _thread_ids() -> list[int]:
-    """Ids of the threads of this process (Linux: ``/proc/self/task``; elsewhere the calling thread, 0)."""
-    try:
-        return [int(t) for t in os.listdir("/proc/self/task")]
-    except OSError:
-        return [0]
