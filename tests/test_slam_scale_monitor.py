@@ -7,10 +7,12 @@ import logging
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from vslam.camera import Camera
 from vslam.slam.geometry import project, triangulate
-from vslam.slam.scale_monitor import ScaleMonitor, depth_ratio
+from vslam.slam.scale_monitor import MIN_LANDMARKS, NEIGHBOUR_PX, ScaleMonitor, depth_ratio
 from vslam.transforms import invert_pose, make_pose, so3_exp
 
 CAMERA = Camera(width=640, height=480, fx=500.0, fy=500.0, cx=320.0, cy=240.0)
@@ -100,3 +102,34 @@ def test_the_real_depth_ratio_of_a_steadily_shrinking_motion_is_seen() -> None:
     kf, tracked, uv_t, shrunk, uv_n = _new_landmarks(0.9)
     ratio = depth_ratio(CAMERA.K, kf, tracked, uv_t, shrunk, uv_n)
     assert ratio is not None and ratio < ScaleMonitor().drift_ratio
+
+
+def _depth_ratio_by_all_pairs(K: np.ndarray, cam_from_world: np.ndarray, tracked_w: np.ndarray,  # noqa: N803
+                              tracked_uv: np.ndarray, new_w: np.ndarray, new_uv: np.ndarray) -> float | None:
+    """The definition of :func:`depth_ratio`, every pair of landmarks compared."""
+    z_t = project(K, cam_from_world, tracked_w)[1]
+    z_n = project(K, cam_from_world, new_w)[1]
+    ratios = []
+    for i in np.flatnonzero(z_n > 0):
+        d2 = [((new_uv[i] - tracked_uv[j]) ** 2).sum() if z_t[j] > 0 else np.inf for j in range(len(z_t))]
+        j = int(np.argmin(d2)) if d2 else -1
+        if j >= 0 and d2[j] <= NEIGHBOUR_PX**2:
+            ratios.append(z_n[i] / z_t[j])
+    return float(np.median(ratios)) if len(ratios) >= MIN_LANDMARKS else None
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 10_000), n_tracked=st.integers(0, 120), n_new=st.integers(0, 120),
+       grid=st.sampled_from([1.0, 7.0, 25.0]))
+def test_depth_ratio_equals_its_all_pairs_definition(seed: int, n_tracked: int, n_new: int, grid: float) -> None:
+    """The grid search of the nearest tracked landmark gives what comparing every pair gives, ties (pixels on a
+    coarse lattice), landmarks behind the camera and new ones with no neighbour in reach included."""
+    rng = np.random.default_rng(seed)
+    kf = np.eye(4)
+    tracked = rng.uniform([-2, -2, -1], [2, 2, 6], (n_tracked, 3))
+    new = rng.uniform([-2, -2, -1], [2, 2, 6], (n_new, 3))
+    uv_t = np.round(rng.uniform(0, 200, (n_tracked, 2)) / grid) * grid
+    uv_n = np.round(rng.uniform(0, 200, (n_new, 2)) / grid) * grid
+    expected = _depth_ratio_by_all_pairs(CAMERA.K, kf, tracked, uv_t, new, uv_n)
+    got = depth_ratio(CAMERA.K, kf, tracked, uv_t, new, uv_n)
+    assert got == expected

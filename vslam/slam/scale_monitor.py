@@ -23,6 +23,7 @@ from collections import deque
 import numpy as np
 
 from vslam.slam.geometry import project
+from vslam.slam.matching import PixelGrid
 
 log = logging.getLogger(__name__)
 
@@ -48,12 +49,16 @@ def depth_ratio(K: np.ndarray, cam_from_world: np.ndarray, tracked_w: np.ndarray
     front_t, front_n = z_tracked > 0, z_new > 0
     if front_t.sum() == 0:
         return None
-    d2 = ((new_uv[front_n, None, :] - tracked_uv[None, front_t, :]) ** 2).sum(-1)  # (Q', P')
-    nearest = d2.argmin(1)
-    close = d2[np.arange(len(nearest)), nearest] <= NEIGHBOUR_PX**2
-    if close.sum() < MIN_LANDMARKS:
+    new_uv, tracked_uv = new_uv[front_n], tracked_uv[front_t]
+    # the pairs within the radius, from a grid (all pairs cost 1.5 ms a keyframe on the tracking thread)
+    qi, pi = PixelGrid(tracked_uv, NEIGHBOUR_PX).pairs_within(new_uv, NEIGHBOUR_PX)
+    d2 = ((new_uv[qi] - tracked_uv[pi]) ** 2).sum(1)
+    order = np.lexsort((pi, d2, qi))  # per new landmark, the nearest first (ties: the first tracked one)
+    qi, pi = qi[order], pi[order]
+    first = np.flatnonzero(np.r_[True, qi[1:] != qi[:-1]]) if len(qi) else qi
+    if len(first) < MIN_LANDMARKS:
         return None
-    return float(np.median(z_new[front_n][close] / z_tracked[front_t][nearest[close]]))
+    return float(np.median(z_new[front_n][qi[first]] / z_tracked[front_t][pi[first]]))
 
 
 class ScaleMonitor:
