@@ -444,6 +444,26 @@ def test_bad_vocabulary_file(tmp_path: Path) -> None:
                           "no such file")
 
 
+def test_a_second_run_into_an_output_folder_in_use_stops_at_once(tmp_path: Path) -> None:
+    """Two runs given the same ``--out``: the second stops before it starts, naming the folder and the run that
+    holds it, and the first run's files are left alone; once the folder is free a run goes through and leaves no
+    lock behind."""
+    from vslam.outputs import LOCK_NAME, claim_out_dir
+
+    out = tmp_path / "o"
+    with claim_out_dir(out):
+        (out / "trajectory.tum").write_text("kept\n")
+        assert_one_line_error(vslam_run(SAMPLE, "--out", out, "--sync", "--max-frames", 20),
+                              "in use by another run", f"process {os.getpid()}", str(out))
+        assert sorted(p.name for p in out.iterdir()) == sorted([LOCK_NAME, "trajectory.tum"])  # nothing written
+        assert (out / "trajectory.tum").read_text() == "kept\n"
+    assert not (out / LOCK_NAME).exists()
+    proc = vslam_run(SAMPLE, "--out", out, "--sync", "--max-frames", 20, "--seed", 0, "--mode", "mono")
+    assert proc.returncode == 0, proc.stderr
+    assert (out / "trajectory.tum").read_text() != "kept\n"
+    assert not (out / LOCK_NAME).exists()
+
+
 def test_empty_folder(tmp_path: Path) -> None:
     (tmp_path / "empty").mkdir()
     assert_one_line_error(vslam_run(tmp_path / "empty", "--out", tmp_path / "o"), "empty")

@@ -18,6 +18,8 @@ import contextlib
 import json
 import logging
 import math
+import os
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -49,6 +51,51 @@ def make_out_dir(path: str | Path) -> Path:
     except OSError as exc:
         raise InputError(f"cannot create the output folder: {exc.strerror}", path=out) from None
     return out
+
+
+LOCK_NAME = ".vslam-run.lock"
+"""The file in an output folder by which a run holds the folder while it runs (removed when it ends)."""
+
+
+@contextlib.contextmanager
+def claim_out_dir(path: str | Path) -> Iterator[Path]:
+    """:func:`make_out_dir`, then hold the folder for the run (an advisory lock on :data:`LOCK_NAME`, released
+    when the block ends or the process dies): a second run given the same folder meanwhile stops at once with a
+    one-line :class:`InputError`, instead of running to the end and then writing over the first run's files or
+    failing to write its own. Where file locks do not exist (not POSIX, some network file systems) the
+    folder is only made."""
+    out = make_out_dir(path)
+    try:
+        import fcntl
+    except ImportError:
+        yield out
+        return
+    lock_path = out / LOCK_NAME
+    try:
+        handle = open(lock_path, "a+", encoding="utf-8")  # noqa: SIM115 - held for the whole run
+    except OSError as exc:
+        raise InputError(f"cannot write in the output folder: {exc.strerror}", path=out) from None
+    try:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            handle.seek(0)
+            other = handle.read().strip()
+            raise InputError("--out is in use by another run" + (f" (process {other})" if other else ""),
+                             path=out) from None
+        except OSError as exc:  # a file system without locks (some network ones): the folder is only made
+            log.debug("%s: the output folder is not locked (%s)", out, exc.strerror)
+        handle.seek(0)
+        handle.truncate()
+        handle.write(f"{os.getpid()}\n")
+        handle.flush()
+        try:
+            yield out
+        finally:
+            with contextlib.suppress(OSError):  # removed while still held: no lock file stays with the outputs
+                lock_path.unlink()
+    finally:
+        handle.close()
 
 
 def write_tum(path: Path, trajectory: Trajectory) -> None:

@@ -65,6 +65,7 @@ frame of the edited sequence at its new timestamp.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import time
 from dataclasses import dataclass, field
@@ -316,7 +317,13 @@ def _evaluate(groundtruth: Trajectory, estimate: Trajectory, frames: int, align:
 
 def run_config(config: RunConfig, viewer: LiveViewer | None = None) -> RunResult:
     """Run SLAM as ``config`` says; see :func:`run`. With a ``viewer``, a map snapshot is handed to it after a
-    frame at most every ``viewer.interval_s``, and the loop waits while the viewer is paused."""
+    frame at most every ``viewer.interval_s``, and the loop waits while the viewer is paused. The output folder
+    is held for the run (:func:`vslam.outputs.claim_out_dir`)."""
+    with contextlib.ExitStack() as held:
+        return _run_config(config, viewer, held)
+
+
+def _run_config(config: RunConfig, viewer: LiveViewer | None, held: contextlib.ExitStack) -> RunResult:
     from vslam.slam.config import SlamConfig
     from vslam.slam.system import Slam, TrackingState
     from vslam.sources import open_sequence
@@ -338,9 +345,9 @@ def run_config(config: RunConfig, viewer: LiveViewer | None = None) -> RunResult
                          path=sequence.info.path)
     align = EVAL_ALIGN_BY_MODE[mode]
     if config.out is not None:
-        from vslam.outputs import make_out_dir
+        from vslam.outputs import claim_out_dir
 
-        make_out_dir(config.out)  # fail before the run, not after it
+        held.enter_context(claim_out_dir(config.out))  # fail before the run, not after it
     slam_config = SlamConfig.for_image(camera.width, camera.height, seed=config.seed,
                                        vocabulary=None if config.vocabulary is None else str(config.vocabulary),
                                        loop_closure=config.loop_closure,
