@@ -115,6 +115,11 @@ class LocalMapper:
         """Mapped keyframes whose chores (:class:`_Chore`) have not run yet."""
         return len(self._chores)
 
+    @property
+    def has_chores(self) -> bool:
+        """Whether :meth:`run_chores` has work: mapped keyframes' chores, or landmark descriptors left for later."""
+        return bool(self._chores) or self.map.stale_descriptors
+
     def step(self, protected: set[int], wait: bool = False) -> int:
         """Apply a finished job (beside tracking: one per call, which bounds the cost of a frame), or with
         ``inline`` every job and the jobs they lead to; with ``wait``, everything queued. ``protected``
@@ -125,7 +130,7 @@ class LocalMapper:
         while True:
             done = self.backend.drain() if wait else self.backend.poll(limit=None if inline else 1)
             if not done:
-                if (self._chores or self.map.stale_descriptors) and (wait or not applied):
+                if self.has_chores and (wait or not applied):
                     self.run_chores()
                     if wait:
                         continue  # the chores may have queued loop checks

@@ -55,7 +55,7 @@ def depth_ratio(K: np.ndarray, cam_from_world: np.ndarray, tracked_w: np.ndarray
     d2 = ((new_uv[qi] - tracked_uv[pi]) ** 2).sum(1)
     order = np.lexsort((pi, d2, qi))  # per new landmark, the nearest first (ties: the first tracked one)
     qi, pi = qi[order], pi[order]
-    first = np.flatnonzero(np.r_[True, qi[1:] != qi[:-1]]) if len(qi) else qi
+    first = np.unique(qi, return_index=True)[1]
     if len(first) < MIN_LANDMARKS:
         return None
     return float(np.median(z_new[front_n][qi[first]] / z_tracked[front_t][pi[first]]))

@@ -223,7 +223,7 @@ class Slam:
         The applying may run past ``timeout_s``; its time is summed in :attr:`idle_map_s`."""
         if self._finished or self.tracker.state == TrackingState.NOT_INITIALIZED or self.backend.kind == "inline":
             return False
-        if self._init_backlog is not None or self.mapper.chores_pending or self.map.stale_descriptors:
+        if self._init_backlog is not None or self.mapper.has_chores:
             self.idle_map_s += self._timed_map_work(self._run_chores)
             return True
         if not self.backend.pending:
