@@ -139,6 +139,43 @@ def test_live_viewer_during_a_run(tmp_path: Path) -> None:
     assert '"viewer_snapshot_ms_median": null' not in summary
 
 
+@pytest.mark.slow
+@pytest.mark.skipif(not Path(CHROMIUM).is_file(), reason=f"Chromium is not installed ({CHROMIUM}; Debian package "
+                    "'chromium', which .ci/run installs)")
+def test_run_waits_for_a_browser_when_asked(tmp_path: Path) -> None:
+    from playwright.sync_api import sync_playwright
+
+    port = free_port("127.0.0.1", 8750)
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "vslam", "run", str(SAMPLE), "--out", str(out), "--sync",
+                             "--max-frames", "5", "--viewer", "--wait-for-browser", "--port", str(port), "--quiet"],
+                            stdout=subprocess.PIPE, text=True, cwd=ROOT, preexec_fn=_interruptible)
+    try:
+        url = _wait_for_line(proc, "viewer: waiting for a browser", 60).split()[-4]
+        time.sleep(4)  # five frames in line take about a second
+        assert proc.poll() is None and not (out / "summary.json").exists(), "the run began without a browser"
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=CHROMIUM, args=[
+                "--no-sandbox", "--use-gl=angle", "--use-angle=swiftshader", "--enable-unsafe-swiftshader"])
+            try:
+                browser.new_page().goto(url)
+                _wait_for_line(proc, "viewer: http://", 120)  # the run is over, the map stays up
+            finally:
+                browser.close()
+        assert (out / "summary.json").exists()
+    finally:
+        proc.send_signal(signal.SIGINT)
+        code = proc.wait(90)
+    assert code == 0
+
+
+def test_wait_for_browser_needs_the_viewer(tmp_path: Path) -> None:
+    done = subprocess.run([sys.executable, "-m", "vslam", "run", str(SAMPLE), "--out", str(tmp_path / "out"),
+                           "--wait-for-browser"], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert done.returncode == 2
+    assert done.stderr.strip().splitlines()[-1].endswith("--wait-for-browser needs --viewer"), done.stderr
+
+
 def test_overlay_marks_the_landmarks_in_view(run_dir: Path) -> None:
     import cv2
 

@@ -68,6 +68,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="serve the live map in the browser (viser) while the run goes on, and keep it up at "
                         "the end until Ctrl-C; the URL is printed")
     viewer.add_argument("--no-viewer", action="store_true", help="no browser viewer (the default)")
+    parser.add_argument("--wait-for-browser", action="store_true",
+                        help="with --viewer: start tracking only once a browser has opened the viewer (so that "
+                        "it shows the run from its first frame); Ctrl-C gives up")
     from vslam.view_cli import add_viewer_arguments
 
     add_viewer_arguments(parser)
@@ -209,6 +212,15 @@ def main(args: argparse.Namespace) -> int:
                                config.fps, 1).camera
         viewer = LiveViewer(camera, host=args.host, port=args.port)
         print(f"viewer: {viewer.url}", flush=True)
+        if args.wait_for_browser:
+            print(f"viewer: waiting for a browser to open {viewer.url} (Ctrl-C gives up)", flush=True)
+            try:
+                viewer.wait_for_browser()
+            except KeyboardInterrupt:
+                viewer.stop()
+                return EXIT_INTERRUPTED
+    elif args.wait_for_browser:
+        raise InputError("--wait-for-browser needs --viewer")
     try:
         result = run_config(config, viewer=viewer)
     except BaseException:

@@ -90,6 +90,16 @@ class LiveViewer:
             if self._paused and self._steps:
                 self._steps -= 1
 
+    def wait_for_browser(self, timeout_s: float | None = None) -> bool:
+        """Block until a browser is connected (at once if one is), at most ``timeout_s`` seconds (None: no
+        limit); returns whether one is. Ctrl-C interrupts the wait (``KeyboardInterrupt``)."""
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        while not self.scene.server.get_clients():
+            if deadline is not None and time.monotonic() >= deadline:
+                return False
+            time.sleep(0.05)
+        return True
+
     def toggle_pause(self) -> None:
         """Pause or resume the run."""
         with self._cond:
