@@ -1,7 +1,8 @@
 """Save -> load -> localize benchmark: map a sequence, then track the same frames again in the saved map with
 ``--localize``, and continue mapping into it with ``--map`` alone; N seeds, one after the other.
 
-    python tools/bench_localize.py --sequence ../shared/data/tum_fr3_teddy --runs 3 [--table docs/benchmarks_localize.md]
+    python tools/bench_localize.py --sequence ../shared/data/tum_fr3_teddy --runs 3 \
+        [--table docs/benchmarks_localize.md]
 
 Per seed: the mapping run (asynchronous, default options, its ``OUT/map/``), the localization run in that map
 (frames tracked, ATE against the ground truth, keyframes: the map's own, for none may be added) and the extending
