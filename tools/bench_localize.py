@@ -1,4 +1,4 @@
-"""Save -> load -> localize benchmark: map a sequence, then track the same frames again in the saved map with
+r"""Save -> load -> localize benchmark: map a sequence, then track the same frames again in the saved map with
 ``--localize``, and continue mapping into it with ``--map`` alone; N seeds, one after the other.
 
     python tools/bench_localize.py --sequence ../shared/data/tum_fr3_teddy --runs 3 \
