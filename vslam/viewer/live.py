@@ -90,15 +90,11 @@ class LiveViewer:
             if self._paused and self._steps:
                 self._steps -= 1
 
-    def wait_for_browser(self, timeout_s: float | None = None) -> bool:
-        """Block until a browser is connected (at once if one is), at most ``timeout_s`` seconds (None: no
-        limit); returns whether one is. Ctrl-C interrupts the wait (``KeyboardInterrupt``)."""
-        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+    def wait_for_browser(self) -> None:
+        """Block until a browser is connected (at once if one is): viser counts a client once its page has sent
+        its first camera, i.e. once it has drawn. Ctrl-C interrupts the wait (``KeyboardInterrupt``)."""
         while not self.scene.server.get_clients():
-            if deadline is not None and time.monotonic() >= deadline:
-                return False
             time.sleep(0.05)
-        return True
 
     def toggle_pause(self) -> None:
         """Pause or resume the run."""
