@@ -330,3 +330,21 @@ def test_a_mapping_queue_of_two_keeps_the_bounds() -> None:
     assert sequence.groundtruth is not None
     ev = evaluate(sequence.groundtruth, Trajectory(stamps, invert_pose(cam_from_world)), EvalOptions(align="sim3"))
     assert ev.ate.stats.rmse <= MAX_ATE_M, ev.ate.stats.rmse
+
+
+def test_a_script_without_the_main_guard_gets_the_reason_not_a_hang(tmp_path: Path) -> None:
+    """Python's spawn runs a script's top level again in the back-end worker: there it must stop at once (not
+    start a run, and a worker, of its own), and the owner must say why as soon as its worker has exited."""
+    import subprocess
+    import sys
+
+    script = tmp_path / "no_guard.py"
+    script.write_text(f"import vslam\nvslam.run({str(SAMPLE)!r}, max_frames=5, out={str(tmp_path / 'out')!r})\n")
+    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert done.returncode == 1
+    last = done.stderr.strip().splitlines()[-1]
+    assert last.startswith("vslam.slam.backend.WorkerStartError: the back-end worker process exited before it "
+                           "started"), done.stderr
+    assert 'if __name__ == "__main__":' in last
+    assert "vslam was started while Python was starting the back-end worker" in done.stderr  # the worker's reason
+    assert not (tmp_path / "out" / "summary.json").exists()

@@ -328,6 +328,10 @@ def _run_config(config: RunConfig, viewer: LiveViewer | None, held: contextlib.E
     from vslam.slam.system import Slam, TrackingState
     from vslam.sources import open_sequence
 
+    if config.asynchronous:
+        from vslam.slam.backend import check_not_bootstrapping
+
+        check_not_bootstrapping()  # a script's top level run again in its worker: stop before any work
     if config.mode not in MODE_CHOICES:
         raise InputError(f"mode '{config.mode}' is not supported (choose from {', '.join(MODE_CHOICES)})")
     start = time.perf_counter()

@@ -21,6 +21,7 @@ import logging
 import multiprocessing
 import queue
 import threading
+import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, replace
@@ -76,6 +77,25 @@ def run_job(job: Job, vocabularies: Vocabularies, should_stop: Callable[[], bool
     return solve_any(job, should_stop)
 
 
+SPAWN_HINT = ("a script that runs vslam asynchronously must do so under `if __name__ == \"__main__\":`, for the "
+              "back-end worker process is started with Python's spawn method, which runs the script's top level "
+              "again in it")
+"""What a worker that dies at its start most likely means (the message of :class:`WorkerStartError`)."""
+
+
+class WorkerStartError(RuntimeError):
+    """The back-end worker process did not start: most often a script without the ``__main__`` guard."""
+
+
+def check_not_bootstrapping() -> None:
+    """Raise :class:`WorkerStartError` when called while Python starts a spawned process, i.e. from a script's
+    top level run again in the back-end worker: that copy would start a run of its own (and a worker, which
+    multiprocessing refuses), instead of the worker serving its owner. The same test as multiprocessing's own
+    (``spawn._check_not_importing_main``)."""
+    if getattr(multiprocessing.current_process(), "_inheriting", False):
+        raise WorkerStartError(f"vslam was started while Python was starting the back-end worker: {SPAWN_HINT}")
+
+
 @dataclass(frozen=True)
 class Envelope:
     """A job in transit to the worker."""
@@ -124,6 +144,7 @@ class Backend:
                                             daemon=True, name="vslam-backend")
             self._worker.start()
         elif kind == "process":
+            check_not_bootstrapping()
             ctx = multiprocessing.get_context("spawn")
             self._jobs, self._results = ctx.Queue(), ctx.Queue()
             self._mappings = ctx.Value("q", 0, lock=False)
@@ -142,8 +163,18 @@ class Backend:
         return self._ready is None or self._ready.is_set()
 
     def wait_ready(self, timeout_s: float) -> bool:
-        """Wait until :attr:`ready`, at most ``timeout_s`` seconds; returns whether it is."""
-        return self._ready is None or bool(self._ready.wait(timeout_s))
+        """Wait until :attr:`ready`, at most ``timeout_s`` seconds; returns whether it is. A worker process that
+        exits before it is ready raises :class:`WorkerStartError` at once."""
+        if self._ready is None:
+            return True
+        deadline = time.monotonic() + timeout_s
+        while not self._ready.wait(min(0.1, max(deadline - time.monotonic(), 0.0))):
+            if self.kind == "process" and not self._worker.is_alive():
+                raise WorkerStartError(f"the back-end worker process exited before it started (exit code "
+                                       f"{self._worker.exitcode}); {SPAWN_HINT}")
+            if time.monotonic() >= deadline:
+                return False
+        return True
 
     @property
     def pending(self) -> tuple[Job, ...]:
