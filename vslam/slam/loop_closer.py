@@ -155,7 +155,11 @@ class LoopCloser:
         m = self.map
         kf, loop = m.keyframes[outcome.kf_id], m.keyframes[outcome.loop_kf_id]
         s_kw = outcome.cur_from_loop @ loop.cam_from_world  # corrected cam_from_world of kf, a similarity
-        connected = [kf.id, *(k for k in job.connected if k in m.keyframes)]
+        # the keyframes made while the job was in the worker follow the current one, as its neighbours do: left
+        # where they were, they would no longer agree with the landmarks they share with corrected keyframes
+        # (which move), and the tracker's reference keyframe is usually among them
+        newer = [k for k, f in m.keyframes.items() if f.frame_index > kf.frame_index and k not in job.connected]
+        connected = [kf.id, *(k for k in job.connected if k in m.keyframes), *newer]
         old = {k: f.cam_from_world.copy() for k, f in m.keyframes.items()}
         kf_from_world = invert_pose(old[kf.id])
         corrected = {i: old[i] @ kf_from_world @ s_kw for i in connected}  # i_from_world, similarities
