@@ -49,6 +49,7 @@ def depth_ratio(K: np.ndarray, cam_from_world: np.ndarray, tracked_w: np.ndarray
     front_t, front_n = z_tracked > 0, z_new > 0
     if front_t.sum() == 0:
         return None
+    z_new, z_tracked = z_new[front_n], z_tracked[front_t]
     new_uv, tracked_uv = new_uv[front_n], tracked_uv[front_t]
     # the pairs within the radius, from a grid (all pairs cost 1.5 ms a keyframe on the tracking thread)
     qi, pi = PixelGrid(tracked_uv, NEIGHBOUR_PX).pairs_within(new_uv, NEIGHBOUR_PX)
@@ -58,7 +59,7 @@ def depth_ratio(K: np.ndarray, cam_from_world: np.ndarray, tracked_w: np.ndarray
     first = np.unique(qi, return_index=True)[1]
     if len(first) < MIN_LANDMARKS:
         return None
-    return float(np.median(z_new[front_n][qi[first]] / z_tracked[front_t][pi[first]]))
+    return float(np.median(z_new[qi[first]] / z_tracked[pi[first]]))
 
 
 class ScaleMonitor:
