@@ -13,6 +13,7 @@ import time
 import urllib.request
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -71,6 +72,12 @@ def test_view_serves_the_client(served: str) -> None:
         assert r.status == 200 and b"<html" in r.read(2000).lower()
 
 
+def _launch(playwright: Any) -> Any:
+    """A headless Chromium with software WebGL (a fresh profile)."""
+    return playwright.chromium.launch(executable_path=CHROMIUM, args=[
+        "--no-sandbox", "--use-gl=angle", "--use-angle=swiftshader", "--enable-unsafe-swiftshader"])
+
+
 def _canvas(page: object) -> np.ndarray:
     from PIL import Image
 
@@ -85,8 +92,7 @@ def test_browser_draws_points_and_frustums(served: str, tmp_path: Path) -> None:
     from playwright.sync_api import sync_playwright
 
     with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, args=[
-            "--no-sandbox", "--use-gl=angle", "--use-angle=swiftshader", "--enable-unsafe-swiftshader"])
+        browser = _launch(p)
         try:
             page = browser.new_page(viewport={"width": 1280, "height": 800})
             page.goto(served)
@@ -155,8 +161,7 @@ def test_run_waits_for_a_browser_when_asked(tmp_path: Path) -> None:
         time.sleep(4)  # five frames in line take about a second
         assert proc.poll() is None and not (out / "summary.json").exists(), "the run began without a browser"
         with sync_playwright() as p:
-            browser = p.chromium.launch(executable_path=CHROMIUM, args=[
-                "--no-sandbox", "--use-gl=angle", "--use-angle=swiftshader", "--enable-unsafe-swiftshader"])
+            browser = _launch(p)
             try:
                 browser.new_page().goto(url)
                 _wait_for_line(proc, "viewer: http://", 120)  # the run is over, the map stays up
