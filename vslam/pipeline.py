@@ -34,8 +34,9 @@ to ``Slam.track``), ``frames_listed`` (frames of the sequence's list), ``frames_
 through: fed, dropped or unreadable; ``frames_listed`` unless interrupted), ``frames_dropped`` (live-camera
 mode; 0 otherwise), ``realtime``, ``idle_map_s`` (live-camera mode: seconds spent applying back-end results
 between frames), ``settle_s`` (live-camera mode: seconds frames waited, before being tracked, for the keyframe
-being mapped: ``Slam.settle``), ``frames_tracked`` (poses in ``trajectory.tum``), ``initialized_at_frame``
-(0-based, counted in frames fed; ``null`` when never initialized), ``keyframes``, ``landmarks``,
+being mapped: ``Slam.settle``), ``keyframes_deferred`` (live-camera mode: keyframes that late frames wanted
+and left to a later frame, ``Slam.settle``), ``frames_tracked`` (poses in ``trajectory.tum``),
+``initialized_at_frame`` (0-based, counted in frames fed; ``null`` when never initialized), ``keyframes``, ``landmarks``,
 ``lost_events``, ``relocalizations`` (lost frames that found their place again in the map), ``scale_collapses``
 (monocular: scale collapses seen while mapping, :mod:`vslam.slam.scale_monitor`), ``loops_closed``,
 ``loop_checks`` (keyframes whose loop candidates were verified geometrically), ``loop_step_ms_max`` (the
@@ -524,6 +525,7 @@ def _run_config(config: RunConfig, viewer: LiveViewer | None, held: contextlib.E
         "realtime": config.realtime,
         "idle_map_s": round(slam.idle_map_s, 3),
         "settle_s": round(slam.settle_s, 3),
+        "keyframes_deferred": slam.keyframes_deferred,
         "skipped_frames": feed.skipped + without_depth,
         "frames_tracked": len(trajectory),
         # frames with a pose in any map (an initialization attempt that succeeds in the worker makes its frame a

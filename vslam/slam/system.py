@@ -139,6 +139,11 @@ class Slam:
         self._finished = False
         self._blas = ThreadpoolController()
         self._waited_s = 0.0
+        self._behind = False
+        """Whether the live camera's frame being tracked comes too late to be done before the next one arrives
+        (set by :meth:`settle`)."""
+        self.keyframes_deferred = 0
+        """Keyframes a live camera's late frames wanted, left to a later frame (:meth:`settle`)."""
         self._frame_s: deque[float] = deque(maxlen=SETTLE_HISTORY)
         """Tracking-thread seconds of the last frames (what :meth:`settle` expects the next one to take)."""
         self.settle_s = 0.0
@@ -242,7 +247,14 @@ class Slam:
         the old landmarks it shares with the keyframe, asks for no keyframe, and the map gets fewer keyframes
         than the camera's motion calls for (KITTI 07 at 10 Hz, docs/profile.md). A camera whose frames leave no
         time to spare never waits. The time counts as the frame's map work (its ``map_ms``, stage "waiting for
-        the mapper before the frame")."""
+        the mapper before the frame").
+
+        A frame with less time to the next one than the last frames' median is late: done at its usual cost,
+        the next frame starts late too, and when that piles up to a frame period, a frame is dropped. Such a
+        frame makes no keyframe unless it is running out of map (:attr:`Tracked.urgent`): a keyframe costs the
+        tracking thread its insertion now and, over the next frames, its mapping and bundle-adjustment results,
+        about as much as a frame (``docs/profile.md``). A later frame that is on time takes it."""
+        self._behind = bool(self._frame_s) and seconds_to_next < float(np.median(self._frame_s))
         if self._finished or self.backend.kind == "inline" or not self.mapper.mapping_pending \
                 or self.tracker.state == TrackingState.NOT_INITIALIZED or not self._frame_s:
             return
@@ -606,7 +618,10 @@ class Slam:
         r = tracked.result
         if not self.localize:
             m.count_tracking(tracked.visible, r.point_ids[r.point_ids >= 0])
-        if tracked.wants_keyframe and not self.localize and self.mapper.mapping_pending < self.config.mapping_queue:
+        behind, self._behind = self._behind, False
+        if tracked.wants_keyframe and behind and not tracked.urgent and not self.localize:
+            self.keyframes_deferred += 1  # a late live frame: a keyframe's map work would make later ones late
+        elif tracked.wants_keyframe and not self.localize and self.mapper.mapping_pending < self.config.mapping_queue:
             kf = m.insert_keyframe(index, timestamp, features, r.cam_from_world, r.point_ids, colors,
                                    descriptors_later=self.mapper.descriptors_later)
             if self.config.has_depth:  # close keypoints make landmarks at once (tracked from the next frame)

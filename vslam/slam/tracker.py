@@ -54,6 +54,8 @@ class Tracked:
     """Tracked with few inliers: its pose is output but it does not drive the motion model."""
     wants_keyframe: bool
     """Whether the frame should become a keyframe (when the mapper can take one)."""
+    urgent: bool = False
+    """The frame is running out of map (:meth:`Tracker._running_out`): its keyframe must not wait."""
 
 
 @dataclass
@@ -314,9 +316,10 @@ class Tracker:
         # as few as min_tracked inliers brings new landmarks before tracking is lost
         floor = cfg.min_tracked if streak >= cfg.max_weak_frames else cfg.keyframe_min_inliers
         # a weak frame makes no keyframe (a blurred frame makes a poor one), unless the map is running out
-        wants = (not weak or self._running_out(result.n_inliers)) and self._need_keyframe(
+        urgent = self._running_out(result.n_inliers)
+        wants = (not weak or urgent) and self._need_keyframe(
             the_map, index, result, ref, cfg.min_tracked if weak else floor, features)
-        return Tracked(result, ref, visible, weak, wants)
+        return Tracked(result, ref, visible, weak, wants, urgent)
 
     def _set_lost(self, index: int) -> None:
         if self.state == TrackingState.OK:
