@@ -348,3 +348,35 @@ def test_a_script_without_the_main_guard_gets_the_reason_not_a_hang(tmp_path: Pa
     assert 'if __name__ == "__main__":' in last
     assert "vslam was started while Python was starting the back-end worker" in done.stderr  # the worker's reason
     assert not (tmp_path / "out" / "summary.json").exists()
+
+
+def _inline_run(frames: list[vslam.sources.Frame], late: bool) -> vslam.Slam:
+    camera = vslam.sources.open_sequence(SAMPLE).camera
+    slam = vslam.Slam(camera, vslam.SlamConfig.for_image(camera.width, camera.height, seed=0), backend="inline")
+    for f in frames:
+        if late:
+            slam.settle(0.0)  # the next frame is due already
+        slam.track(f.image, f.timestamp)
+    slam.finish()
+    return slam
+
+
+@pytest.mark.slow
+def test_late_live_frames_leave_their_keyframes_to_later_frames_unless_running_out_of_map() -> None:
+    """A live camera's frame with less time to the next one than frames take (``Slam.settle``) makes no keyframe
+    unless tracking is running out of map. In line (deterministic), every frame fed as if the next were due: the
+    keyframes wanted for their ratio are deferred, those of frames running out of map are made, and they keep
+    every frame tracked with the map as accurate; fed on time, none is deferred."""
+    sequence = vslam.sources.open_sequence(SAMPLE)
+    frames = list(sequence)
+    on_time, late = _inline_run(frames, False), _inline_run(frames, True)
+    assert on_time.keyframes_deferred == 0
+    assert late.keyframes_deferred > 0
+    assert len(late.map.keyframes) < len(on_time.map.keyframes)
+    assert late.tracker.lost_events == 0
+    indices, stamps, cam_from_world = late.trajectory()
+    assert late.initialized_at_frame is not None
+    assert len(indices) >= 0.95 * (len(frames) - late.initialized_at_frame)
+    assert sequence.groundtruth is not None
+    ev = evaluate(sequence.groundtruth, Trajectory(stamps, invert_pose(cam_from_world)), EvalOptions(align="sim3"))
+    assert ev.ate.stats.rmse <= MAX_ATE_M, ev.ate.stats.rmse
