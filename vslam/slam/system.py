@@ -140,8 +140,8 @@ class Slam:
         self._blas = ThreadpoolController()
         self._waited_s = 0.0
         self._behind = False
-        """Whether the live camera's frame being tracked comes too late to be done before the next one arrives
-        (set by :meth:`settle`)."""
+        """Whether the live camera's frame about to be tracked comes too late to be done before the next one
+        arrives (set by :meth:`settle`, for the next frame only)."""
         self.keyframes_deferred = 0
         """Keyframes a live camera's late frames wanted, left to a later frame (:meth:`settle`)."""
         self._frame_s: deque[float] = deque(maxlen=SETTLE_HISTORY)
@@ -330,6 +330,7 @@ class Slam:
                 step = self._initialize(FrameInput(index, timestamp, features, colors))
         else:
             step = self._track_frame(FrameInput(index, timestamp, features, colors), clock)
+        self._behind = False  # settle's word holds for one frame
         if step is None:
             step = _Step(None, 0, False, 0.0)
         pose, inliers, keyframe = step.pose, step.inliers, step.keyframe
@@ -618,8 +619,7 @@ class Slam:
         r = tracked.result
         if not self.localize:
             m.count_tracking(tracked.visible, r.point_ids[r.point_ids >= 0])
-        behind, self._behind = self._behind, False
-        if tracked.wants_keyframe and behind and not tracked.urgent and not self.localize:
+        if tracked.wants_keyframe and self._behind and not tracked.urgent and not self.localize:
             self.keyframes_deferred += 1  # a late live frame: a keyframe's map work would make later ones late
         elif tracked.wants_keyframe and not self.localize and self.mapper.mapping_pending < self.config.mapping_queue:
             kf = m.insert_keyframe(index, timestamp, features, r.cam_from_world, r.point_ids, colors,
