@@ -380,3 +380,27 @@ def test_late_live_frames_leave_their_keyframes_to_later_frames_unless_running_o
     assert sequence.groundtruth is not None
     ev = evaluate(sequence.groundtruth, Trajectory(stamps, invert_pose(cam_from_world)), EvalOptions(align="sim3"))
     assert ev.ate.stats.rmse <= MAX_ATE_M, ev.ate.stats.rmse
+
+
+@pytest.mark.slow
+def test_a_late_frame_leaves_the_mapped_keyframes_chores_for_later() -> None:
+    """The chores of a mapped keyframe (its bag-of-words indexing, the scale monitor, the loop query) run on the
+    next frame that applies no back-end result; a late live frame (``Slam.settle``) leaves them for a later one
+    (``LocalMapper.step(chores=False)``), and the next call that may run them does."""
+    sequence = vslam.sources.open_sequence(SAMPLE)
+    camera = sequence.camera
+    slam = vslam.Slam(camera, vslam.SlamConfig.for_image(camera.width, camera.height, seed=0), backend="thread")
+    try:
+        for f in list(sequence)[:60]:
+            slam.track(f.image, f.timestamp)
+            if slam.mapper.has_chores:
+                break
+        assert slam.mapper.has_chores, "no keyframe was mapped in 60 frames"
+        while slam.backend.pending:  # every job done and applied, none of the chores run
+            slam.backend.wait_any(5.0)
+            slam.mapper.step(set(), chores=False)
+        assert slam.mapper.has_chores
+        assert slam.mapper.step(set()) == 0  # no job left: the chores run
+        assert not slam.mapper.has_chores
+    finally:
+        slam.close()

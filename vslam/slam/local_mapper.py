@@ -120,17 +120,18 @@ class LocalMapper:
         """Whether :meth:`run_chores` has work: mapped keyframes' chores, or landmark descriptors left for later."""
         return bool(self._chores) or self.map.stale_descriptors
 
-    def step(self, protected: set[int], wait: bool = False) -> int:
+    def step(self, protected: set[int], wait: bool = False, chores: bool = True) -> int:
         """Apply a finished job (beside tracking: one per call, which bounds the cost of a frame), or with
         ``inline`` every job and the jobs they lead to; with ``wait``, everything queued. ``protected``
         keyframes are not culled. Beside tracking, a call that finds no finished job runs the chores of the
-        keyframes mapped before. Returns the jobs applied."""
+        keyframes mapped before (unless ``chores`` is false and nothing is waited for). Returns the jobs
+        applied."""
         inline = self.backend.kind == "inline"
         applied = 0
         while True:
             done = self.backend.drain() if wait else self.backend.poll(limit=None if inline else 1)
             if not done:
-                if self.has_chores and (wait or not applied):
+                if self.has_chores and (wait or (chores and not applied)):
                     self.run_chores()
                     if wait:
                         continue  # the chores may have queued loop checks

@@ -253,7 +253,9 @@ class Slam:
         the next frame starts late too, and when that piles up to a frame period, a frame is dropped. Such a
         frame makes no keyframe unless it is running out of map (:attr:`Tracked.urgent`): a keyframe costs the
         tracking thread its insertion now and, over the next frames, its mapping and bundle-adjustment results,
-        about as much as a frame (``docs/profile.md``). A later frame that is on time takes it."""
+        about as much as a frame (``docs/profile.md``). A later frame that is on time takes it. Nor does it run
+        the mapped keyframes' chores (:meth:`LocalMapper.run_chores`), left to a wait between frames or a later
+        frame."""
         self._behind = bool(self._frame_s) and seconds_to_next < float(np.median(self._frame_s))
         if self._finished or self.backend.kind == "inline" or not self.mapper.mapping_pending \
                 or self.tracker.state == TrackingState.NOT_INITIALIZED or not self._frame_s:
@@ -311,7 +313,7 @@ class Slam:
         if self.tracker.state != TrackingState.NOT_INITIALIZED:
             with clock.stage("back-end results"):
                 self._clear_init_backlog()  # unless a wait between frames did it (a live camera's)
-                self._apply_backend(wait=False)
+                self._apply_backend(wait=False, chores=not self._behind)  # a late frame leaves them for later
         t1 = time.perf_counter()
         with clock.stage("extraction"):
             if right is not None and self.right_extractor is not None:
@@ -651,8 +653,8 @@ class Slam:
         self._waited_s += time.perf_counter() - t0
         return True
 
-    def _apply_backend(self, wait: bool) -> None:
-        if self.mapper.step(self._protected(), wait=wait):
+    def _apply_backend(self, wait: bool, chores: bool = True) -> None:
+        if self.mapper.step(self._protected(), wait=wait, chores=chores):
             self._reanchor_last()
 
     def _protected(self) -> set[int]:
