@@ -164,6 +164,10 @@ class SlamConfig:
     ``ceres`` (pycolmap's Ceres, :mod:`vslam.slam.bundle_colmap`; global problems: docs/benchmarks_global_ba.md)."""
     final_ba_iterations: int = 20
     """Iterations of the global bundle adjustment at the end of a run (0 disables it)."""
+    refine_keypoints_mb: float = 1024.0
+    """Memory the frame records may hold for the final refinement's re-matching of every frame against the final
+    map (:class:`vslam.slam.records.FrameKeypoints`: 41 bytes a keypoint, 41 kB a frame of 1000; 0 turns the
+    re-matching off). Frames past it are refined on their own matches only."""
     sensor: str = "mono"
     """``mono``, ``rgbd`` or ``stereo``: with ``rgbd`` and ``stereo`` frames carry keypoint depths (from a
     registered depth image, :mod:`vslam.slam.depth`, or from matching the right image of a rectified pair,

@@ -2,13 +2,17 @@
 
 A frame's pose is stored relative to its reference keyframe, so the trajectory follows every later correction
 of the keyframes; when a keyframe is removed its frames move to a neighbour. At the end each frame's pose is
-re-optimized on its own matches in the final map.
+re-optimized in the final map: on its own matches, then on the landmarks of the final map around them, searched
+by projection as tracking searches its local map (:meth:`FrameRecords.refine`). A frame was tracked against the
+map of its time: a thin one ahead of a busy mapper, or only the two initial keyframes for the frames that came
+while a monocular map was being initialized. So each frame keeps its keypoints (:class:`FrameKeypoints`, within
+``SlamConfig.refine_keypoints_mb``).
 """
 
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -18,9 +22,45 @@ from vslam.slam.config import SlamConfig
 from vslam.slam.features import Features, scale_sigma2
 from vslam.slam.geometry import optimize_pose
 from vslam.slam.map import Map
+from vslam.slam.matching import PixelGrid
+from vslam.slam.tracking import GRID_CELL_PX, FrameTracker, TrackResult
 from vslam.transforms import invert_pose
 
 log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class FrameKeypoints:
+    """A frame's keypoints, kept compact for its re-matching at the end of the run."""
+
+    undistorted: np.ndarray
+    """``(N, 2)`` float32 positions in the ideal pinhole image, pixels."""
+    octaves: np.ndarray
+    """``(N,)`` uint8 pyramid levels."""
+    descriptors: np.ndarray
+    """``(N, 32)`` uint8 ORB descriptors."""
+    depth: np.ndarray | None
+    """``(N,)`` float32 depths, metres (0: none); ``None`` for a monocular frame."""
+    matched: np.ndarray
+    """``(M,)`` int64 the keypoints of the record's matches (:attr:`FrameRecord.point_ids`), in their order."""
+
+    @staticmethod
+    def of(features: Features, matched: np.ndarray) -> FrameKeypoints:
+        return FrameKeypoints(features.undistorted.astype(np.float32), features.octaves.astype(np.uint8),
+                              features.descriptors, None if features.depth is None else
+                              features.depth.astype(np.float32), matched.astype(np.int64))
+
+    @property
+    def nbytes(self) -> int:
+        return sum(a.nbytes for a in (self.undistorted, self.octaves, self.descriptors, self.depth, self.matched)
+                   if a is not None)
+
+    def features(self) -> Features:
+        """The keypoints as :class:`Features` (positions undistorted; orientations zero: the search by projection
+        and the pose optimization use neither the distorted positions nor the orientations)."""
+        und = self.undistorted.astype(np.float64)
+        return Features(und, und, self.octaves.astype(np.int64), np.zeros(len(und), np.float32), self.descriptors,
+                        None if self.depth is None else self.depth.astype(np.float64))
 
 
 @dataclass
@@ -46,6 +86,9 @@ class FrameRecord:
     without depth (monocular)."""
     map_number: int = 0
     """The map of the run the frame was tracked in (numbered as they were started; a merge keeps it)."""
+    keypoints: FrameKeypoints | None = None
+    """All its keypoints, for its re-matching at the end (None once ``SlamConfig.refine_keypoints_mb`` is used up,
+    and for a keyframe's own frame)."""
 
 
 class FrameRecords:
@@ -58,6 +101,8 @@ class FrameRecords:
         self.map_number = map_number
         self.records: list[FrameRecord] = []
         self._by_kf: dict[int, list[int]] = {}
+        self._keypoint_bytes = 0
+        """Bytes of the :class:`FrameKeypoints` kept so far."""
 
     def add(self, index: int, timestamp: float, ref_kf: int, cam_from_ref: np.ndarray,
             matches: tuple[Features, np.ndarray] | None = None) -> int:
@@ -114,6 +159,8 @@ class FrameRecords:
                 rec.point_ids, rec.uv, rec.sigma2 = ids[keep], rec.uv[keep], rec.sigma2[keep]
                 if rec.u_right is not None:
                     rec.u_right = rec.u_right[keep]
+                if rec.keypoints is not None:
+                    rec.keypoints = replace(rec.keypoints, matched=rec.keypoints.matched[keep])
         offset = len(self.records)
         for k, indices in other._by_kf.items():
             self._by_kf.setdefault(k, []).extend(i + offset for i in indices)
@@ -136,8 +183,13 @@ class FrameRecords:
         return np.array(idx), np.array(ts), np.stack(poses)
 
     def refine(self, the_map: Map) -> int:
-        """Re-optimize the pose of every frame that is not a keyframe on its own matches in the final map;
-        returns how many were refined."""
+        """Re-optimize the pose of every frame that is not a keyframe in the final map; returns how many were
+        refined. First on its own matches; then, when it kept its keypoints, the landmarks of the keyframes that
+        see its inliers (and their best covisible ones) are searched by projection from that pose and the pose is
+        optimized on all its matches (:meth:`FrameTracker.track_local_map`). Measured in one run, the same frames
+        refined both ways (``docs/profile.md``): relative pose errors 10-50 % lower on teddy, KITTI 07 and the
+        stress suite's highway."""
+        stages = FrameTracker(self.camera, self.config)
         refined = 0
         for rec in self.records:
             kf = the_map.keyframes.get(rec.ref_kf)
@@ -155,11 +207,31 @@ class FrameRecords:
                 est = depth.optimize_pose_depth(self.camera.K, depth.bf(self.camera), start,
                                                 the_map.positions[ids[ok]], rec.uv[ok], rec.u_right[ok],
                                                 rec.sigma2[ok])
-            if est.n_inliers >= self.config.min_tracked:
-                rec.cam_from_ref = est.cam_from_world @ invert_pose(kf.cam_from_world)
-                refined += 1
+            if est.n_inliers < self.config.min_tracked:
+                continue
+            pose = est.cam_from_world
+            if rec.keypoints is not None:
+                pose = self._rematch(stages, the_map, rec.keypoints, ids[ok][est.inliers],
+                                     rec.keypoints.matched[ok][est.inliers], rec.ref_kf, pose)
+            rec.cam_from_ref = pose @ invert_pose(kf.cam_from_world)
+            refined += 1
         log.debug("refined %d frame poses on the final map", refined)
         return refined
+
+    def _rematch(self, stages: FrameTracker, the_map: Map, keypoints: FrameKeypoints, ids: np.ndarray,
+                 at: np.ndarray, ref_kf: int, cam_from_world: np.ndarray) -> np.ndarray:
+        """The pose ``(4, 4)`` of a frame optimized on its inlier matches (landmarks ``ids`` at keypoints ``at``,
+        ``(M,)``, pose ``cam_from_world``) and the local map's landmarks found around them; the given pose when
+        the search leaves fewer than ``min_tracked`` inliers."""
+        features = keypoints.features()
+        point_ids = np.full(len(features), -1, dtype=np.int64)
+        point_ids[at] = ids
+        counts = the_map.observer_counts(ids)
+        counts.setdefault(ref_kf, 1)
+        start = TrackResult(cam_from_world, point_ids, len(ids))
+        grid = PixelGrid(features.undistorted, GRID_CELL_PX, features.octaves)
+        result, _ = stages.track_local_map(the_map, features, grid, start, stages.local_keyframes(the_map, counts))
+        return result.cam_from_world if result.n_inliers >= self.config.min_tracked else cam_from_world
 
     def _set_matches(self, rec: FrameRecord, features: Features, point_ids: np.ndarray) -> None:
         kp = np.flatnonzero(point_ids >= 0)
@@ -167,3 +239,10 @@ class FrameRecords:
         rec.uv = features.undistorted[kp]
         rec.sigma2 = scale_sigma2(self.config, features.octaves[kp])
         rec.u_right = None if features.depth is None else depth.observation_rights(features, kp, self.camera)
+        budget = self.config.refine_keypoints_mb * 1e6
+        if self._keypoint_bytes < budget:
+            rec.keypoints = FrameKeypoints.of(features, kp)
+            self._keypoint_bytes += rec.keypoints.nbytes
+            if self._keypoint_bytes >= budget:
+                log.info("frame keypoints kept for the final refinement reached %.0f MB (refine_keypoints_mb): "
+                         "later frames are refined on their own matches", self.config.refine_keypoints_mb)
