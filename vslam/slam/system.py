@@ -442,9 +442,10 @@ class Slam:
                 kf_ids = sorted(the_map.keyframes)
                 if len(kf_ids) < 2:
                     continue
-                # two fix the scale of a monocular map too; depth fixes an RGB-D map's
-                n_fixed = 2 if len(kf_ids) > 2 and not self.config.has_depth else 1
-                problem = build_problem(the_map, self.camera, self.config, kf_ids[n_fixed:], kf_ids[:n_fixed],
+                # the first keyframe fixed, as ORB-SLAM's global BA: a monocular map's scale is left to the
+                # damping. Fixing the second one too (5 degrees of freedom beyond the gauge) froze the error of its
+                # pose relative to the first (the stress highway, --sync: 0.134 -> 0.085 m with one; docs/profile.md)
+                problem = build_problem(the_map, self.camera, self.config, kf_ids[1:], kf_ids[:1],
                                         the_map.live_ids(), self.config.final_ba_iterations)
                 the_map.apply_bundle(problem, bundle.solve_any(problem))
                 records.refine(the_map)
