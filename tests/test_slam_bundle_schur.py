@@ -9,6 +9,8 @@ unique optimum of exact observations is the truth itself. On noisy observations 
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from ba_scene import CAMERA, N_FIXED, N_KF, N_POINTS, arc_scene
@@ -169,3 +171,26 @@ def test_same_problem_gives_bit_identical_results() -> None:
     # and the problem's arrays are not written to
     np.testing.assert_array_equal(problem.cam_from_world, before[0])
     np.testing.assert_array_equal(problem.points, before[1])
+
+
+def test_one_fixed_keyframe_lets_the_second_keyframes_error_be_undone() -> None:
+    """The final bundle adjustment of a run fixes the first keyframe only (``Slam._finish``): fixing the second
+    too holds 5 degrees of freedom more than a monocular map's gauge, and an error in its pose relative to the
+    first can then not be undone. Exact observations, the second keyframe 5 cm and 1 degree off, every other value
+    true: with one keyframe fixed every pose returns to the truth (the scale, free, stays where it is: at the
+    truth); with two, the second keeps its error and the rest bends to fit it."""
+    poses, pts, rng = arc_scene(3)
+    problem = _problem(poses, pts, rng, perturb=False, remove_outliers=False)
+    off = make_pose(so3_exp(np.radians([0.0, 1.0, 0.0])), np.array([0.05, 0.0, 0.0])) @ poses[1]
+    start = problem.cam_from_world.copy()
+    start[1] = off
+    one = replace(problem, cam_from_world=start, fixed=np.arange(N_KF) < 1)
+    two = replace(problem, cam_from_world=start, fixed=np.arange(N_KF) < 2)
+
+    with_one, with_two = bundle_schur.solve(one), bundle_schur.solve(two)
+
+    np.testing.assert_allclose(with_one.cam_from_world, poses, rtol=0, atol=1e-4)
+    assert with_one.final_error < 1e-3
+    np.testing.assert_array_equal(with_two.cam_from_world[1], off)
+    assert with_two.final_error > 1.0
+    assert np.abs(with_two.cam_from_world[2:] - poses[2:]).max() > 1e-3
