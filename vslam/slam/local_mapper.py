@@ -344,7 +344,9 @@ class LocalMapper:
 
     def global_problem(self, iterations: int) -> BundleProblem | None:
         """A bundle adjustment of every keyframe and landmark of the map, its first two keyframes fixed (a
-        monocular map's gauge, scale included), as the final refinement."""
+        monocular map's gauge, scale included), queued after a loop correction while tracking goes on. The final
+        refinement (``Slam._finish``) fixes the first keyframe only, its scale left to the damping; with one here
+        the stress room came out worse (``docs/profile.md``)."""
         m = self.map
         kf_ids = sorted(m.keyframes)
         if len(kf_ids) < 3:
