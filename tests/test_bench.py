@@ -36,6 +36,7 @@ from vslam.bench import (
     ratios,
     run_command,
     select,
+    worst_case_table,
 )
 from vslam.bench import runner as bench_runner
 from vslam.bench.records import reference_times
@@ -128,6 +129,7 @@ def test_aggregation_of_run_folders(tmp_path: Path) -> None:
             "track_ms_p95": 35.0,
             "frame_ms_median": 30.0,
             "frame_ms_p95": 90.0,
+            "frame_ms_max": 140.0,
             "fps": 26.6,
             "feed_fps": 30.1,
             "finish_s": 2.0,
@@ -148,6 +150,7 @@ def test_aggregation_of_run_folders(tmp_path: Path) -> None:
             "track_ms_p95": 41.0,
             "frame_ms_median": 36.0,
             "frame_ms_p95": 120.0,
+            "frame_ms_max": 480.0,
             "fps": 25.7,
             "feed_fps": 29.0,
             "finish_s": 2.4,
@@ -168,6 +171,7 @@ def test_aggregation_of_run_folders(tmp_path: Path) -> None:
             "track_ms_p95": 39.0,
             "frame_ms_median": 31.0,
             "frame_ms_p95": 100.0,
+            "frame_ms_max": 210.0,
             "fps": 27.5,
             "feed_fps": 31.2,
             "finish_s": 1.9,
@@ -177,7 +181,7 @@ def test_aggregation_of_run_folders(tmp_path: Path) -> None:
             "peak_rss_mb": 920.0,
         },
     ]
-    records, want_ate, want_early = [], [], []
+    records, want_ate, want_early, want_path_pct = [], [], [], []
     for k, summary in enumerate(summaries, start=1):
         poses = base.poses.copy()
         poses[:, :3, 3] = 2.0 * poses[:, :3, 3] + rng.normal(
@@ -189,6 +193,7 @@ def test_aggregation_of_run_folders(tmp_path: Path) -> None:
         want_ate.append(want.ate.stats.rmse)
         assert want.early is not None and want.early.early_poses == 200
         want_early.append(want.early.scale_ratio)
+        want_path_pct.append(100.0 * want.ate.stats.rmse / want.association.reference.path_length())
         records.append(collect_run(entry, k, run_dir, wall_s=30.0))
     assert all(r.ok for r in records)
     row = aggregate(entry, records)
@@ -213,6 +218,14 @@ def test_aggregation_of_run_folders(tmp_path: Path) -> None:
     assert row.early_scale == pytest.approx([np.median(want_early), min(want_early), max(want_early)], rel=1e-12)
     med, lo, hi = row.early_scale
     assert cells[7].startswith(f"{med:.2f} [{lo:.2f}-{hi:.2f}] / ")
+    # the worst run of each: the latest initialization, the ATE over the path length, the burstiest tracking
+    # and the costliest frame
+    assert (row.init_frame_max, row.frame_ms_max) == (30, 480.0)
+    assert row.p95_over_median_max == pytest.approx(39.0 / 22.0)
+    assert row.ate_path_pct == pytest.approx([np.median(want_path_pct), min(want_path_pct), max(want_path_pct)])
+    med, lo, hi = row.ate_path_pct
+    worst = ["fr1", "3 (0)", "30", f"{med:.2f} [{lo:.2f}-{hi:.2f}]", "1.77", "480"]
+    assert _row_cells(worst_case_table([row]), "fr1") == worst
 
 
 def test_failed_runs_are_counted(tmp_path: Path) -> None:

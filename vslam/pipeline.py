@@ -37,23 +37,24 @@ fed, dropped or unreadable; ``frames_listed`` unless interrupted), ``frames_drop
 otherwise), ``realtime``, ``idle_map_s`` (live-camera mode: seconds spent applying back-end results between frames),
 ``settle_s`` (seconds frames waited, before being tracked, for the keyframe being mapped: ``Slam.settle``),
 ``flat_out``, ``intrinsics`` (monocular, one map: the final refinement's verdict on the camera, its refined focal
-length and radial terms and whether the map took them, :mod:`vslam.slam.self_calibration`; ``null`` when not
-tried), ``keyframes_deferred`` (live-camera mode: keyframes that late frames wanted and left to a later
-frame, ``Slam.settle``), ``frames_tracked`` (poses in ``trajectory.tum``), ``initialized_at_frame`` (0-based,
-counted in frames fed; ``null`` when never initialized), ``keyframes``, ``landmarks``, ``lost_events``,
-``relocalizations`` (lost frames that found their place again in the map), ``scale_collapses`` (monocular: scale
-collapses seen while mapping, :mod:`vslam.slam.scale_monitor`), ``loops_closed``, ``loop_checks`` (keyframes whose
-loop candidates were verified geometrically), ``loop_step_ms_max`` (the longest step of loop closing on the tracking
-thread), ``maps_merged`` (older maps merged into the current one when it found their places,
-:mod:`vslam.slam.map_merger`), ``merge_step_ms_max`` (the longest step of merging on the tracking thread, ``null``
-without one), ``loop_closure``, ``maps`` (a new map starts when tracking stays lost; the maps left after merging;
-the outputs describe the one with the most frames, ``maps/<k>/trajectory.tum`` each map's frames when there are
-several), ``map_frames`` (frames of each), ``frames_tracked_all_maps``, ``wall_s`` (the whole run: opening, feeding,
-final refinement) and ``fps`` (frames / wall_s), ``feed_s`` (wall time from the first frame fed to the return of the
-last track call) and ``feed_fps`` (frames / feed_s), ``finish_s`` (the final refinement, ``Slam.finish``),
-``track_ms_median``, ``track_ms_p95``, ``mapping_ms_median``, ``peak_rss_mb``, ``skipped_frames`` (unreadable
-images; RGB-D and stereo frames without a usable depth or right image), ``states`` (frames per tracking state) and,
-against ground truth, ``ate_rmse_m``, ``ate_matched``, ``scale`` and the early map's ``early_scale_ratio`` and
+length and radial terms and whether the map took them, :mod:`vslam.slam.self_calibration`; ``null`` when not tried),
+``keyframes_deferred`` (live-camera mode: keyframes that late frames wanted and left to a later frame,
+``Slam.settle``), ``frames_tracked`` (poses in ``trajectory.tum``), ``initialized_at_frame`` (0-based, counted in
+frames fed; ``null`` when never initialized), ``keyframes``, ``landmarks``, ``lost_events``, ``relocalizations``
+(lost frames that found their place again in the map), ``scale_collapses`` (monocular: scale collapses seen while
+mapping, :mod:`vslam.slam.scale_monitor`), ``loops_closed``, ``loop_checks`` (keyframes whose loop candidates were
+verified geometrically), ``loop_step_ms_max`` (the longest step of loop closing on the tracking thread),
+``maps_merged`` (older maps merged into the current one when it found their places, :mod:`vslam.slam.map_merger`),
+``merge_step_ms_max`` (the longest step of merging on the tracking thread, ``null`` without one), ``loop_closure``,
+``maps`` (a new map starts when tracking stays lost; the maps left after merging; the outputs describe the one with
+the most frames, ``maps/<k>/trajectory.tum`` each map's frames when there are several), ``map_frames`` (frames of
+each), ``frames_tracked_all_maps``, ``wall_s`` (the whole run: opening, feeding, final refinement) and ``fps``
+(frames / wall_s), ``feed_s`` (wall time from the first frame fed to the return of the last track call) and
+``feed_fps`` (frames / feed_s), ``finish_s`` (the final refinement, ``Slam.finish``), ``track_ms_median``,
+``track_ms_p95``, ``track_ms_max``, ``mapping_ms_median``, ``frame_ms_median``, ``frame_ms_p95``, ``frame_ms_max``
+(tracking plus the mapping work done in line), ``peak_rss_mb``, ``skipped_frames`` (unreadable images; RGB-D and
+stereo frames without a usable depth or right image), ``states`` (frames per tracking state) and, against ground
+truth, ``ate_rmse_m``, ``ate_matched``, ``scale`` and the early map's ``early_scale_ratio`` and
 ``early_error_ratio`` (:mod:`vslam.trajectory.early_map`; ``null`` without ground truth). It also has ``lost_runs``
 (``[first frame, length]``, in frames fed, of each run of frames not tracked after the first tracked one:
 :mod:`vslam.lost_runs`), ``relocalization_frames_max`` (the longest of those runs after which tracking came back in
@@ -583,6 +584,7 @@ def _run_config(config: RunConfig, viewer: LiveViewer | None, held: contextlib.E
         "mapping_ms_p95": _percentile(mapping_ms, 95),
         "frame_ms_median": _percentile(frame_ms, 50),
         "frame_ms_p95": _percentile(frame_ms, 95),
+        "frame_ms_max": max(frame_ms, default=None),
         "peak_rss_mb": peak_rss_mb(),
         "groundtruth": groundtruth is not None,
         "align": align,

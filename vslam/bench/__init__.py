@@ -59,7 +59,7 @@ from vslam.bench.records import RUN_TIMEOUT_S, BenchRow, RunRecord, aggregate, c
 from vslam.bench.runner import DEFAULT_RUNS, RunSpec, execute_run, plan, run_command, run_dir, run_suite, select
 from vslam.bench.suite import DEFAULT_SUITE, SuiteEntry, default_suite, load_suite
 from vslam.bench.sweep import Setting, Sweep, parse_sweep, sweep_table
-from vslam.bench.table import PEER_COLUMN, benchmarks_markdown, git_commit, markdown_table
+from vslam.bench.table import PEER_COLUMN, benchmarks_markdown, git_commit, markdown_table, worst_case_table
 
 __all__ = [
     "DEFAULT_OUT",
@@ -95,6 +95,7 @@ __all__ = [
     "load_suite",
     "main",
     "markdown_table",
+    "worst_case_table",
     "parse_sweep",
     "peer_command",
     "peer_config",

@@ -35,7 +35,7 @@ from vslam.bench.records import BenchRow, RunRecord, aggregate
 from vslam.bench.runner import DEFAULT_RUNS, plan, row_name, row_names, run_suite, select
 from vslam.bench.suite import DEFAULT_SUITE, SuiteEntry, default_suite, load_suite
 from vslam.bench.sweep import Sweep, parse_sweep, sweep_table
-from vslam.bench.table import benchmarks_markdown, git_commit, markdown_table
+from vslam.bench.table import benchmarks_markdown, git_commit, markdown_table, worst_case_table
 from vslam.errors import InputError
 
 log = logging.getLogger(__name__)
@@ -238,7 +238,7 @@ def bench(
         if peer is not None and e.name in peer_records:
             rows.append(aggregate_peer(e, peer_records[e.name], peer))
     commit = git_commit(root_dir)
-    text = markdown_table(rows, commit)
+    text = markdown_table(rows, commit) + "\n\nWorst run of each row:\n\n" + worst_case_table(rows)
     if swept is not None:
         text = _sweep_text(swept, entries, rows) + "\n\n" + text
     out_root.mkdir(parents=True, exist_ok=True)

@@ -259,6 +259,7 @@ def collect_peer_run(
         "frames_lost": raw.get("frames_lost"),
         "track_ms_median": raw.get("track_ms_median"),
         "track_ms_p95": raw.get("track_ms_p95"),
+        "frame_ms_max": raw.get("track_ms_max"),  # its tracking thread's time per frame is the track call
         "peak_rss_mb": peak_rss_mb,
     }
     loop_s = raw.get("wall_s_loop")  # its frame loop, image reading included, shutdown excluded

@@ -81,6 +81,11 @@ class BenchRow:
         finish_s: median over runs of the final refinement's time (``Slam.finish``), seconds.
         peak_rss_mb: largest peak resident memory over runs, MB.
         errors: distinct failure messages.
+        init_frame_max: the latest frame (0-based) at which a run completed initialization, over runs.
+        ate_path_pct: ``[median, min, max]`` of the ATE RMSE over the length of the ground-truth path of the
+            matched poses, percent.
+        frame_ms_max: the costliest frame of any run (tracking plus the mapping work done in line), ms.
+        p95_over_median_max: the largest per-run ratio of the tracking time's 95th percentile to its median.
         system: ``vslam`` (ours) or ``peer`` (ORB-SLAM3).
         peer_of: for a peer row, the name of the entry it was run on.
         version: for a peer row, what ran (``pyorbslam3 0.1.1``), shown instead of the commit.
@@ -110,6 +115,10 @@ class BenchRow:
     finish_s: float | None = None
     early_scale: list[float] | None = None
     early_error: list[float] | None = None
+    init_frame_max: int | None = None
+    ate_path_pct: list[float] | None = None
+    frame_ms_max: float | None = None
+    p95_over_median_max: float | None = None
     system: str = "vslam"
     peer_of: str | None = None
     version: str | None = None
@@ -145,6 +154,7 @@ def _headline(evaluation: dict[str, Any]) -> dict[str, Any]:
         "matched",
         "estimate_poses",
         "reference_poses",
+        "reference_path_m",
         "kitti_t_err_pct",
         "kitti_r_err_deg_per_100m",
         "early_scale_ratio",
@@ -264,6 +274,13 @@ def aggregate(entry: SuiteEntry, records: list[RunRecord]) -> BenchRow:
         arrived = d.get("frames_arrived", d["frames"] + d["frames_dropped"])
         return 100.0 * d["frames_dropped"] / arrived
 
+    def ate_path(r: RunRecord) -> float:
+        return 100.0 * r.metrics["ate_rmse_m"] / r.metrics["reference_path_m"]
+
+    def p95_over_median(r: RunRecord) -> float:
+        return r.summary["track_ms_p95"] / r.summary["track_ms_median"]
+
+    init_frames = _values(ok, lambda r: r.summary["initialized_at_frame"])
     mode = "eval" if entry.estimate_only else entry.mode
     if any(r.summary.get("realtime") for r in ok):
         mode += ", paced"
@@ -292,4 +309,8 @@ def aggregate(entry: SuiteEntry, records: list[RunRecord]) -> BenchRow:
         finish_s=_med(_values(ok, lambda r: r.summary.get("finish_s"))),
         early_scale=_spread(_values(ok, lambda r: r.metrics["early_scale_ratio"])),
         early_error=_spread(_values(ok, lambda r: r.metrics["early_error_ratio"])),
+        init_frame_max=int(max(init_frames)) if init_frames else None,
+        ate_path_pct=_spread(_values(ok, ate_path)),
+        frame_ms_max=max(_values(ok, lambda r: r.summary.get("frame_ms_max")), default=None),
+        p95_over_median_max=max(_values(ok, p95_over_median), default=None),
     )

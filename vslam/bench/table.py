@@ -80,6 +80,27 @@ def markdown_table(rows: list[BenchRow], commit: str) -> str:
     return "\n".join(lines)
 
 
+WORST_CASE_HEADER = (
+    "| sequence | runs | initialized by frame (latest) | ATE % of path, median [min-max] "
+    "| track ms p95 / median (largest) | costliest frame ms |"
+)
+
+
+def worst_case_table(rows: list[BenchRow]) -> str:
+    """The Markdown table of each row's worst run: the latest initialization, the ATE against the path
+    length, the largest tracking p95 / median ratio and the costliest frame (the stress suite's acceptance,
+    issue 10)."""
+    lines = [WORST_CASE_HEADER, "|" + "---|" * WORST_CASE_HEADER.count(" | ") + "---|"]
+    for r in rows:
+        name = f"{r.peer_of}, {PEER_NAME}" if r.system == "peer" else r.name
+        init = "-" if r.init_frame_max is None else str(r.init_frame_max)
+        lines.append(
+            f"| {name} | {r.runs} ({r.failed}) | {init} | {_range(r.ate_path_pct, 2)} "
+            f"| {_f(r.p95_over_median_max, 2)} | {_f(r.frame_ms_max, 0)} |"
+        )
+    return "\n".join(lines)
+
+
 def git_commit(repo: Path | None = None) -> str:
     """``git rev-parse --short HEAD`` of ``repo`` (default: the working directory) plus ``-dirty`` when tracked
     files have changes; ``unknown`` without git."""

@@ -113,6 +113,7 @@ class Evaluation:
             "matched": self.association.matched,
             "estimate_poses": self.association.estimate_poses,
             "reference_poses": self.association.reference_poses,
+            "reference_path_m": self.association.reference.path_length(),
             "unmatched_estimate_poses": self.association.unmatched_estimate,
             "max_dt_s": self.association.max_dt,
             "interpolated": self.association.interpolated,
