@@ -221,7 +221,7 @@ def test_aggregation_of_run_folders(tmp_path: Path) -> None:
     # the worst run of each: the latest initialization, the ATE over the path length, the burstiest tracking
     # and the costliest frame
     assert (row.init_frame_max, row.frame_ms_max) == (30, 480.0)
-    assert row.p95_over_median_max == pytest.approx(39.0 / 22.0)
+    assert row.track_ms_p95_ratio_max == pytest.approx(39.0 / 22.0)
     assert row.ate_path_pct == pytest.approx([np.median(want_path_pct), min(want_path_pct), max(want_path_pct)])
     med, lo, hi = row.ate_path_pct
     worst = ["fr1", "3 (0)", "30", f"{med:.2f} [{lo:.2f}-{hi:.2f}]", "1.77", "480"]

@@ -171,11 +171,15 @@ def _masked_log(text: str, out_root: Path) -> str:
 
 
 def _table_rows(markdown: str) -> list[list[str]]:
-    rows = []
+    """The rows of the first table (the runs' medians; the worst-run table under it is left out), without the
+    timing columns."""
+    rows: list[list[str]] = []
     for line in markdown.splitlines():
         if line.startswith("| ") and not line.startswith("| sequence"):
             cells = [c.strip() for c in line.strip().strip("|").split("|")]
             rows.append([c for i, c in enumerate(cells) if i not in TIMING_COLUMNS])
+        elif rows and not line.startswith("|"):
+            break
     return rows
 
 

@@ -85,7 +85,7 @@ class BenchRow:
         ate_path_pct: ``[median, min, max]`` of the ATE RMSE over the length of the ground-truth path of the
             matched poses, percent.
         frame_ms_max: the costliest frame of any run (tracking plus the mapping work done in line), ms.
-        p95_over_median_max: the largest per-run ratio of the tracking time's 95th percentile to its median.
+        track_ms_p95_ratio_max: the largest per-run ratio of the tracking time's 95th percentile to its median.
         system: ``vslam`` (ours) or ``peer`` (ORB-SLAM3).
         peer_of: for a peer row, the name of the entry it was run on.
         version: for a peer row, what ran (``pyorbslam3 0.1.1``), shown instead of the commit.
@@ -118,7 +118,7 @@ class BenchRow:
     init_frame_max: int | None = None
     ate_path_pct: list[float] | None = None
     frame_ms_max: float | None = None
-    p95_over_median_max: float | None = None
+    track_ms_p95_ratio_max: float | None = None
     system: str = "vslam"
     peer_of: str | None = None
     version: str | None = None
@@ -312,5 +312,5 @@ def aggregate(entry: SuiteEntry, records: list[RunRecord]) -> BenchRow:
         init_frame_max=int(max(init_frames)) if init_frames else None,
         ate_path_pct=_spread(_values(ok, ate_path)),
         frame_ms_max=max(_values(ok, lambda r: r.summary.get("frame_ms_max")), default=None),
-        p95_over_median_max=max(_values(ok, p95_over_median), default=None),
+        track_ms_p95_ratio_max=max(_values(ok, p95_over_median), default=None),
     )

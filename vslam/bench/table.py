@@ -96,7 +96,7 @@ def worst_case_table(rows: list[BenchRow]) -> str:
         init = "-" if r.init_frame_max is None else str(r.init_frame_max)
         lines.append(
             f"| {name} | {r.runs} ({r.failed}) | {init} | {_range(r.ate_path_pct, 2)} "
-            f"| {_f(r.p95_over_median_max, 2)} | {_f(r.frame_ms_max, 0)} |"
+            f"| {_f(r.track_ms_p95_ratio_max, 2)} | {_f(r.frame_ms_max, 0)} |"
         )
     return "\n".join(lines)
 
