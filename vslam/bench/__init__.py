@@ -95,7 +95,6 @@ __all__ = [
     "load_suite",
     "main",
     "markdown_table",
-    "worst_case_table",
     "parse_sweep",
     "peer_command",
     "peer_config",
@@ -107,4 +106,5 @@ __all__ = [
     "run_suite",
     "select",
     "sweep_table",
+    "worst_case_table",
 ]
