@@ -80,6 +80,11 @@ def markdown_table(rows: list[BenchRow], commit: str) -> str:
     return "\n".join(lines)
 
 
+def _row_label(r: BenchRow) -> str:
+    """A row's name outside the main table: ``<entry>, ORB-SLAM3 (peer)`` for a peer row."""
+    return f"{r.peer_of}, {PEER_NAME}" if r.system == "peer" else r.name
+
+
 WORST_CASE_HEADER = (
     "| sequence | runs | initialized by frame (latest) | ATE % of path, median [min-max] "
     "| track ms p95 / median (largest) | costliest frame ms |"
@@ -92,10 +97,9 @@ def worst_case_table(rows: list[BenchRow]) -> str:
     issue 10)."""
     lines = [WORST_CASE_HEADER, "|" + "---|" * WORST_CASE_HEADER.count(" | ") + "---|"]
     for r in rows:
-        name = f"{r.peer_of}, {PEER_NAME}" if r.system == "peer" else r.name
         init = "-" if r.init_frame_max is None else str(r.init_frame_max)
         lines.append(
-            f"| {name} | {r.runs} ({r.failed}) | {init} | {_range(r.ate_path_pct, 2)} "
+            f"| {_row_label(r)} | {r.runs} ({r.failed}) | {init} | {_range(r.ate_path_pct, 2)} "
             f"| {_f(r.track_ms_p95_ratio_max, 2)} | {_f(r.frame_ms_max, 0)} |"
         )
     return "\n".join(lines)
@@ -132,7 +136,7 @@ def benchmarks_markdown(
     """The content of ``docs/benchmarks.md``; the suite is named relative to ``root`` (default: the working
     directory) when it lies under it."""
     date = dt.datetime.now(dt.UTC).strftime("%Y-%m-%d %H:%M UTC")
-    notes = [f"- {f'{r.peer_of}, {PEER_NAME}' if r.system == 'peer' else r.name}: {e}" for r in rows for e in r.errors]
+    notes = [f"- {_row_label(r)}: {e}" for r in rows for e in r.errors]
     try:
         suite_name = suite.resolve().relative_to((Path.cwd() if root is None else root).resolve())
     except ValueError:

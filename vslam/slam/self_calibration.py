@@ -13,9 +13,10 @@ sequence's self-calibration it trades with the rotations, and freeing it made te
 the distorted pixels, so a camera that already has radial terms starts from them. The refined camera is accepted
 only when the data ask for it: the drop of the cost (in chi-square units) must pass the likelihood-ratio test of
 three more parameters at 99.9 % (:data:`CHI2_3DOF_999`), taken from the camera-held optimum. It keeps the camera
-of an exact synthetic scene, of teddy and of the bundled sample; but on three of the stress suite's six exact
-cameras the test passes, and the focal length moves by 0.1-2.2 % (the most on the scenario with motion blur,
-whose keypoint shifts a focal length can partly absorb; ``docs/profile.md``). Only pinhole cameras with radial
+of an exact synthetic scene, of teddy and of the bundled sample; but on some runs of the stress suite's exact
+cameras the test passes (at 693db1c 8 of 18 runs, on four of the six scenarios), and the focal length moves by
+0.1-2.2 % (the most on the scenario with motion blur, whose keypoint shifts a focal length can partly absorb;
+``docs/profile.md``). Only pinhole cameras with radial
 terms alone (no tangential ones, no ``k3``) are refined.
 """
 
