@@ -5,6 +5,11 @@ Two models:
 * ``pinhole``: pinhole with OpenCV radial-tangential distortion, coefficients ``(k1, k2, p1, p2[, k3])``.
 * ``fisheye``: Kannala-Brandt / OpenCV fisheye (equidistant) with ``(k1, k2, k3, k4)``.
 
+A pinhole camera may also carry a ``correction``: a smooth field added to the distorted normalized coordinates,
+``x_d += sum_n a_n phi_n(x, y)``, ``y_d += sum_n b_n phi_n(x, y)`` over the monomials ``phi`` of degree 2 and up
+of the ideal normalized coordinates (:func:`correction_basis`). The final refinement of a monocular run estimates
+it when the data ask for it (:mod:`vslam.slam.camera_field`); no camera file of a dataset has one.
+
 Points in the camera frame follow OpenCV's convention: x right, y down, z forward. Pixel coordinates have the
 centre of the top-left pixel at (0, 0).
 
@@ -18,6 +23,7 @@ The YAML file (what ``vslam run --camera`` reads)::
     cx: 320.1
     cy: 247.6
     distortion: [0, 0, 0, 0, 0]   # OpenCV order; optional, default no distortion
+    correction: [a_1, ..., a_n, b_1, ..., b_n]  # optional (pinhole), see above
     fps: 30                       # optional
     depth_scale: 5000             # optional, depth image value per metre (RGB-D)
     rgbd_baseline: 0.0747         # optional, virtual stereo baseline of RGB-D input, metres (bf = baseline * fx)
@@ -38,6 +44,35 @@ import yaml
 from vslam.errors import InputError
 
 MODELS = ("pinhole", "fisheye")
+
+
+def correction_terms(n: int) -> list[tuple[int, int]]:
+    """Exponents ``(i, j)`` of the first ``n`` correction monomials ``x^i y^j``: degree 2 (``x^2, xy, y^2``),
+    then 3, and so on, each degree from the highest power of ``x`` down."""
+    terms: list[tuple[int, int]] = []
+    degree = 2
+    while len(terms) < n:
+        terms += [(degree - j, j) for j in range(degree + 1)]
+        degree += 1
+    return terms[:n]
+
+
+def correction_basis(xy: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The first ``n`` correction monomials at normalized points ``xy`` ``(N, 2)`` and their derivatives along
+    x and y: three ``(N, n)`` arrays."""
+    terms = correction_terms(n)
+    top = max((max(t) for t in terms), default=0)
+    xp = np.ones((len(xy), top + 1))
+    yp = np.ones((len(xy), top + 1))
+    for d in range(1, top + 1):
+        xp[:, d] = xp[:, d - 1] * xy[:, 0]
+        yp[:, d] = yp[:, d - 1] * xy[:, 1]
+    i = np.array([t[0] for t in terms], dtype=np.int64)
+    j = np.array([t[1] for t in terms], dtype=np.int64)
+    value = xp[:, i] * yp[:, j]
+    d_dx = i * xp[:, np.maximum(i - 1, 0)] * yp[:, j]
+    d_dy = j * xp[:, i] * yp[:, np.maximum(j - 1, 0)]
+    return value, d_dx, d_dy
 _REQUIRED = ("width", "height", "fx", "fy", "cx", "cy")
 
 
@@ -61,6 +96,9 @@ class Camera:
     """Distortion coefficients in OpenCV order: pinhole ``(k1, k2, p1, p2[, k3])``, fisheye ``(k1..k4)``."""
     model: str = "pinhole"
     """``"pinhole"`` (radial-tangential) or ``"fisheye"`` (Kannala-Brandt)."""
+    correction: tuple[float, ...] = ()
+    """Pinhole only: coefficients ``(a_1..a_n, b_1..b_n)`` of the correction field added to the distorted
+    normalized x and y (see the module); empty: none."""
     fps: float | None = None
     """Frame rate, frames per second, when known."""
     depth_scale: float | None = None
@@ -89,6 +127,9 @@ class Camera:
             raise ValueError(f"pinhole distortion needs 4, 5, 8, 12 or 14 coefficients, got {n}")
         if self.model == "fisheye" and n not in (0, 4):
             raise ValueError(f"fisheye distortion needs 4 coefficients, got {n}")
+        if self.correction and (self.model != "pinhole" or len(self.correction) % 2):
+            raise ValueError("a correction needs a pinhole camera and an even number of coefficients "
+                             f"(a_1..a_n, b_1..b_n), got {len(self.correction)} for a {self.model} camera")
         if self.depth_scale is not None and not self.depth_scale > 0:
             raise ValueError(f"depth_scale must be positive (depth image value per metre), got {self.depth_scale:g}")
         if self.rgbd_baseline is not None and not self.rgbd_baseline > 0:
@@ -111,8 +152,22 @@ class Camera:
 
     @property
     def is_distorted(self) -> bool:
-        """Whether any distortion coefficient is non-zero."""
-        return any(abs(c) > 0 for c in self.distortion)
+        """Whether any distortion or correction coefficient is non-zero."""
+        return any(abs(c) > 0 for c in self.distortion) or any(abs(c) > 0 for c in self.correction)
+
+    def correction_at(self, xy: np.ndarray) -> np.ndarray:
+        """The correction field ``(N, 2)`` at ideal normalized points ``xy`` ``(N, 2)`` (zeros without one)."""
+        xy = np.asarray(xy, dtype=float).reshape(-1, 2)
+        if not self.correction:
+            return np.zeros_like(xy)
+        n = len(self.correction) // 2
+        phi = correction_basis(xy, n)[0]
+        c = np.asarray(self.correction, dtype=float)
+        return np.stack([phi @ c[:n], phi @ c[n:]], axis=1)
+
+    def without_correction(self) -> Camera:
+        """The same camera without its correction field."""
+        return replace(self, correction=())
 
     @property
     def size(self) -> tuple[int, int]:
@@ -135,6 +190,8 @@ class Camera:
         if self.model != "pinhole":
             pts = np.concatenate([xy, np.ones((len(xy), 1))], axis=1)
             return self._distort_fisheye(pts)
+        if self.correction:
+            return self.without_correction().distort_normalized(xy) + self.correction_at(xy)
         if not self.is_distorted:
             return xy.copy()
         if len(self.distortion) > 5:
@@ -171,12 +228,31 @@ class Camera:
             crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 1e-12)
             out = cv2.fisheye.undistortPoints(uv, self.K, self.dist_coeffs, criteria=crit)
             return out.reshape(-1, 2)
+        if self.correction:
+            return self._undistort_corrected(uv.reshape(-1, 2))
         if not self.is_distorted:
             u = uv.reshape(-1, 2)
             return np.stack([(u[:, 0] - self.cx) / self.fx, (u[:, 1] - self.cy) / self.fy], axis=1)
         crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-14)
         out = cv2.undistortPoints(uv, self.K, self.dist_coeffs, R=None, P=None, criteria=crit)
         return out.reshape(-1, 2)
+
+    def _undistort_corrected(self, pixels: np.ndarray) -> np.ndarray:
+        """:meth:`undistort_points` with a correction field: the fixed point of ``x = g(x_d - c(x))``, ``g`` the
+        inverse of the OpenCV part and ``c`` the field (small and smooth, so a contraction: about five steps to
+        1e-12 for KITTI's field)."""
+        base = self.without_correction()
+        observed = np.stack([(pixels[:, 0] - self.cx) / self.fx, (pixels[:, 1] - self.cy) / self.fy], axis=1)
+        ideal = base.undistort_points(pixels)
+        for _ in range(50):
+            target = observed - self.correction_at(ideal)
+            step = base.undistort_points(np.stack([self.fx * target[:, 0] + self.cx,
+                                                   self.fy * target[:, 1] + self.cy], axis=1))
+            done = np.abs(step - ideal).max(initial=0.0) < 1e-13
+            ideal = step
+            if done:
+                break
+        return ideal
 
     def undistort_pixels(self, pixels: np.ndarray) -> np.ndarray:
         """Pixels ``(N, 2)`` of the ideal pinhole camera with the same K, for distorted pixels ``(N, 2)``."""
@@ -230,6 +306,8 @@ class Camera:
             "cy": float(self.cy),
             "distortion": [float(c) for c in self.distortion],
         }
+        if self.correction:
+            d["correction"] = [float(c) for c in self.correction]
         if self.fps is not None:
             d["fps"] = float(self.fps)
         if self.depth_scale is not None:
@@ -255,12 +333,15 @@ class Camera:
         missing = [k for k in _REQUIRED if k not in data]
         if missing:
             raise InputError(f"camera file is missing key(s): {', '.join(missing)}", path=source)
-        known = {"model", "distortion", "fps", "depth_scale", "rgbd_baseline", "stereo_baseline", "cam1_from_cam0",
-                 *_REQUIRED}
+        known = {"model", "distortion", "correction", "fps", "depth_scale", "rgbd_baseline", "stereo_baseline",
+                 "cam1_from_cam0", *_REQUIRED}
         try:
             dist = data.get("distortion") or []
             if not isinstance(dist, list | tuple):
                 raise TypeError("distortion must be a list")
+            correction = data.get("correction") or []
+            if not isinstance(correction, list | tuple):
+                raise TypeError("correction must be a list")
             c1c0 = data.get("cam1_from_cam0")
             if c1c0 is not None:
                 c1c0 = tuple(float(v) for v in np.asarray(c1c0, dtype=float).reshape(-1))
@@ -275,6 +356,7 @@ class Camera:
                 cy=float(data["cy"]),
                 distortion=tuple(float(c) for c in dist),
                 model=str(data.get("model", "pinhole")),
+                correction=tuple(float(c) for c in correction),
                 fps=None if data.get("fps") is None else float(data["fps"]),
                 depth_scale=None if data.get("depth_scale") is None else float(data["depth_scale"]),
                 rgbd_baseline=None if data.get("rgbd_baseline") is None else float(data["rgbd_baseline"]),

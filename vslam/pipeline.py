@@ -38,6 +38,7 @@ otherwise), ``realtime``, ``idle_map_s`` (live-camera mode: seconds spent applyi
 ``settle_s`` (seconds frames waited, before being tracked, for the keyframe being mapped: ``Slam.settle``),
 ``flat_out``, ``intrinsics`` (monocular, one map: the final refinement's verdict on the camera, its refined focal
 length and radial terms and whether the map took them, :mod:`vslam.slam.self_calibration`; ``null`` when not tried),
+``camera_field`` (the same for the correction field after it, :mod:`vslam.slam.camera_field`),
 ``keyframes_deferred`` (live-camera mode: keyframes that late frames wanted and left to a later frame,
 ``Slam.settle``), ``frames_tracked`` (poses in ``trajectory.tum``), ``initialized_at_frame`` (0-based, counted in
 frames fed; ``null`` when never initialized), ``keyframes``, ``landmarks``, ``lost_events``, ``relocalizations``
@@ -543,6 +544,7 @@ def _run_config(config: RunConfig, viewer: LiveViewer | None, held: contextlib.E
         "realtime": config.realtime,
         "flat_out": config.flat_out,
         "intrinsics": None if slam.intrinsics is None else slam.intrinsics.to_json(),
+        "camera_field": None if slam.camera_field is None else slam.camera_field.to_json(),
         "idle_map_s": round(slam.idle_map_s, 3),
         "settle_s": round(slam.settle_s, 3),
         "keyframes_deferred": slam.keyframes_deferred,

@@ -199,6 +199,11 @@ def summary_lines(result: RunResult) -> list[str]:
         lines.append(f"camera refined by the final bundle adjustment: fx {cam['fx_before']:.2f} -> "
                      f"{cam['fx_after']:.2f}, k1 {cam['k1']:.5f}, k2 {cam['k2']:.5f} (the saved map has it; "
                      "--keep-intrinsics keeps the file's)")
+    field = s.get("camera_field")
+    if field and field.get("accepted"):
+        lines.append(f"and a correction field of {field['coefficients']} terms (rays moved up to "
+                     f"{field['max_px']:.1f} px at the border; held-out gains "
+                     f"{', '.join(f'{g:.1f}' for g in field['held_out_gains'])})")
     if result.interrupted:
         lines.append("interrupted: outputs cover the frames done so far")
     if result.written:

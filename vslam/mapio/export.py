@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from vslam.camera import Camera
 from vslam.errors import InputError
 from vslam.mapio.model import SavedMap
 from vslam.outputs import write_text
@@ -54,6 +55,15 @@ def write_trajectory_file(path: str | Path, trajectory: Trajectory, fmt: str) ->
         raise InputError(f"cannot write: {exc.strerror}", path=path) from None
 
 
+def _warn_correction(camera: Camera, fmt: str) -> None:
+    """Log that ``fmt``'s camera models cannot hold ``camera``'s correction field (the run's self-calibration,
+    :mod:`vslam.slam.camera_field`), when it has one: the export has the rest of the camera."""
+    if camera.correction:
+        log.warning("the camera's correction field (%d coefficients, from the run's self-calibration) has no %s "
+                    "camera model: exported without it, so its points are off by up to the field's size (a few "
+                    "pixels)", len(camera.correction), fmt)
+
+
 def image_name(saved: SavedMap, i: int) -> str:
     """The name of keyframe ``i``'s image: its file name when known, else ``kf_<id>.png``."""
     path = str(saved.kf_image_paths[i])
@@ -64,6 +74,7 @@ def colmap_camera_params(saved: SavedMap) -> tuple[str, list[float]]:
     """COLMAP model name and parameters of the map's camera (``PINHOLE``, ``OPENCV``, ``FULL_OPENCV`` or
     ``OPENCV_FISHEYE``)."""
     c = saved.camera
+    _warn_correction(c, "COLMAP")
     d = list(c.distortion)
     base = [c.fx, c.fy, c.cx, c.cy]
     if c.model == "fisheye":
@@ -138,6 +149,7 @@ def nerfstudio_transforms(saved: SavedMap) -> dict[str, object]:
     image's absolute path, or ``images/<name>`` when the run did not know it) and ``transform_matrix``: the
     camera-to-world 4x4 in nerfstudio's OpenGL camera axes (``world_from_cam @ diag(1, -1, -1, 1)``)."""
     c = saved.camera
+    _warn_correction(c, "nerfstudio")
     data: dict[str, object] = {"camera_model": "OPENCV_FISHEYE" if c.model == "fisheye" else "OPENCV",
                                "fl_x": c.fx, "fl_y": c.fy, "cx": c.cx, "cy": c.cy, "w": c.width, "h": c.height}
     d = list(c.distortion)

@@ -110,7 +110,7 @@ def refine_intrinsics(problem: BundleProblem, result: BundleResult, camera: Came
     why = unsupported(camera)
     if why is not None:
         return kept(why)
-    use, points = _observations(problem, result)
+    use, points = calibration_observations(problem, result)
     if len(use) == 0:
         return kept("too few landmarks seen by three keyframes")
     import gtsam
@@ -167,9 +167,11 @@ def refine_intrinsics(problem: BundleProblem, result: BundleResult, camera: Came
     return IntrinsicsRefinement(refined, True, "accepted", f0, f, k1, k2, drop, cost, len(use))
 
 
-def _observations(problem: BundleProblem, result: BundleResult) -> tuple[np.ndarray, np.ndarray]:
+def calibration_observations(problem: BundleProblem, result: BundleResult,
+                             max_observations: int = MAX_OBSERVATIONS) -> tuple[np.ndarray, np.ndarray]:
     """The observations ``(M',)`` that take part (inliers of landmarks seen by :data:`MIN_VIEWS` keyframes, not
-    nearly at infinity) and their landmarks (indices into ``problem.point_ids``)."""
+    nearly at infinity; at most about ``max_observations``) and their landmarks (indices into
+    ``problem.point_ids``)."""
     inlier = result.obs_inlier
     if not inlier.any():
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
@@ -179,7 +181,7 @@ def _observations(problem: BundleProblem, result: BundleResult) -> tuple[np.ndar
     views = np.bincount(problem.obs_point[ok], minlength=len(result.points))
     use = np.flatnonzero(ok & (views[problem.obs_point] >= MIN_VIEWS))
     points = np.unique(problem.obs_point[use])
-    if len(use) > MAX_OBSERVATIONS:  # every k-th landmark: three parameters need far fewer, and time is linear
-        points = points[:: int(np.ceil(len(use) / MAX_OBSERVATIONS))]
+    if len(use) > max_observations:  # every k-th landmark: three parameters need far fewer, and time is linear
+        points = points[:: int(np.ceil(len(use) / max_observations))]
         use = use[np.isin(problem.obs_point[use], points)]
     return use, points

@@ -28,6 +28,7 @@ from vslam.slam import backfill, bundle, stereo
 from vslam.slam import depth as rgbd
 from vslam.slam.backend import Backend, Vocabularies
 from vslam.slam.bundle import BundleProblem, BundleResult
+from vslam.slam.camera_field import FieldRefinement, refine_field
 from vslam.slam.clock import StageClock
 from vslam.slam.config import SlamConfig
 from vslam.slam.features import Features, OrbExtractor
@@ -153,6 +154,9 @@ class Slam:
         """Time spent in :meth:`settle` waiting for and applying mapping results, seconds."""
         self.intrinsics: IntrinsicsRefinement | None = None
         """What the final refinement made of the camera (:mod:`vslam.slam.self_calibration`; None: not tried)."""
+        self.camera_field: FieldRefinement | None = None
+        """What the final refinement made of a correction field (:mod:`vslam.slam.camera_field`; None: not
+        tried)."""
         self._settled_s = 0.0
         """:meth:`settle`'s time before the next frame: map work of that frame."""
         self.idle_map_s = 0.0
@@ -457,7 +461,12 @@ class Slam:
                     self.intrinsics = refine_intrinsics(problem, result, self.camera)
                     if self.intrinsics.accepted:  # the whole map again (the refinement saw a subset)
                         self._take_camera(self.intrinsics.camera)
-                        self._final_adjustment(the_map)
+                        problem, result = self._final_adjustment(the_map)
+                    if self.intrinsics.accepted and self.config.refine_camera_field:  # the file shown off
+                        self.camera_field = refine_field(problem, result, self.camera, self.config.seed)
+                        if self.camera_field.accepted:
+                            self._take_camera(self.camera_field.camera)
+                            self._final_adjustment(the_map)
                 records.refine(the_map)
         self._finished = True
 

@@ -1,0 +1,382 @@
+"""A smooth correction field of the camera, self-calibrated by the final bundle adjustment, kept only when it
+predicts landmarks it was not fitted on.
+
+The radial refinement (:mod:`vslam.slam.self_calibration`) takes KITTI 07's first-turn scale drift from 25 % to
+about 5 %; what remains is a calibration bias that no radial or Brown model expresses (Krešo and Šegvić, "Improving
+the egomotion estimation by correcting the calibration bias", VISAPP 2015, learn it per camera as a deformation
+field from ground truth). Here the field is estimated from the run's own map: the camera's normalized distorted
+coordinates get ``sum_n a_n phi_n(x, y)`` and ``sum_n b_n phi_n(x, y)`` added, ``phi`` the monomials of degree 2
+to :data:`FIELD_DEGREE` of the ideal normalized coordinates (:attr:`vslam.camera.Camera.correction`), optimized
+with the focal length and the two radial terms, the keyframe poses and the landmarks (the first keyframe held).
+Degrees 0 and 1 are left out: the principal point, the aspect and the skew trade with the poses in a sequence's
+self-calibration.
+
+**The test is a cross-validation**, not a likelihood ratio: the observations of one map are not independent (a
+landmark's keypoints share its patch's localization error over its views), so chi-square drops overstate the
+evidence (on the stress suite's exact cameras a field of 24 terms lowers the cost by 2-7 times its chi-square
+quantile). The landmarks are split at random in two halves; the camera fitted on one half (poses, its landmarks
+and the camera free) must lower the cost of the other half, re-optimized with the camera held at it, below that
+half's cost with the camera it started from; and so in both directions. On KITTI 07 the field's held-out gains
+were 13-27 (chi-square units of the robust cost, on top of the radial refinement's), on the six stress scenarios'
+exact cameras -17 to 4 (``docs/profile.md``).
+
+The solver is Levenberg-Marquardt on the normal equations with the landmarks eliminated (their 3 x 3 blocks), the
+reduced system over the free poses and the camera parameters dense: the problem is the final refinement's subset
+of at most :data:`~vslam.slam.self_calibration.MAX_OBSERVATIONS` observations, so that system stays small.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from vslam.camera import Camera, correction_basis
+from vslam.slam.bundle import BundleProblem, BundleResult
+from vslam.slam.geometry import CHI2_2DOF
+from vslam.slam.self_calibration import MAX_FOCAL_CHANGE, MAX_RADIAL, MIN_POSE_OBSERVATIONS, calibration_observations
+from vslam.transforms import so3_exp
+
+log = logging.getLogger(__name__)
+
+FIELD_DEGREE = 4
+"""Highest degree of the field's monomials (degrees 2-4: 12 per axis, 24 coefficients)."""
+MAX_BORDER_CHANGE = 0.02
+"""Largest accepted change of a ray's pixel along the image border, from the given camera to the refined one, as
+a fraction of the image diagonal (beyond it the fit is not a correction of a calibrated camera)."""
+ITERATIONS = 30
+"""Levenberg-Marquardt steps at most per solve."""
+MAX_OBSERVATIONS = 80_000
+"""Observations taken at most (the landmarks thinned evenly). A field of 24 terms needs more than the radial
+refinement's three: on KITTI 07 its held-out gain over the radial terms was within noise on 18 000 observations
+and 13-27 on 40 000."""
+FOLDS = 3
+"""Folds of the cross-validation over landmarks."""
+CHUNK_POINTS = 300
+"""Landmarks per chunk of the Schur complement's product."""
+HUBER_K = float(np.sqrt(CHI2_2DOF))
+
+
+@dataclass(frozen=True)
+class FieldRefinement:
+    """What :func:`refine_field` found."""
+
+    camera: Camera
+    """The camera with the field when :attr:`accepted`, else the given one."""
+    accepted: bool
+    """Whether the field passed the cross-validation (and the map should take the camera)."""
+    reason: str
+    """Why not, or ``"accepted"``."""
+    held_out_gains: tuple[float, ...]
+    """Per fold of the landmarks: its cost (chi-square units, poses and its landmarks re-optimized) with the camera
+    fitted on the other folds with the radial terms alone, minus with the field too."""
+    max_px: float
+    """Largest displacement of the fitted field over the image border, pixels."""
+    observations: int
+    """Observations taking part."""
+
+    def to_json(self) -> dict[str, Any]:
+        """A JSON-serializable summary."""
+        return {"accepted": self.accepted, "reason": self.reason,
+                "held_out_gains": [round(g, 2) for g in self.held_out_gains], "max_px": round(self.max_px, 3),
+                "observations": self.observations, "coefficients": len(self.camera.correction)}
+
+
+@dataclass(frozen=True)
+class _Observations:
+    """Observations of a calibration problem: keyframe ``kf`` ``(M,)`` and landmark ``point`` ``(M,)`` indices,
+    distorted pixels ``uv`` ``(M, 2)`` of square pixels (focal length ``fx`` on both axes), ``sigma`` ``(M,)``."""
+
+    kf: np.ndarray
+    point: np.ndarray
+    uv: np.ndarray
+    sigma: np.ndarray
+
+    def subset(self, points: np.ndarray) -> tuple[_Observations, np.ndarray]:
+        """The observations of landmarks ``points`` (indices), renumbered; and those indices in the new order."""
+        keep = np.isin(self.point, points)
+        used = np.unique(self.point[keep])
+        renumber = np.full(int(self.point.max()) + 1, -1)
+        renumber[used] = np.arange(len(used))
+        sub = _Observations(self.kf[keep], renumber[self.point[keep]], self.uv[keep], self.sigma[keep])
+        return sub, used
+
+
+@dataclass(frozen=True)
+class _Intrinsics:
+    """The camera's parameters in the solver: focal length (square pixels), radial terms, field, and whether
+    they are free."""
+
+    f: float
+    k: np.ndarray
+    """``(2,)`` k1, k2."""
+    field: np.ndarray
+    """``(2, n)`` coefficients of x and y."""
+    cx: float
+    cy: float
+    free: str
+    """``"none"``; ``"radial"``: f, k1, k2; ``"field"``: f, k2 and the field (k1 held: the field's cubic terms
+    include ``k1 x r^2``)."""
+
+    @property
+    def size(self) -> int:
+        """Free parameters."""
+        return {"none": 0, "radial": 3, "field": 2 + self.field.size}[self.free]
+
+    def moved(self, step: np.ndarray) -> _Intrinsics:
+        if self.free == "radial":
+            return dataclasses.replace(self, f=self.f + step[0], k=self.k + step[1:3])
+        return dataclasses.replace(self, f=self.f + step[0], k=self.k + [0.0, step[1]],
+                                   field=self.field + step[2:].reshape(self.field.shape))
+
+
+def _residuals(cam: _Intrinsics, poses: np.ndarray, points: np.ndarray, obs: _Observations, jacobians: bool):
+    """Whitened residuals ``(M, 2)`` (observed minus predicted) and, with ``jacobians``, their derivatives by the
+    pose (left perturbation ``(omega, v)`` in the camera frame, ``(M, 2, 6)``), the landmark ``(M, 2, 3)`` and the
+    camera parameters ``(M, 2, C)``."""
+    rot, trans = poses[obs.kf, :3, :3], poses[obs.kf, :3, 3]
+    pc = (rot @ points[obs.point][:, :, None])[:, :, 0] + trans
+    z = pc[:, 2]
+    xy = pc[:, :2] / z[:, None]
+    x, y = xy[:, 0], xy[:, 1]
+    r2 = x * x + y * y
+    g = 1.0 + cam.k[0] * r2 + cam.k[1] * r2 * r2
+    phi, dphi_x, dphi_y = correction_basis(xy, cam.field.shape[1])
+    xd = g * x + phi @ cam.field[0]
+    yd = g * y + phi @ cam.field[1]
+    pred = np.stack([cam.f * xd + cam.cx, cam.f * yd + cam.cy], axis=1)
+    res = (obs.uv - pred) / obs.sigma[:, None]
+    if not jacobians:
+        return res, None
+    m = len(z)
+    dg = 2.0 * cam.k[0] + 4.0 * cam.k[1] * r2  # d g / d (r2), times 2 x or 2 y below
+    d_xy = np.empty((m, 2, 2))
+    d_xy[:, 0, 0] = g + x * dg * x + dphi_x @ cam.field[0]
+    d_xy[:, 0, 1] = x * dg * y + dphi_y @ cam.field[0]
+    d_xy[:, 1, 0] = y * dg * x + dphi_x @ cam.field[1]
+    d_xy[:, 1, 1] = g + y * dg * y + dphi_y @ cam.field[1]
+    d_pc = np.zeros((m, 2, 3))
+    d_pc[:, 0, 0] = d_pc[:, 1, 1] = 1.0 / z
+    d_pc[:, 0, 2], d_pc[:, 1, 2] = -x / z, -y / z
+    j_pc = cam.f * (d_xy @ d_pc)  # d pred / d pc
+    skew = np.zeros((m, 3, 3))
+    skew[:, 0, 1], skew[:, 0, 2], skew[:, 1, 2] = -pc[:, 2], pc[:, 1], -pc[:, 0]
+    skew[:, 1, 0], skew[:, 2, 0], skew[:, 2, 1] = pc[:, 2], -pc[:, 1], pc[:, 0]
+    j_pose = np.concatenate([-(j_pc @ skew), j_pc], axis=2)
+    j_point = j_pc @ rot
+    f_cols = [np.stack([xd, yd], axis=1)]  # d pred / d f
+    if cam.free == "radial":
+        f_cols.append(cam.f * r2[:, None] * xy)
+    if cam.free != "none":
+        f_cols.append(cam.f * (r2 * r2)[:, None] * xy)
+    j_cam = np.stack(f_cols, axis=2) if cam.free != "none" else np.zeros((m, 2, 0))
+    if cam.free == "field":
+        zero = np.zeros_like(phi)
+        j_cam = np.concatenate([j_cam, np.stack([cam.f * phi, zero], axis=1), np.stack([zero, cam.f * phi], axis=1)],
+                               axis=2)
+    s = -1.0 / obs.sigma[:, None, None]
+    return res, (j_pose * s, j_point * s, j_cam * s)
+
+
+def _cost(res: np.ndarray) -> float:
+    """The robust cost in chi-square units: ``e^2`` within the Huber threshold, ``2 k e - k^2`` beyond."""
+    e = np.linalg.norm(res, axis=1)
+    return float(np.where(e <= HUBER_K, e * e, 2.0 * HUBER_K * e - HUBER_K * HUBER_K).sum())
+
+
+def _solve(cam: _Intrinsics, poses: np.ndarray, points: np.ndarray, obs: _Observations, free_pose: np.ndarray
+           ) -> tuple[_Intrinsics, np.ndarray, np.ndarray, float]:
+    """Levenberg-Marquardt over the free poses ``(K,)`` bool, all landmarks and the camera's free parameters;
+    returns the camera, poses ``(K, 4, 4)`` cam_from_world, points ``(P, 3)`` and the final cost."""
+    n_pose = int(free_pose.sum())
+    index = np.full(len(poses), -1)
+    index[free_pose] = np.arange(n_pose)
+    g_size = 6 * n_pose + cam.size
+    n_points = len(points)
+    cost = _cost(_residuals(cam, poses, points, obs, False)[0])
+    lam = 1e-5
+    for _ in range(ITERATIONS):
+        res, (j_pose, j_point, j_cam) = _residuals(cam, poses, points, obs, True)
+        e = np.linalg.norm(res, axis=1)
+        root_w = np.sqrt(np.where(e <= HUBER_K, 1.0, HUBER_K / np.maximum(e, 1e-12)))[:, None, None]
+        j_pose, j_point, j_cam = j_pose * root_w, j_point * root_w, j_cam * root_w
+        r = res * root_w[:, :, 0]
+        cam_of = index[obs.kf]
+        on = cam_of >= 0
+        # the blocks of J^T J and J^T r
+        h_gg = np.zeros((g_size, g_size))
+        g_g = np.zeros(g_size)
+        jt = j_pose[on].transpose(0, 2, 1)
+        blocks = jt @ j_pose[on]
+        pose_blocks = np.zeros((n_pose, 6, 6))
+        np.add.at(pose_blocks, cam_of[on], blocks)
+        for i in range(n_pose):
+            h_gg[6 * i:6 * i + 6, 6 * i:6 * i + 6] = pose_blocks[i]
+        g_pose = np.zeros((n_pose, 6))
+        np.add.at(g_pose, cam_of[on], -(jt @ r[on][:, :, None])[:, :, 0])
+        g_g[:6 * n_pose] = g_pose.ravel()
+        c0 = 6 * n_pose
+        if cam.size:
+            pc_blocks = np.zeros((n_pose, 6, cam.size))
+            np.add.at(pc_blocks, cam_of[on], jt @ j_cam[on])
+            h_gg[:c0, c0:] = pc_blocks.reshape(6 * n_pose, cam.size)
+            h_gg[c0:, :c0] = h_gg[:c0, c0:].T
+            flat = j_cam.reshape(-1, cam.size)
+            h_gg[c0:, c0:] = flat.T @ flat
+            g_g[c0:] = -(flat.T @ r.ravel())
+        v = np.zeros((n_points, 3, 3))
+        jxt = j_point.transpose(0, 2, 1)
+        np.add.at(v, obs.point, jxt @ j_point)
+        g_x = np.zeros((n_points, 3))
+        np.add.at(g_x, obs.point, -(jxt @ r[:, :, None])[:, :, 0])
+        w_pose = j_pose.transpose(0, 2, 1) @ j_point  # (M, 6, 3), by the observation's camera
+        w_cam = np.zeros((n_points, cam.size, 3))
+        np.add.at(w_cam, obs.point, j_cam.transpose(0, 2, 1) @ j_point)
+        while True:
+            step = _damped_step(h_gg, g_g, v, g_x, w_pose, w_cam, obs.point, cam_of, on, lam, c0)
+            if step is None:
+                lam *= 10.0
+                if lam > 1e5:
+                    return cam, poses, points, cost
+                continue
+            d_g, d_x = step
+            new_poses = poses.copy()
+            for k in np.flatnonzero(free_pose):
+                d = d_g[6 * index[k]:6 * index[k] + 6]
+                t = np.eye(4)
+                t[:3, :3], t[:3, 3] = so3_exp(d[:3]), d[3:]
+                new_poses[k] = t @ poses[k]
+            new_cam = cam.moved(d_g[c0:]) if cam.size else cam
+            new_points = points + d_x
+            new_cost = _cost(_residuals(new_cam, new_poses, new_points, obs, False)[0])
+            if new_cost < cost:
+                gain = (cost - new_cost) / cost
+                cam, poses, points, cost = new_cam, new_poses, new_points, new_cost
+                lam = max(lam / 10.0, 1e-9)
+                break
+            lam *= 10.0
+            if lam > 1e5:
+                return cam, poses, points, cost
+        if gain < 1e-6:
+            break
+    return cam, poses, points, cost
+
+
+def _damped_step(h_gg: np.ndarray, g_g: np.ndarray, v: np.ndarray, g_x: np.ndarray, w_pose: np.ndarray,
+                 w_cam: np.ndarray, point: np.ndarray, cam_of: np.ndarray, on: np.ndarray, lam: float, c0: int
+                 ) -> tuple[np.ndarray, np.ndarray] | None:
+    """The step of ``(H + lam I) d = g`` with the landmarks eliminated: ``(d_g (G,), d_x (P, 3))``; ``None`` when
+    the reduced system is not positive definite."""
+    n_points = len(v)
+    v_inv = np.linalg.inv(v + (lam + 1e-9) * np.eye(3))
+    u = (v_inv @ g_x[:, :, None])[:, :, 0]  # V^-1 g_x
+    # Schur complement S = H_gg - sum_j W_j V_j^-1 W_j^T, W_j the (G, 3) coupling of landmark j
+    s = h_gg + lam * np.eye(len(g_g))
+    b = g_g.copy()
+    obs_of = np.flatnonzero(on)
+    first = np.full(n_points, np.iinfo(np.int64).max)
+    np.minimum.at(first, point[obs_of], cam_of[obs_of])
+    n_cam = w_cam.shape[1]
+    local = np.full(n_points, -1)
+    # landmarks in chunks ordered by the first camera that sees them, each chunk's product restricted to the
+    # cameras that see its landmarks (a band on a forward trajectory) and the camera parameters
+    for chunk in np.array_split(np.argsort(first, kind="stable"), max(1, n_points // CHUNK_POINTS)):
+        local[chunk] = np.arange(len(chunk))
+        sel = obs_of[local[point[obs_of]] >= 0]
+        cams = np.unique(cam_of[sel])
+        rows = np.concatenate([((6 * cams)[:, None] + np.arange(6)).ravel(), c0 + np.arange(n_cam)])
+        w = np.zeros((len(rows), 3 * len(chunk)))
+        cols = (3 * local[point[sel]])[:, None] + np.arange(3)
+        rsel = (6 * np.searchsorted(cams, cam_of[sel]))[:, None] + np.arange(6)
+        w[rsel[:, :, None], cols[:, None, :]] = w_pose[sel]  # one observation per (camera, landmark)
+        if n_cam:
+            w[6 * len(cams):, :] = w_cam[chunk].transpose(1, 0, 2).reshape(n_cam, -1)
+        wv = (w.reshape(len(rows), -1, 3).transpose(1, 0, 2) @ v_inv[chunk]).transpose(1, 0, 2)
+        s[np.ix_(rows, rows)] -= wv.reshape(len(rows), -1) @ w.T
+        b[rows] -= w @ u[chunk].ravel()
+        local[chunk] = -1
+    try:
+        chol = np.linalg.cholesky(s)
+    except np.linalg.LinAlgError:
+        return None
+    d_g = np.linalg.solve(chol.T, np.linalg.solve(chol, b))
+    # back-substitution: d_x_j = V_j^-1 (g_x_j - W_j^T d_g)
+    wt_d = np.zeros((n_points, 3))
+    sel = np.flatnonzero(on)
+    d_pose = d_g[:c0].reshape(-1, 6)
+    np.add.at(wt_d, point[sel], (d_pose[cam_of[sel]][:, None, :] @ w_pose[sel])[:, 0])
+    if w_cam.shape[1]:
+        wt_d += d_g[c0:] @ w_cam
+    d_x = (v_inv @ (g_x - wt_d)[:, :, None])[:, :, 0]
+    return d_g, d_x
+
+
+def refine_field(problem: BundleProblem, result: BundleResult, camera: Camera, seed: int = 0) -> FieldRefinement:
+    """Fit the correction field (with the focal length and radial terms) on the final bundle adjustment's
+    ``problem`` (ideal pixels of ``camera``) and ``result`` (its optimum with ``camera``); accept it when the
+    cross-validation over landmark halves (split with ``seed``) says so. See the module."""
+    def kept(reason: str, gains: tuple[float, ...] = (), max_px: float = 0.0, n: int = 0) -> FieldRefinement:
+        log.info("camera correction field not taken: %s", reason)
+        return FieldRefinement(camera, False, reason, gains, max_px, n)
+
+    if camera.model != "pinhole" or any(abs(d) > 0.0 for d in camera.distortion[2:]) or camera.correction:
+        return kept("only a pinhole camera with radial terms alone gets a field")
+    use, points = calibration_observations(problem, result, MAX_OBSERVATIONS)
+    if len(points) < 20:
+        return kept("too few landmarks seen by three keyframes")
+    aspect = camera.fy / camera.fx
+    px = camera.distort_pixels(problem.obs_uv[use])
+    px[:, 1] = camera.cy + (px[:, 1] - camera.cy) / aspect  # square pixels of focal length fx
+    renumber = np.full(len(result.points), -1)
+    renumber[points] = np.arange(len(points))
+    obs = _Observations(problem.obs_kf[use], renumber[problem.obs_point[use]], px, problem.obs_sigma[use])
+    xyz = result.points[points]
+    seen = np.bincount(obs.kf, minlength=len(result.cam_from_world))
+    free_pose = ~problem.fixed & (seen >= MIN_POSE_OBSERVATIONS)
+    n = _n_terms(FIELD_DEGREE)
+    k = np.array([*camera.distortion[:2], 0.0, 0.0][:2], dtype=float)
+    start = _Intrinsics(camera.fx, k, np.zeros((2, n)), camera.cx, camera.cy, free="field")
+    radial = dataclasses.replace(start, free="radial")
+    fold = np.random.default_rng(seed).permutation(len(points)) % FOLDS
+    gains = []
+    for k_fold in range(FOLDS):  # fit on the other folds' landmarks, judge on this one's
+        fit_on, fit_used = obs.subset(np.flatnonzero(fold != k_fold))
+        sub, used = obs.subset(np.flatnonzero(fold == k_fold))
+        with_field = _solve(start, result.cam_from_world, xyz[fit_used], fit_on, free_pose)[0]
+        without = _solve(radial, result.cam_from_world, xyz[fit_used], fit_on, free_pose)[0]
+        costs = [_solve(dataclasses.replace(c, free="none"), result.cam_from_world, xyz[used], sub, free_pose)[3]
+                 for c in (without, with_field)]
+        gains.append(float(costs[0] - costs[1]))
+    if not sum(gains) > 0.0:
+        return kept(f"it does not predict held-out landmarks better than the radial terms alone (gains "
+                    f"{', '.join(f'{g:.1f}' for g in gains)})", tuple(gains), n=len(use))
+    found = _solve(start, result.cam_from_world, xyz, obs, free_pose)[0]
+    refined = dataclasses.replace(camera, fx=found.f, fy=found.f * aspect,
+                                  distortion=(float(found.k[0]), float(found.k[1]), 0.0, 0.0),
+                                  correction=tuple(float(c) for c in found.field.ravel()))
+    max_px = _border_displacement(refined, camera)
+    limit_px = MAX_BORDER_CHANGE * float(np.hypot(camera.width, camera.height))
+    if abs(found.f / camera.fx - 1.0) > MAX_FOCAL_CHANGE or np.abs(found.k).max() > MAX_RADIAL or max_px > limit_px:
+        return kept(f"implausible: f {found.f:.1f} (from {camera.fx:.1f}), k {found.k.round(4).tolist()}, rays moved "
+                    f"up to {max_px:.1f} px", tuple(gains), max_px, len(use))
+    log.info("camera correction field taken: rays moved up to %.2f px at the border, fx %.2f -> %.2f (held-out "
+             "gains %s; %d observations)", max_px, camera.fx, found.f, ", ".join(f"{g:.1f}" for g in gains), len(use))
+    return FieldRefinement(refined, True, "accepted", tuple(gains), max_px, len(use))
+
+
+def _n_terms(degree: int) -> int:
+    """Monomials of degree 2 to ``degree`` in two variables."""
+    return sum(d + 1 for d in range(2, degree + 1))
+
+
+def _border_displacement(camera: Camera, start: Camera) -> float:
+    """Largest change of a ray's pixel along the image border from ``start`` to ``camera``, pixels."""
+    u = np.linspace(0.0, camera.width - 1.0, 64)
+    v = np.linspace(0.0, camera.height - 1.0, 32)
+    border = np.concatenate([np.c_[u, np.zeros_like(u)], np.c_[u, np.full_like(u, camera.height - 1.0)],
+                             np.c_[np.zeros_like(v), v], np.c_[np.full_like(v, camera.width - 1.0), v]])
+    rays = np.c_[start.undistort_points(border), np.ones(len(border))]
+    return float(np.linalg.norm(camera.project(rays) - border, axis=1).max())
