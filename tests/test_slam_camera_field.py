@@ -15,7 +15,7 @@ from vslam.camera import Camera, correction_basis, correction_terms
 from vslam.errors import InputError
 from vslam.slam import bundle
 from vslam.slam.bundle import BundleProblem
-from vslam.slam.camera_field import refine_field
+from vslam.slam.camera_field import FOLDS, MIN_Z, refine_field
 from vslam.slam.geometry import project
 from vslam.transforms import look_at, so3_exp
 
@@ -90,7 +90,7 @@ def test_a_lens_deformation_missing_from_the_camera_file_is_found() -> None:
     problem = _problem(WARPED, LENS, seed=0)
     refinement = refine_field(problem, bundle.solve_any(problem), LENS)
     assert refinement.accepted, refinement.reason
-    assert len(refinement.held_out_gains) == 3 and min(refinement.held_out_gains) > 0
+    assert len(refinement.held_out_gains) == FOLDS and min(refinement.held_out_gains) > 0 and refinement.z > MIN_Z
     cam = refinement.camera
     assert len(cam.correction) == 24 and (cam.cx, cam.cy) == (LENS.cx, LENS.cy)
     rays = np.c_[np.random.default_rng(2).uniform(-0.55, 0.55, (100, 2)), np.ones(100)]
@@ -103,7 +103,7 @@ def test_a_lens_deformation_missing_from_the_camera_file_is_found() -> None:
 def test_the_true_camera_gets_no_field(seed: int) -> None:
     problem = _problem(LENS, LENS, seed=seed)
     refinement = refine_field(problem, bundle.solve_any(problem), LENS, seed=seed)
-    assert not refinement.accepted, refinement.held_out_gains
+    assert not refinement.accepted and refinement.z <= MIN_Z, refinement.held_out_gains
     assert refinement.camera is LENS and "held-out" in refinement.reason
 
 

@@ -202,8 +202,7 @@ def summary_lines(result: RunResult) -> list[str]:
     field = s.get("camera_field")
     if field and field.get("accepted"):
         lines.append(f"and a correction field of {field['coefficients']} terms (rays moved up to "
-                     f"{field['max_px']:.1f} px at the border; held-out gains "
-                     f"{', '.join(f'{g:.1f}' for g in field['held_out_gains'])})")
+                     f"{field['max_px']:.1f} px at the border; held-out z {field['z']:.2f})")
     if result.interrupted:
         lines.append("interrupted: outputs cover the frames done so far")
     if result.written:

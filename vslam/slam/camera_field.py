@@ -7,22 +7,32 @@ the egomotion estimation by correcting the calibration bias", VISAPP 2015, learn
 field from ground truth). Here the field is estimated from the run's own map: the camera's normalized distorted
 coordinates get ``sum_n a_n phi_n(x, y)`` and ``sum_n b_n phi_n(x, y)`` added, ``phi`` the monomials of degree 2
 to :data:`FIELD_DEGREE` of the ideal normalized coordinates (:attr:`vslam.camera.Camera.correction`), optimized
-with the focal length and the two radial terms, the keyframe poses and the landmarks (the first keyframe held).
+with the focal length and ``k2`` (``k1`` is held: the cubic terms include ``k1 x r^2``), the keyframe poses and the
+landmarks (the first keyframe held).
 Degrees 0 and 1 are left out: the principal point, the aspect and the skew trade with the poses in a sequence's
 self-calibration.
 
+It is tried only when the radial refinement was accepted (:meth:`vslam.slam.system.Slam` ``_finish``): a camera
+file that the radial test finds right is trusted. On TUM's teddy (a rolling-shutter Kinect, its file not refined)
+a field tried anyway predicted held-out landmarks better and still made the trajectory worse (``--sync``: 9.7 ->
+10.6 mm), so what a field absorbs there is not only the lens.
+
 **The test is a cross-validation**, not a likelihood ratio: the observations of one map are not independent (a
 landmark's keypoints share its patch's localization error over its views), so chi-square drops overstate the
-evidence (on the stress suite's exact cameras a field of 24 terms lowers the cost by 2-7 times its chi-square
-quantile). The landmarks are split at random in two halves; the camera fitted on one half (poses, its landmarks
-and the camera free) must lower the cost of the other half, re-optimized with the camera held at it, below that
-half's cost with the camera it started from; and so in both directions. On KITTI 07 the field's held-out gains
-were 13-27 (chi-square units of the robust cost, on top of the radial refinement's), on the six stress scenarios'
-exact cameras -17 to 4 (``docs/profile.md``).
+evidence (on the stress suite's exact cameras a field of 24 terms lowered the cost by 2-7 times its chi-square
+quantile). The landmarks are split at random into :data:`FOLDS` folds; for each, the camera is fitted on the other
+folds (poses, their landmarks and the camera free) twice, with the radial terms alone and with the field, and the
+fold's landmarks are re-optimized (with the poses) with the camera held at each. Each held-out landmark's cost
+without the field minus with it is one sample; the field is taken when their mean exceeds :data:`MIN_Z` standard
+errors (a one-sided test at 99 %). On recorded final maps (``docs/profile.md``), KITTI 07's two gave z 2.86 and
+2.93 (the folds' summed gains 28 and 34, chi-square units), the six stress scenarios' exact cameras -2.4 to 1.4
+(at 99.9 %, 3.09, KITTI's would not pass: the gain, real on its ground truth, is carried by a minority of the
+landmarks, half of the per-landmark gains being positive, and a rank test does not see it).
 
 The solver is Levenberg-Marquardt on the normal equations with the landmarks eliminated (their 3 x 3 blocks), the
-reduced system over the free poses and the camera parameters dense: the problem is the final refinement's subset
-of at most :data:`~vslam.slam.self_calibration.MAX_OBSERVATIONS` observations, so that system stays small.
+reduced system over the free poses and the camera parameters dense and built in chunks of landmarks over the
+cameras that see them; the observations are at most :data:`MAX_OBSERVATIONS` (every k-th landmark), so a solve
+takes about a second and the whole test 10 s on KITTI 07.
 """
 
 from __future__ import annotations
@@ -55,6 +65,9 @@ refinement's three: on KITTI 07 its held-out gain over the radial terms was with
 and 13-27 on 40 000."""
 FOLDS = 3
 """Folds of the cross-validation over landmarks."""
+MIN_Z = 2.33
+"""The held-out landmarks' mean gain must exceed this many standard errors (one-sided 99 %): the landmarks are the
+units of the test (a landmark's observations share its patch's errors, different landmarks' much less)."""
 CHUNK_POINTS = 300
 """Landmarks per chunk of the Schur complement's product."""
 HUBER_K = float(np.sqrt(CHI2_2DOF))
@@ -73,6 +86,8 @@ class FieldRefinement:
     held_out_gains: tuple[float, ...]
     """Per fold of the landmarks: its cost (chi-square units, poses and its landmarks re-optimized) with the camera
     fitted on the other folds with the radial terms alone, minus with the field too."""
+    z: float
+    """The mean of the held-out landmarks' gains over its standard error (the test's statistic)."""
     max_px: float
     """Largest displacement of the fitted field over the image border, pixels."""
     observations: int
@@ -81,8 +96,9 @@ class FieldRefinement:
     def to_json(self) -> dict[str, Any]:
         """A JSON-serializable summary."""
         return {"accepted": self.accepted, "reason": self.reason,
-                "held_out_gains": [round(g, 2) for g in self.held_out_gains], "max_px": round(self.max_px, 3),
-                "observations": self.observations, "coefficients": len(self.camera.correction)}
+                "held_out_gains": [round(g, 2) for g in self.held_out_gains], "z": round(self.z, 3),
+                "max_px": round(self.max_px, 3), "observations": self.observations,
+                "coefficients": len(self.camera.correction)}
 
 
 @dataclass(frozen=True)
@@ -181,10 +197,16 @@ def _residuals(cam: _Intrinsics, poses: np.ndarray, points: np.ndarray, obs: _Ob
     return res, (j_pose * s, j_point * s, j_cam * s)
 
 
-def _cost(res: np.ndarray) -> float:
-    """The robust cost in chi-square units: ``e^2`` within the Huber threshold, ``2 k e - k^2`` beyond."""
+def _robust(res: np.ndarray) -> np.ndarray:
+    """The robust cost of each residual ``(M, 2)`` in chi-square units: ``e^2`` within the Huber threshold,
+    ``2 k e - k^2`` beyond."""
     e = np.linalg.norm(res, axis=1)
-    return float(np.where(e <= HUBER_K, e * e, 2.0 * HUBER_K * e - HUBER_K * HUBER_K).sum())
+    return np.where(e <= HUBER_K, e * e, 2.0 * HUBER_K * e - HUBER_K * HUBER_K)
+
+
+def _cost(res: np.ndarray) -> float:
+    """The robust cost of residuals ``(M, 2)``, chi-square units."""
+    return float(_robust(res).sum())
 
 
 def _solve(cam: _Intrinsics, poses: np.ndarray, points: np.ndarray, obs: _Observations, free_pose: np.ndarray
@@ -315,12 +337,13 @@ def _damped_step(h_gg: np.ndarray, g_g: np.ndarray, v: np.ndarray, g_x: np.ndarr
 
 
 def refine_field(problem: BundleProblem, result: BundleResult, camera: Camera, seed: int = 0) -> FieldRefinement:
-    """Fit the correction field (with the focal length and radial terms) on the final bundle adjustment's
-    ``problem`` (ideal pixels of ``camera``) and ``result`` (its optimum with ``camera``); accept it when the
-    cross-validation over landmark halves (split with ``seed``) says so. See the module."""
-    def kept(reason: str, gains: tuple[float, ...] = (), max_px: float = 0.0, n: int = 0) -> FieldRefinement:
+    """Fit the correction field (with the focal length and ``k2``) on the final bundle adjustment's ``problem``
+    (ideal pixels of ``camera``) and ``result`` (its optimum with ``camera``); accept it when the cross-validation
+    over landmark folds (drawn with ``seed``) says so. See the module."""
+    def kept(reason: str, gains: tuple[float, ...] = (), z: float = 0.0, max_px: float = 0.0, n: int = 0
+             ) -> FieldRefinement:
         log.info("camera correction field not taken: %s", reason)
-        return FieldRefinement(camera, False, reason, gains, max_px, n)
+        return FieldRefinement(camera, False, reason, gains, z, max_px, n)
 
     if camera.model != "pinhole" or any(abs(d) > 0.0 for d in camera.distortion[2:]) or camera.correction:
         return kept("only a pinhole camera with radial terms alone gets a field")
@@ -341,18 +364,25 @@ def refine_field(problem: BundleProblem, result: BundleResult, camera: Camera, s
     start = _Intrinsics(camera.fx, k, np.zeros((2, n)), camera.cx, camera.cy, free="field")
     radial = dataclasses.replace(start, free="radial")
     fold = np.random.default_rng(seed).permutation(len(points)) % FOLDS
-    gains = []
+    gains, diffs = [], []
     for k_fold in range(FOLDS):  # fit on the other folds' landmarks, judge on this one's
         fit_on, fit_used = obs.subset(np.flatnonzero(fold != k_fold))
         sub, used = obs.subset(np.flatnonzero(fold == k_fold))
         with_field = _solve(start, result.cam_from_world, xyz[fit_used], fit_on, free_pose)[0]
         without = _solve(radial, result.cam_from_world, xyz[fit_used], fit_on, free_pose)[0]
-        costs = [_solve(dataclasses.replace(c, free="none"), result.cam_from_world, xyz[used], sub, free_pose)[3]
-                 for c in (without, with_field)]
-        gains.append(float(costs[0] - costs[1]))
-    if not sum(gains) > 0.0:
-        return kept(f"it does not predict held-out landmarks better than the radial terms alone (gains "
-                    f"{', '.join(f'{g:.1f}' for g in gains)})", tuple(gains), n=len(use))
+        per_landmark = []
+        for c in (without, with_field):
+            held = dataclasses.replace(c, free="none")
+            _, poses, pts, _ = _solve(held, result.cam_from_world, xyz[used], sub, free_pose)
+            res = _residuals(held, poses, pts, sub, False)[0]
+            per_landmark.append(np.bincount(sub.point, _robust(res), minlength=len(used)))
+        diffs.append(per_landmark[0] - per_landmark[1])
+        gains.append(float(diffs[-1].sum()))
+    d = np.concatenate(diffs)
+    z = float(d.mean() / (d.std(ddof=1) / np.sqrt(len(d)))) if len(d) > 1 and d.std() > 0 else 0.0
+    if not z > MIN_Z:
+        return kept(f"it does not predict held-out landmarks better than the radial terms alone (z {z:.2f}; "
+                    f"gains {', '.join(f'{g:.1f}' for g in gains)})", tuple(gains), z, n=len(use))
     found = _solve(start, result.cam_from_world, xyz, obs, free_pose)[0]
     refined = dataclasses.replace(camera, fx=found.f, fy=found.f * aspect,
                                   distortion=(float(found.k[0]), float(found.k[1]), 0.0, 0.0),
@@ -361,10 +391,11 @@ def refine_field(problem: BundleProblem, result: BundleResult, camera: Camera, s
     limit_px = MAX_BORDER_CHANGE * float(np.hypot(camera.width, camera.height))
     if abs(found.f / camera.fx - 1.0) > MAX_FOCAL_CHANGE or np.abs(found.k).max() > MAX_RADIAL or max_px > limit_px:
         return kept(f"implausible: f {found.f:.1f} (from {camera.fx:.1f}), k {found.k.round(4).tolist()}, rays moved "
-                    f"up to {max_px:.1f} px", tuple(gains), max_px, len(use))
+                    f"up to {max_px:.1f} px", tuple(gains), z, max_px, len(use))
     log.info("camera correction field taken: rays moved up to %.2f px at the border, fx %.2f -> %.2f (held-out "
-             "gains %s; %d observations)", max_px, camera.fx, found.f, ", ".join(f"{g:.1f}" for g in gains), len(use))
-    return FieldRefinement(refined, True, "accepted", tuple(gains), max_px, len(use))
+             "z %.2f, gains %s; %d observations)", max_px, camera.fx, found.f, z, ", ".join(f"{g:.1f}" for g in gains),
+             len(use))
+    return FieldRefinement(refined, True, "accepted", tuple(gains), z, max_px, len(use))
 
 
 def _n_terms(degree: int) -> int:
