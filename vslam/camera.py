@@ -44,6 +44,7 @@ import yaml
 from vslam.errors import InputError
 
 MODELS = ("pinhole", "fisheye")
+_REQUIRED = ("width", "height", "fx", "fy", "cx", "cy")
 
 
 def correction_terms(n: int) -> list[tuple[int, int]]:
@@ -73,7 +74,6 @@ def correction_basis(xy: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray, np
     d_dx = i * xp[:, np.maximum(i - 1, 0)] * yp[:, j]
     d_dy = j * xp[:, i] * yp[:, np.maximum(j - 1, 0)]
     return value, d_dx, d_dy
-_REQUIRED = ("width", "height", "fx", "fy", "cx", "cy")
 
 
 @dataclass(frozen=True)
@@ -239,8 +239,8 @@ class Camera:
 
     def _undistort_corrected(self, pixels: np.ndarray) -> np.ndarray:
         """:meth:`undistort_points` with a correction field: the fixed point of ``x = g(x_d - c(x))``, ``g`` the
-        inverse of the OpenCV part and ``c`` the field (small and smooth, so a contraction: about five steps to
-        1e-12 for KITTI's field)."""
+        inverse of the OpenCV part and ``c`` the field (small and smooth, so a contraction: 9 steps to 1e-13 over
+        KITTI 07's image with its field)."""
         base = self.without_correction()
         observed = np.stack([(pixels[:, 0] - self.cx) / self.fx, (pixels[:, 1] - self.cy) / self.fy], axis=1)
         ideal = base.undistort_points(pixels)

@@ -61,8 +61,8 @@ ITERATIONS = 30
 """Levenberg-Marquardt steps at most per solve."""
 MAX_OBSERVATIONS = 80_000
 """Observations taken at most (the landmarks thinned evenly). A field of 24 terms needs more than the radial
-refinement's three: on KITTI 07 its held-out gain over the radial terms was within noise on 18 000 observations
-and 13-27 on 40 000."""
+refinement's three: on two KITTI 07 maps its held-out gains over the radial terms (two halves of the landmarks)
+were -7 to 2 on 14 000-18 000 observations, -3 to 20 on 37 000-42 000."""
 FOLDS = 3
 """Folds of the cross-validation over landmarks."""
 MIN_Z = 2.33
@@ -89,7 +89,8 @@ class FieldRefinement:
     z: float
     """The mean of the held-out landmarks' gains over its standard error (the test's statistic)."""
     max_px: float
-    """Largest displacement of the fitted field over the image border, pixels."""
+    """Largest change of a ray's pixel along the image border from the given camera to the fitted one, pixels
+    (0 when none was fitted)."""
     observations: int
     """Observations taking part."""
 
