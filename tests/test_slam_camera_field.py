@@ -114,3 +114,33 @@ def test_unsupported_cameras_are_left_alone() -> None:
                 dataclasses.replace(LENS, model="fisheye", distortion=(0.01, 0.0, 0.0, 0.0))):
         refinement = refine_field(problem, result, cam)
         assert not refinement.accepted and refinement.camera is cam and refinement.observations == 0
+
+
+def test_the_solver_jacobians_match_finite_differences() -> None:
+    from vslam.slam.camera_field import _Intrinsics, _Observations, _residuals
+
+    rng = np.random.default_rng(3)
+    poses = _sweep_scene(0)[0]
+    obs = _Observations(np.array([3, 7, 11]), np.array([0, 1, 2]), rng.uniform(0, 400, (3, 2)), np.ones(3))
+    pts = np.stack([poses[k, :3, :3].T  # a point 6 m in front of each of keyframes 3, 7, 11
+                     @ (np.array([0.2, -0.1, 6.0]) - poses[k, :3, 3]) for k in (3, 7, 11)])
+    for free in ("radial", "field"):
+        cam = _Intrinsics(500.0, np.array([0.05, -0.02]), rng.normal(0.0, 0.01, (2, 12)), 320.0, 240.0, free)
+        res, (j_pose, j_point, j_cam) = _residuals(cam, poses, pts, obs, True)
+        h = 1e-6
+        for i in range(cam.size):
+            step = np.zeros(cam.size)
+            step[i] = h
+            numeric = (_residuals(cam.moved(step), poses, pts, obs, False)[0] - res) / h
+            assert np.allclose(numeric, j_cam[:, :, i], atol=1e-4 * max(1.0, np.abs(j_cam[:, :, i]).max()))
+        for i in range(3):
+            moved = pts.copy()
+            moved[:, i] += h
+            assert np.allclose((_residuals(cam, poses, moved, obs, False)[0] - res) / h, j_point[:, :, i], atol=1e-3)
+        for i in range(6):
+            d = np.zeros(6)
+            d[i] = h
+            t = np.eye(4)
+            t[:3, :3], t[:3, 3] = so3_exp(d[:3]), d[3:]
+            numeric = (_residuals(cam, np.einsum("ij,kjl->kil", t, poses), pts, obs, False)[0] - res) / h
+            assert np.allclose(numeric, j_pose[:, :, i], atol=1e-2)
