@@ -170,9 +170,10 @@ class SlamConfig:
     map and every frame then take the refined camera (``summary.json``'s ``intrinsics``). KITTI 07's calibration
     bias drifted the map's scale by 25 % over its first turn."""
     refine_camera_field: bool = True
-    """With :attr:`refine_intrinsics`: then also a smooth correction field of the camera (polynomial, degrees
-    2-4), taken when it predicts the landmarks it was not fitted on (:mod:`vslam.slam.camera_field`;
-    ``summary.json``'s ``camera_field``). It took KITTI 07's early-map error from 0.09 to 0.06-0.07 m."""
+    """With :attr:`refine_intrinsics`, once the radial refinement was accepted: then also a smooth correction field
+    of the camera (polynomial, degrees 2-4), taken when it predicts held-out landmarks better than the radial terms
+    alone (:mod:`vslam.slam.camera_field`; ``summary.json``'s ``camera_field``). On two recorded KITTI 07 maps it
+    took the early part's error from 0.09 to 0.06-0.07 m."""
     refine_keypoints_mb: float = 1024.0
     """Memory the frame records may hold for the final refinement's re-matching of every frame against the final
     map (:class:`vslam.slam.records.FrameKeypoints`: 41 bytes a keypoint, 41 kB a frame of 1000; 0 turns the
