@@ -1,8 +1,8 @@
 """The camera's correction field (:attr:`vslam.camera.Camera.correction`) and its self-calibration
 (:mod:`vslam.slam.camera_field`) on an exact synthetic scene: a lens with a smooth non-radial deformation of up to
 1.5 px, imaged by a camera turning around inside a shell of points and read through a camera file without the
-deformation, gets it back (the pixels of the same rays then agree to within a fifth of it); the true camera of a
-lens without one is kept, over several seeds."""
+deformation, gets it back (the pixels of the same rays then differ by under 0.3 of it: 0.24 px against 1.54); the
+true camera of a lens without one is kept, over four seeds; the solver's Jacobians match finite differences."""
 
 from __future__ import annotations
 
