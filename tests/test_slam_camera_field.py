@@ -17,7 +17,7 @@ from vslam.slam import bundle
 from vslam.slam.bundle import BundleProblem
 from vslam.slam.camera_field import FOLDS, MIN_Z, refine_field
 from vslam.slam.geometry import project
-from vslam.transforms import look_at, so3_exp
+from vslam.transforms import look_at, make_pose, so3_exp
 
 LENS = Camera(width=640, height=480, fx=500.0, fy=505.0, cx=320.0, cy=240.0, distortion=(0.06, -0.02, 0.0, 0.0))
 FIELD = np.zeros((2, 12))
@@ -140,7 +140,6 @@ def test_the_solver_jacobians_match_finite_differences() -> None:
         for i in range(6):
             d = np.zeros(6)
             d[i] = h
-            t = np.eye(4)
-            t[:3, :3], t[:3, 3] = so3_exp(d[:3]), d[3:]
+            t = make_pose(so3_exp(d[:3]), d[3:])
             numeric = (_residuals(cam, np.einsum("ij,kjl->kil", t, poses), pts, obs, False)[0] - res) / h
             assert np.allclose(numeric, j_pose[:, :, i], atol=1e-2)

@@ -46,9 +46,16 @@ import numpy as np
 
 from vslam.camera import Camera, correction_basis
 from vslam.slam.bundle import BundleProblem, BundleResult
-from vslam.slam.geometry import CHI2_2DOF
-from vslam.slam.self_calibration import MAX_FOCAL_CHANGE, MAX_RADIAL, MIN_POSE_OBSERVATIONS, calibration_observations
-from vslam.transforms import so3_exp
+from vslam.slam.bundle_schur import HUBER_K
+from vslam.slam.self_calibration import (
+    MAX_FOCAL_CHANGE,
+    MAX_RADIAL,
+    MIN_POSE_OBSERVATIONS,
+    calibration_observations,
+    square_pixels,
+    unsupported,
+)
+from vslam.transforms import make_pose, so3_exp
 
 log = logging.getLogger(__name__)
 
@@ -70,7 +77,6 @@ MIN_Z = 2.33
 units of the test (a landmark's observations share its patch's errors, different landmarks' much less)."""
 CHUNK_POINTS = 300
 """Landmarks per chunk of the Schur complement's product."""
-HUBER_K = float(np.sqrt(CHI2_2DOF))
 
 
 @dataclass(frozen=True)
@@ -269,9 +275,7 @@ def _solve(cam: _Intrinsics, poses: np.ndarray, points: np.ndarray, obs: _Observ
             new_poses = poses.copy()
             for k in np.flatnonzero(free_pose):
                 d = d_g[6 * index[k]:6 * index[k] + 6]
-                t = np.eye(4)
-                t[:3, :3], t[:3, 3] = so3_exp(d[:3]), d[3:]
-                new_poses[k] = t @ poses[k]
+                new_poses[k] = make_pose(so3_exp(d[:3]), d[3:]) @ poses[k]
             new_cam = cam.moved(d_g[c0:]) if cam.size else cam
             new_points = points + d_x
             new_cost = _cost(_residuals(new_cam, new_poses, new_points, obs, False)[0])
@@ -346,14 +350,14 @@ def refine_field(problem: BundleProblem, result: BundleResult, camera: Camera, s
         log.info("camera correction field not taken: %s", reason)
         return FieldRefinement(camera, False, reason, gains, z, max_px, n)
 
-    if camera.model != "pinhole" or any(abs(d) > 0.0 for d in camera.distortion[2:]) or camera.correction:
-        return kept("only a pinhole camera with radial terms alone gets a field")
+    why = unsupported(camera) or ("a camera with a correction field already" if camera.correction else None)
+    if why is not None:
+        return kept(why)
     use, points = calibration_observations(problem, result, MAX_OBSERVATIONS)
     if len(points) < 20:
         return kept("too few landmarks seen by three keyframes")
     aspect = camera.fy / camera.fx
-    px = camera.distort_pixels(problem.obs_uv[use])
-    px[:, 1] = camera.cy + (px[:, 1] - camera.cy) / aspect  # square pixels of focal length fx
+    px = square_pixels(camera, problem.obs_uv[use])
     renumber = np.full(len(result.points), -1)
     renumber[points] = np.arange(len(points))
     obs = _Observations(problem.obs_kf[use], renumber[problem.obs_point[use]], px, problem.obs_sigma[use])

@@ -117,8 +117,7 @@ def refine_intrinsics(problem: BundleProblem, result: BundleResult, camera: Came
     from gtsam.symbol_shorthand import K, L, X
 
     aspect = camera.fy / camera.fx
-    px = camera.distort_pixels(problem.obs_uv[use])
-    px[:, 1] = camera.cy + (px[:, 1] - camera.cy) / aspect  # square pixels of focal length fx
+    px = square_pixels(camera, problem.obs_uv[use])
     graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
     seen = np.bincount(problem.obs_kf[use], minlength=len(result.cam_from_world))
     held = gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)
@@ -165,6 +164,14 @@ def refine_intrinsics(problem: BundleProblem, result: BundleResult, camera: Came
     log.info("camera intrinsics refined: fx %.2f -> %.2f, k1 %.5f, k2 %.5f (cost drop %.0f, %d observations)",
              f0, f, k1, k2, drop, len(use))
     return IntrinsicsRefinement(refined, True, "accepted", f0, f, k1, k2, drop, cost, len(use))
+
+
+def square_pixels(camera: Camera, ideal: np.ndarray) -> np.ndarray:
+    """The distorted image pixels ``(M, 2)`` of ``camera``'s ideal pixels ``ideal`` ``(M, 2)``, their rows scaled to
+    square pixels of focal length ``fx`` about ``cy`` (the refinements keep ``fy / fx`` and fit one focal length)."""
+    px = camera.distort_pixels(ideal)
+    px[:, 1] = camera.cy + (px[:, 1] - camera.cy) / (camera.fy / camera.fx)
+    return px
 
 
 def calibration_observations(problem: BundleProblem, result: BundleResult,
